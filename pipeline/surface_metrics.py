@@ -4,18 +4,26 @@ All distances are Euclidean, in the [-1, 1]^3 normalised frame. The schemas are 
 filter on these keys, so `SURFACE_METRIC_KEYS` / `IMAGE_METRIC_KEYS` list them in order and
 every value is a plain float or int (JSON-serialisable, never inf or NaN).
 
-Conventions (surface):
+Conventions (surface), metrics version `METRICS_VERSION` (2: exact point-to-triangle):
 - Both surfaces are sampled area-weighted with `n_samples` points each, from independent
-  streams derived from `seed` (so identical meshes give a small, non-zero sampling floor).
-- d(p->G): distance from a predicted sample to its nearest GT sample (cKDTree, workers=1);
-  d(g->P) likewise.
+  streams derived from `seed`.
+- d(p->G): exact Euclidean distance from each predicted sample to the nearest point of the GT's
+  triangles (libigl's AABB point_mesh_squared_distance), not to the GT's samples; d(g->P)
+  likewise from GT samples to the predicted triangles. So there is no sampling floor: a mesh
+  against itself scores chamfer 0 and F-score 1 at every threshold, and a copy shifted by a
+  small d scores chamfer_l1 ~ d * mean |n . d_hat| (n the surface normal). Version 1 measured
+  to the other cloud's samples (cKDTree), which left a floor of ~0.0046 at 100k samples on
+  the [-1, 1] frame; `cloud_metrics` keeps that convention for point clouds.
 - chamfer_l1 = 0.5 * (mean d(p->G) + mean d(g->P))          (distances, not squared)
 - chamfer_l2 = 0.5 * (mean d(p->G)^2 + mean d(g->P)^2)      (squared distances, halved sum;
   PointFlow's CD for generation scores is the un-halved sum, i.e. 2 * chamfer_l2)
 - F-score at t: precision = fraction of d(p->G) < t, recall = fraction of d(g->P) < t,
-  F = 2PR / (P + R) (0 when both are 0). Thresholds 0.01, 0.02, h/2, h.
-- normal_consistency: mean |cos| between each sample's face normal and the face normal of
-  its nearest sample on the other surface, the two directions averaged (1 = aligned).
+  F = 2PR / (P + R) (0 when both are 0). Thresholds 0.01, 0.02, h/2, h. (A sample on the
+  other surface has d = 0 < t, so identical meshes give F = 1.)
+- normal_consistency: mean |cos| between each sample's face normal and the normal of the
+  closest triangle on the other surface, the two directions averaged (1 = aligned).
+  Zero-area triangles are left out of the distance queries (they carry no normal; their
+  points lie on neighbouring triangles' edges or are isolated slivers of no area).
 - components / gt_components: connected components by faces sharing a vertex, after merging
   vertices that coincide to 1e-8 (so triangle soups are counted as their shapes).
 
@@ -36,6 +44,14 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import ShapeError
 
+try:  # libigl is a declared dependency (pipeline/sdf.py too); brute force keeps tests honest without it
+    import igl as _igl
+except ImportError:  # pragma: no cover - only on installs without libigl
+    _igl = None
+
+#: Bumped whenever a metric's definition changes; records scored with an older version are
+#: re-scored from their mesh.ply (`tetrapipe rescore`, and automatically by `build`).
+METRICS_VERSION = 2
 #: Worst-case distance for an empty prediction (larger than any distance inside [-1, 1]^3).
 EMPTY_DISTANCE = 10.0
 #: PSNR cap in dB when the colours match exactly (keeps the value finite).
@@ -110,9 +126,60 @@ def mesh_components(vertices, faces, tol: float = MERGE_TOLERANCE) -> int:
     return int(count)
 
 
+def _nondegenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Faces (F', 3) with non-zero area and their unit normals (F', 3) float64."""
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    norm = np.linalg.norm(cross, axis=1)
+    keep = norm > 0
+    return f[keep], cross[keep] / norm[keep, None]
+
+
+def point_mesh_distance(points, vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distance from each point to the nearest triangle, and that triangle's index.
+
+    points (P, 3), vertices (V, 3), faces (F, 3) int (F >= 1) -> d (P,) float64, face (P,)
+    int64 (an index into `faces`). libigl's AABB tree; brute force (P x F) without libigl.
+    """
+    p = np.ascontiguousarray(points, np.float64)
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int64)
+    if _igl is not None:
+        d2, idx, _ = _igl.point_mesh_squared_distance(p, v, f)
+        return np.sqrt(np.maximum(np.asarray(d2, np.float64), 0.0)), np.asarray(idx, np.int64)
+    from pipeline.sdf import _sq_distance_numpy  # pragma: no cover - only without libigl
+    d2, idx = _sq_distance_numpy(v, f, p)
+    return np.sqrt(np.maximum(d2, 0.0)), np.asarray(idx, np.int64)
+
+
+def mesh_metrics(pred_points, pred_normals, pred_vertices, pred_faces, gt_points, gt_normals,
+                 gt_vertices, gt_faces, thresholds) -> tuple[float, float, list[float], float]:
+    """Chamfer L1/L2, F-scores and normal consistency, each sample against the other mesh's
+    triangles (the module docstring's version-2 conventions).
+
+    *_points (N, 3) / (M, 3) samples with their unit face normals; *_vertices (V, 3) and
+    *_faces (F, 3) int with non-zero area; thresholds (T,). Returns (chamfer_l1, chamfer_l2,
+    [fscore per threshold], normal_consistency).
+    """
+    pf, pfn = _nondegenerate(np.asarray(pred_vertices, np.float64), np.asarray(pred_faces, np.int64))
+    gf, gfn = _nondegenerate(np.asarray(gt_vertices, np.float64), np.asarray(gt_faces, np.int64))
+    d_pg, i_pg = point_mesh_distance(pred_points, gt_vertices, gf)
+    d_gp, i_gp = point_mesh_distance(gt_points, pred_vertices, pf)
+    chamfer_l1 = 0.5 * (d_pg.mean() + d_gp.mean())
+    chamfer_l2 = 0.5 * (np.mean(d_pg ** 2) + np.mean(d_gp ** 2))
+    fscores = []
+    for t in thresholds:
+        prec, rec = np.mean(d_pg < t), np.mean(d_gp < t)
+        fscores.append(float(2 * prec * rec / (prec + rec)) if prec + rec > 0 else 0.0)
+    pn, gn = np.asarray(pred_normals, np.float64), np.asarray(gt_normals, np.float64)
+    nc_p = np.abs(np.einsum("ij,ij->i", pn, gfn[i_pg])).mean()
+    nc_g = np.abs(np.einsum("ij,ij->i", gn, pfn[i_gp])).mean()
+    return float(chamfer_l1), float(chamfer_l2), fscores, float(0.5 * (nc_p + nc_g))
+
+
 def cloud_metrics(pred_points, pred_normals, gt_points, gt_normals, thresholds
                   ) -> tuple[float, float, list[float], float]:
-    """Chamfer L1/L2, F-scores and normal consistency between two oriented point clouds.
+    """Chamfer L1/L2, F-scores and normal consistency between two oriented point clouds
+    (nearest sample, not nearest triangle: metrics version 1's convention, for clouds).
 
     pred_points (N, 3), pred_normals (N, 3), gt_points (M, 3), gt_normals (M, 3), thresholds
     (T,) -> (chamfer_l1, chamfer_l2, [fscore per threshold], normal_consistency); the
@@ -161,7 +228,7 @@ def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, h: float,
                     "normal_consistency": 0.0, "components": mesh_components(pv, pf)})
         fs = [0.0] * 4
     else:
-        l1, l2, fs, nc = cloud_metrics(p_pts, p_nrm, g_pts, g_nrm, thresholds)
+        l1, l2, fs, nc = mesh_metrics(p_pts, p_nrm, pv, pf, g_pts, g_nrm, gv, gf, thresholds)
         out.update({"chamfer_l1": l1, "chamfer_l2": l2, "normal_consistency": nc,
                     "components": mesh_components(pv, pf)})
     out.update(zip(("fscore_0.01", "fscore_0.02", "fscore_half_h", "fscore_h"), fs))

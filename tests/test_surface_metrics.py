@@ -22,21 +22,63 @@ def _json_clean(d):
     return json.loads(json.dumps(d, allow_nan=False)) == d
 
 
-def test_identical_meshes_hit_the_sampling_floor(sphere):
+def test_identical_meshes_score_exactly_zero_and_one(sphere):
+    """Exact point-to-triangle distances: no sampling floor (version 1 had ~0.0046 here)."""
     v, f = sphere
-    n = 100_000
-    m = sm.surface_metrics(v, f, v, f, h=2 / 64, n_samples=n, seed=0)
+    m = sm.surface_metrics(v, f, v, f, h=2 / 128, n_samples=100_000, seed=0)
     assert tuple(m) == sm.SURFACE_METRIC_KEYS and _json_clean(m)
-    # Two independent uniform samplings of density rho: the mean nearest-neighbour distance
-    # of a planar Poisson process is 1 / (2 sqrt(rho)).
-    area = trimesh.Trimesh(v, f, process=False).area
-    floor = 0.5 / np.sqrt(n / area)
-    assert 0.0 < m["chamfer_l1"] == pytest.approx(floor, rel=0.1)
-    assert m["chamfer_l2"] < 2 * floor ** 2
+    assert m["chamfer_l1"] < 1e-9 and m["chamfer_l2"] < 1e-17
     for k in ("fscore_0.01", "fscore_0.02", "fscore_half_h", "fscore_h"):
-        assert m[k] > 0.999
-    assert m["normal_consistency"] > 0.995
+        assert m[k] == 1.0
+    assert m["normal_consistency"] == pytest.approx(1.0, abs=1e-9)
     assert m["components"] == m["gt_components"] == 1
+
+
+def test_shifted_copy_scores_d_times_mean_abs_normal_component():
+    """A closed cube shifted by d along x: the x faces (1/3 of the area) are d away, the
+    others lie on the original's planes, so chamfer_l1 -> d * mean|n.x| = d / 3, up to the
+    overhanging strips of width d (O(d^2))."""
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    sub_v, sub_f = trimesh.remesh.subdivide_to_size(v, f, max_edge=0.05)
+    d = 0.004
+    m = sm.surface_metrics(sub_v + [d, 0, 0], sub_f, sub_v, sub_f, h=2 / 128, n_samples=60_000, seed=1)
+    assert m["chamfer_l1"] == pytest.approx(d / 3, rel=0.03)
+    # an open plane shifted along its normal: every distance is exactly d
+    plane_v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    plane_f = np.array([[0, 1, 2], [0, 2, 3]])
+    m = sm.surface_metrics(plane_v + [0, 0, d], plane_f, plane_v, plane_f, h=0.05, n_samples=5_000)
+    assert m["chamfer_l1"] == pytest.approx(d, rel=1e-9)
+    assert m["chamfer_l2"] == pytest.approx(d ** 2, rel=1e-9)
+    assert m["fscore_0.01"] == 1.0 and m["normal_consistency"] == pytest.approx(1.0)
+
+
+def test_sphere_against_its_analytic_radius():
+    """A coarse faceted sphere against a fine one of radius r: from the faceted side the
+    distance is r - |p| (analytic, up to the fine mesh's own <= 5e-5 chord error); the other
+    direction is checked against brute-force point-triangle distances."""
+    r = 0.5
+    coarse = trimesh.creation.icosphere(subdivisions=2, radius=r)
+    fine = trimesh.creation.icosphere(subdivisions=6, radius=r)
+    pv, pf = np.asarray(coarse.vertices), np.asarray(coarse.faces)
+    gv, gf = np.asarray(fine.vertices), np.asarray(fine.faces)
+    p_pts, _ = sm.sample_surface(pv, pf, 20_000, seed=0)
+    d_pg, _ = sm.point_mesh_distance(p_pts, gv, gf)
+    np.testing.assert_allclose(d_pg, r - np.linalg.norm(p_pts, axis=1), atol=5e-5)
+    from pipeline.sdf import _sq_distance_numpy
+    g_pts, _ = sm.sample_surface(gv, gf, 2_000, seed=1)
+    d_gp, _ = sm.point_mesh_distance(g_pts, pv, pf)
+    np.testing.assert_allclose(d_gp, np.sqrt(_sq_distance_numpy(pv, pf, g_pts)[0]), atol=1e-12)
+    # the whole metric against those two independent references
+    n = 20_000
+    m = sm.surface_metrics(pv, pf, gv, gf, h=0.05, n_samples=n, seed=3)
+    pred_seq, gt_seq = np.random.SeedSequence(3).spawn(2)
+    a, _ = sm.sample_surface(pv, pf, n, pred_seq)
+    b, _ = sm.sample_surface(gv, gf, n, gt_seq)
+    ref_pg = r - np.linalg.norm(a, axis=1)
+    ref_gp = np.sqrt(_sq_distance_numpy(pv, pf, b)[0])
+    assert m["chamfer_l1"] == pytest.approx(0.5 * (ref_pg.mean() + ref_gp.mean()), abs=5e-5)
+    assert 0.002 < m["chamfer_l1"] < 0.01   # the coarse sphere's facets are really that far
 
 
 def test_offset_spheres_match_analytic_distance(sphere):
@@ -44,11 +86,11 @@ def test_offset_spheres_match_analytic_distance(sphere):
     d = 0.03
     scaled = v * (0.5 + d) / 0.5
     m = sm.surface_metrics(scaled, f, v, f, h=0.08, n_samples=50_000, seed=1)
-    # Concentric spheres: every nearest point is radial, at distance d.
-    assert m["chamfer_l1"] == pytest.approx(d, abs=1e-3)
-    assert m["chamfer_l2"] == pytest.approx(d ** 2, rel=0.08)
+    # Concentric spheres: every nearest point is radial, at distance d (less the chords').
+    assert m["chamfer_l1"] == pytest.approx(d, abs=2e-4)
+    assert m["chamfer_l2"] == pytest.approx(d ** 2, rel=0.02)
     assert m["fscore_0.01"] == 0.0 and m["fscore_0.02"] == 0.0  # t < d
-    assert m["fscore_half_h"] > 0.999 and m["fscore_h"] == 1.0   # t = 0.04, 0.08 > d
+    assert m["fscore_half_h"] == 1.0 and m["fscore_h"] == 1.0   # t = 0.04, 0.08 > d
     assert m["normal_consistency"] > 0.99
 
 

@@ -15,6 +15,7 @@ from fitting.fit import FitResult
 from fitting.render import Renderer, RenderOutput
 from pipeline import store
 from pipeline.grid import TetGrid
+from pipeline.surface_metrics import METRICS_VERSION
 
 
 def build_meta(shape, grid: TetGrid, config: FitConfig, result: FitResult, **extra) -> dict:
@@ -28,6 +29,7 @@ def build_meta(shape, grid: TetGrid, config: FitConfig, result: FitResult, **ext
         "config_hash": config.hash(),
         "key": store.record_key(hashes, config.hash(), grid.hash),
         "metrics": {**result.metrics, "oracle": result.oracle},
+        "metrics_version": METRICS_VERSION,     # fitting.rescore re-scores older records
         "timings": result.timings,
         "warnings": list(result.warnings),
         "iterations": result.iterations,

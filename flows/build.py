@@ -44,7 +44,7 @@ from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 FLOW_NAME = "build-dataset"
 RUNNERS = ("thread", "process", "dask")
-PRESETS = ("toy", "smoke", "paper")
+PRESETS = ("toy", "smoke", "paper", "fast")
 TRANSIENT = (WorkerDied, OSError, TimeoutError)
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape

@@ -2,8 +2,10 @@
 
 discover -> one `fit-shape` task per shape (ingest -> target views -> fit -> validate ->
 write, in flows.tasks.process_shape) -> manifest -> report. The output folder is the source
-of truth (pipeline.manifest): done shapes are skipped without a fit, interrupted fits resume
-from their checkpoint, failures are recorded per shape and never stop the batch.
+of truth (pipeline.manifest): done shapes are skipped without a fit (a done record with older
+metrics is re-scored from its mesh.ply in a worker, fitting.rescore: still "skipped", counted
+in the summary's "rescored"), interrupted fits resume from their checkpoint, failures are
+recorded per shape and never stop the batch.
 
 Runners (`runner`):
 - "process" (default): the tasks run in a ThreadPoolTaskRunner of `workers` threads, each
@@ -14,8 +16,9 @@ Runners (`runner`):
   cluster of `workers` processes with one thread each.
 
 Caching: the task's cache key is a hash of the record key when the shape's record is done
-(else no key), so Prefect's result cache (JSON outcomes: paths, checksums, timings) sits
-on top of the on-disk check and can never claim a shape the folder does not hold.
+and its metrics are current (else no key), so Prefect's result cache (JSON outcomes: paths,
+checksums, timings) sits on top of the on-disk check and can never claim a shape the folder
+does not hold, nor skip a re-score.
 """
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
 from flows.artifacts import safe_artifact
-from flows.tasks import grid_for, make_config, process_shape, skip_if_done
+from flows.tasks import grid_for, make_config, needs_rescore_at, process_shape, skip_if_done
 from pipeline import atomic, manifest as mf
 from pipeline.lock import BuildLock, BuildLocked
 from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
@@ -128,15 +131,19 @@ _POOLS: dict[str, WorkerPool] = {}      # pool id -> a running build's worker po
 
 
 def _record_cache_key(context, inputs: dict) -> str | None:
-    """Prefect cache key: a hash of the record key when the record is done, else None."""
+    """Prefect cache key: a hash of the record key when the record is done and its metrics
+    are current, else None (a record to re-score must reach the task body)."""
+    from pipeline.surface_metrics import METRICS_VERSION
+
     job = inputs["job"]
     folder = mf.record_folder(job["out"], job["synset"], job["model_id"])
     key = mf.is_done(folder, job["path"], job["config_hash"], job["grid_hash"],
                      job.get("num_vertices"))
-    if key is None:
+    if key is None or needs_rescore_at(folder):
         return None
     # used as a file name by Prefect's result storage: hash it (paths hold slashes)
-    return hashlib.sha256(f"tetrapipe-record\0{key}\0{folder.resolve()}".encode()).hexdigest()
+    return hashlib.sha256(f"tetrapipe-record\0{key}\0{folder.resolve()}\0metrics-v"
+                          f"{METRICS_VERSION}".encode()).hexdigest()
 
 
 def _retry_transient(task, task_run, state) -> bool:
@@ -155,8 +162,9 @@ def _retry_transient(task, task_run, state) -> bool:
       retry_condition_fn=_retry_transient, cache_key_fn=_record_cache_key,
       result_serializer="json", persist_result=True)
 def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = None) -> dict:
-    """One shape: skip when done, else fit it where the runner says (see module docstring)."""
-    done = skip_if_done(job)
+    """One shape: skip when done, else fit it (or re-score a done record with older
+    metrics) where the runner says (see module docstring)."""
+    done = skip_if_done(job, rescore=False)
     if done is not None:
         return done
     if runner == "process":
@@ -255,7 +263,8 @@ def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) 
              f"- shapes: {summary['shapes']} (done {summary['done']}, of which low quality "
              f"{summary['low_quality']}; failed {summary['failed']}; stale {summary['stale']}; "
              f"pending {summary['pending']})",
-             f"- this run: fitted {summary['fitted']}, skipped (already done) {summary['skipped']}, "
+             f"- this run: fitted {summary['fitted']}, skipped (already done) {summary['skipped']} "
+             f"(of which re-scored, no refit: {summary['rescored']}), "
              f"failed {summary['failed_now']}, in {summary['seconds']:.1f} s",
              f"- report: `{report}`", ""]
     failed = [st for st in states if st.status == "failed"]
@@ -290,13 +299,15 @@ def _failure_outcome(job: dict, reason: str, message: str, transient: bool = Fal
 def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv: int,
                retry_failed: bool) -> tuple[list[dict], list[dict], int]:
     """(jobs to run, outcomes of shapes whose deterministic failure for the same inputs is
-    on record: not retried unless retry_failed, how many of the jobs to run need a fit)."""
+    on record: not retried unless retry_failed, how many of the jobs to run need a worker:
+    a fit, or a re-score of a done record with older metrics)."""
     todo, known, to_fit = [], [], 0
     for job in jobs:
         folder = mf.record_folder(out, job["synset"], job["model_id"])
         if mf.is_done(folder, job["path"], config_hash, grid_hash, nv) is not None:
             # memoised: the task's own check (cache key, then body) costs nothing more
             todo.append(job)
+            to_fit += needs_rescore_at(folder)
             continue
         failure = mf.read_failure(folder)
         repeat = (failure is not None and not failure.get("transient")
@@ -319,7 +330,7 @@ class _Progress:
 
     def __init__(self, total: int, out: Path):
         self.total, self.outcomes = total, []
-        self.counts = {"fitted": 0, "skipped": 0, "failed": 0}
+        self.counts = {"fitted": 0, "skipped": 0, "failed": 0, "rescored": 0}
         self.artifact = safe_artifact(create_progress_artifact, progress=0.0,
                                        key="build-progress",
                                        description=f"shapes finished of {total} in {out}")
@@ -328,6 +339,7 @@ class _Progress:
     def add(self, o: dict) -> None:
         log = get_run_logger()
         self.counts[o["status"]] = self.counts.get(o["status"], 0) + 1
+        self.counts["rescored"] += bool(o.get("rescored"))
         self.outcomes.append(o)
         name = f"{o['synset']}/{o['model_id']}"
         if o["status"] == "failed":
@@ -337,6 +349,12 @@ class _Progress:
             log.info(f"{name} fitted in {o.get('fit_seconds') or 0:.1f} s"
                      + (f" (resumed from iteration {o['resumed_from']})"
                         if o.get("resumed_from") is not None else ""))
+        elif o.get("rescored"):
+            log.info(f"{name} re-scored (metrics v{o.get('rescored_from')} -> "
+                     f"v{o.get('rescored_to')}, no refit)")
+        elif o.get("rescore_error"):
+            log.warning(f"{name}: done, but re-scoring its older metrics failed (kept as they "
+                        f"were): {o['rescore_error']}")
         if self.artifact is not None:
             safe_artifact(update_progress_artifact, self.artifact,
                            progress=100.0 * len(self.outcomes) / max(self.total, 1))
@@ -402,7 +420,8 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
 
     summary = {k: doc[k] for k in ("done", "failed", "stale", "pending", "low_quality")}
     summary.update(shapes=len(records), fitted=progress.counts["fitted"],
-                   skipped=progress.counts["skipped"], failed_now=progress.counts["failed"],
+                   skipped=progress.counts["skipped"], rescored=progress.counts["rescored"],
+                   failed_now=progress.counts["failed"],
                    seconds=seconds, out=str(out), source=info["source"], preset=info["preset"],
                    resolution=info["resolution"], config_hash=config_hash, grid_hash=grid_hash,
                    stopped_early=stopped, report=str(out / REPORT_NAME),
@@ -436,7 +455,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     "metric<=value" (default fscore_h>=0.9) for the low_quality flag; retry_failed: also
     retry shapes whose recorded failure was deterministic; seed: the fit's seed.
     The summary: {"done", "failed", "stale", "pending", "low_quality" (status counts over
-    the discovered shapes), "fitted", "skipped", "failed_now" (this run), "exit_code"
+    the discovered shapes), "fitted", "skipped", "rescored" (of the skipped, the done
+    records re-scored for newer metrics), "failed_now" (this run), "exit_code"
     (0 all done, 3 otherwise), "stopped_early", "report", "manifest", "flow_run_id", ...}.
     Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
     """
@@ -483,7 +503,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
         summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0)
         log.info(f"done {summary['done']}/{len(jobs)} (low quality {summary['low_quality']}), "
                  f"failed {summary['failed']}; fitted {summary['fitted']}, skipped "
-                 f"{summary['skipped']} in {summary['seconds']:.1f} s; report {summary['report']}")
+                 f"{summary['skipped']} (re-scored {summary['rescored']}) in "
+                 f"{summary['seconds']:.1f} s; report {summary['report']}")
         return summary
 
 
@@ -573,7 +594,8 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
         echo(_json.dumps(summary, indent=2, sort_keys=True))
     err(f"{summary['done']}/{summary['shapes']} shapes done (low quality {summary['low_quality']}), "
         f"{summary['failed']} failed; fitted {summary['fitted']}, skipped {summary['skipped']} "
-        f"in {summary['seconds']:.1f} s")
+        + (f"(re-scored {summary['rescored']}) " if summary.get("rescored") else "")
+        + f"in {summary['seconds']:.1f} s")
     err(f"report: {summary['report']}")
     return int(summary["exit_code"])
 

@@ -104,6 +104,8 @@ def render_report(out: str | Path, status: dict, info: dict | None = None) -> st
     if summary:
         cards += [("", summary.get("fitted", 0), "fitted this run"),
                   ("", summary.get("skipped", 0), "skipped (done)"),
+                  *([("", summary["rescored"], "re-scored (no refit)")]
+                    if summary.get("rescored") else []),
                   ("", f"{summary.get('seconds', 0):.0f} s", "this run's time")]
     parts = [f"<!doctype html><html lang=en><head><meta charset=utf-8>"
              f"<title>tetrapipe dataset report: {_e(out.name)}</title>"

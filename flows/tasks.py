@@ -8,6 +8,11 @@ exception from the library code, reason "error") are recorded in OUT/<synset>/<m
 failure.json and returned as failed outcomes; transient ones (OSError, a dying process)
 propagate so the caller can retry them.
 
+A done record whose metrics are older than the metric code's (meta.json `metrics_version`,
+fitting.rescore) is re-scored from its mesh.ply instead of being refitted: the outcome is
+"skipped" (the record was done and stays done, nothing is fitted) with `rescored: true`; a
+re-score that fails leaves the record as it was, "skipped" with `rescore_error` set.
+
 A `job` is a dict (picklable and JSON-able, it crosses process boundaries):
 {"out", "synset", "model_id", "path" (mesh or None), "split", "record" (ShapeRecord.to_dict()),
  "preset", "overrides" (FitConfig keyword overrides), "config_hash", "grid_hash",
@@ -51,28 +56,69 @@ def _outcome(job: dict, status: str, **kw) -> dict:
            "folder": str(mf.record_folder(job["out"], job["synset"], job["model_id"])),
            "reason": None, "message": None, "record_key": None, "sample_sha256": None,
            "fit_seconds": None, "task_seconds": None, "resumed_from": None,
-           "worker": worker_info(), "transient": False}
+           "worker": worker_info(), "transient": False, "rescored": False}
     out.update(kw)
     return out
 
 
-def skip_if_done(job: dict) -> dict | None:
-    """The 'skipped' outcome when the shape's record is already done, else None."""
+def skip_if_done(job: dict, rescore: bool = True) -> dict | None:
+    """The 'skipped' outcome when the shape's record is already done, else None.
+
+    A done record with older metrics is re-scored here first (outcome `rescored: true`);
+    with rescore=False it is not, and None is returned: the caller hands the job on to
+    process_shape (in a worker process), which re-scores it."""
     folder = mf.record_folder(job["out"], job["synset"], job["model_id"])
     key = mf.is_done(folder, job["path"], job["config_hash"], job["grid_hash"],
                      job.get("num_vertices"))
     if key is None:
         return None
-    return _outcome(job, "skipped", record_key=key, sample_sha256=_sample_sha(folder))
+    meta = _read_meta(folder)
+    if meta is not None and _needs_rescore(meta):
+        return _rescore(job, folder, key, meta) if rescore else None
+    return _outcome(job, "skipped", record_key=key,
+                    sample_sha256=(meta or {}).get("sample_sha256"))
 
 
-def _sample_sha(folder: Path) -> str | None:
+def needs_rescore_at(folder: str | Path) -> bool:
+    """True when the record in `folder` has metrics older than the metric code's."""
+    meta = _read_meta(Path(folder))
+    return meta is not None and _needs_rescore(meta)
+
+
+def _needs_rescore(meta: dict) -> bool:
+    from fitting.rescore import needs_rescore
+
+    return needs_rescore(meta)
+
+
+def _read_meta(folder: Path) -> dict | None:
     import json
 
     try:
-        return json.loads((folder / "meta.json").read_text()).get("sample_sha256")
+        meta = json.loads((folder / "meta.json").read_text())
     except (OSError, ValueError):
         return None
+    return meta if isinstance(meta, dict) else None
+
+
+def _rescore(job: dict, folder: Path, key: str, meta: dict) -> dict:
+    """Re-score a done record (no refit); the record stays done either way."""
+    from fitting.rescore import metrics_version, rescore_record
+
+    t0 = time.perf_counter()
+    old = metrics_version(meta)
+    try:
+        grid = grid_for(int(meta["grid"]["resolution"]))
+        new = rescore_record(folder, shape=_load(job), grid=grid)
+    except Exception as exc:      # the record is still done: keep it, say why, go on
+        return _outcome(job, "skipped", record_key=key, sample_sha256=meta.get("sample_sha256"),
+                        rescore_error=f"{type(exc).__name__}: {exc}",
+                        task_seconds=time.perf_counter() - t0)
+    entry = _outcome(job, "skipped", record_key=key, sample_sha256=new.get("sample_sha256"),
+                     rescored=True, rescored_from=old, rescored_to=new["metrics_version"],
+                     task_seconds=time.perf_counter() - t0, computed_at=new.get("computed_at"))
+    mf.Manifest(job["out"]).append({**entry, "status": "done", "split": job.get("split")})
+    return entry
 
 
 def _load(job: dict):

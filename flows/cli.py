@@ -210,6 +210,82 @@ def status(out: Path = typer.Argument(..., help="dataset output folder"),
 
 
 @app.command()
+def rescore(out: Path = typer.Argument(..., help="dataset output folder"),
+            force: bool = typer.Option(False, "--force", help="re-score every record, current ones too"),
+            as_json: bool = typer.Option(False, "--json", help="the outcome as JSON on stdout")):
+    """Re-score records whose metrics are older than the metric code's, from their mesh.ply (no refit). Exit 0 all fine, 1 some failed, 2 bad arguments or OUT being built."""
+    from pipeline.lock import BuildLock, BuildLocked
+
+    if not out.is_dir():
+        _err(f"error: {out} is not a folder")
+        raise typer.Exit(2)
+    try:
+        with BuildLock(out, command=f"tetrapipe rescore {out}"):
+            doc = _rescore_all(out, force)
+    except BuildLocked as exc:
+        _err(f"error: {exc}")
+        raise typer.Exit(2)
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2, sort_keys=True))
+    _err(f"{out}: rescored {len(doc['rescored'])}, already current {len(doc['current'])}, "
+         f"failed {len(doc['failed'])}")
+    raise typer.Exit(1 if doc["failed"] else 0)
+
+
+def _rescore_all(out: Path, force: bool) -> dict:
+    """Re-score the records under OUT (the caller holds the build lock): {"rescored": [...],
+    "current": [...], "failed": [{"shape", "folder", "error"}]}. One bad record never stops
+    the others; the manifest's low_quality flags follow the new metrics."""
+    from fitting.rescore import (RescoreError, metrics_version, needs_rescore, read_meta,
+                                 rescore_record)
+    from flows.tasks import grid_for
+    from pipeline import manifest as mf, store
+
+    info = mf.read_build_info(out) or {}
+    gate = mf.QualityGate.from_dict(info.get("quality"))
+    manifest = mf.Manifest(out)
+    entries = manifest.read()
+    doc: dict = {"out": str(out), "force": force, "rescored": [], "current": [], "failed": []}
+    for synset, model_id in mf.scan_output(out):
+        folder = mf.record_folder(out, synset, model_id)
+        key = mf.shape_key(synset, model_id)
+        if not (folder / store.META_NAME).is_file():
+            continue                    # a failure record only: nothing to score
+        try:
+            meta = read_meta(folder)
+            if not force and not needs_rescore(meta):
+                doc["current"].append(key)
+                continue
+            try:
+                resolution = int(meta["grid"]["resolution"])
+            except (KeyError, TypeError, ValueError):
+                raise RescoreError(f"{folder}: meta.json has no grid.resolution") from None
+            new = rescore_record(folder, grid=grid_for(resolution), force=force)
+        except Exception as exc:        # this record only: report it and go on
+            msg = str(exc) if str(folder) in str(exc) else f"{folder}: {exc}"
+            _err(f"error: {type(exc).__name__}: {msg}")
+            doc["failed"].append({"shape": key, "folder": str(folder),
+                                  "error": f"{type(exc).__name__}: {msg}"})
+            continue
+        old_m, new_m = meta.get("metrics") or {}, new["metrics"]
+        _err(f"rescored {key} (metrics v{metrics_version(meta)} -> v{new['metrics_version']}): "
+             f"chamfer_l1 {_num(old_m.get('chamfer_l1'))} -> {_num(new_m.get('chamfer_l1'))}, "
+             f"fscore_h {_num(old_m.get('fscore_h'))} -> {_num(new_m.get('fscore_h'))}")
+        doc["rescored"].append(key)
+        entry = entries.get(key)
+        if entry is not None and entry.get("status") == "done":
+            # the quality gate of the last build, on the new metrics
+            low = bool(gate.issues(new_m))
+            if low != bool(entry.get("low_quality")):
+                manifest.append({**entry, "low_quality": low})
+    return doc
+
+
+def _num(v) -> str:
+    return f"{v:.4g}" if isinstance(v, (int, float)) else "-"
+
+
+@app.command()
 def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
                 include_low_quality: bool = typer.Option(False, "--include-low-quality",
                                                          help="keep records flagged low_quality")):

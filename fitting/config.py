@@ -1,6 +1,10 @@
 """FitConfig: one dataclass for the two-stage fit, with presets.
 
 Presets:
+- `fast`: paper resolution (R=128) at CPU cost: both stages, every loss of the paper plus an
+  exact point-to-surface term, rendered with Mitsuba, around a geometric pre-solve (deformation
+  projected onto the GT, colours by least squares; fitting/presolve.py); a few minutes per
+  shape on one core.
 - `paper`: 5000 + 5000 iterations, 512^2 views, the paper's loss weights (for GPU users).
 - `toy`: R=32, 128^2 views, about a minute per shape on one CPU core.
 - `smoke`: seconds; for tests.
@@ -15,6 +19,9 @@ from dataclasses import dataclass, field
 from fitting.camera import CameraConfig
 from fitting.losses import LossWeights
 from fitting.render import RenderConfig
+
+
+PRESETS = ("fast", "paper", "toy", "smoke")
 
 
 @dataclass
@@ -42,6 +49,17 @@ class FitConfig:
     checkpoint_every: int = 100
     max_rollbacks: int = 2
     seed: int = 0
+    # the fast preset's pieces (fitting/presolve.py); at these defaults they are off, and they
+    # are left out of `hash()` so that records of the other presets stay current
+    parity: bool = False                 # inside = odd winding number (enclosed parts kept)
+    open_band: float = 0.0               # inside band (half-width in h) around open GT sheets
+    presolve: bool = False               # stage 2 starts from the deformation projected onto the GT
+    presolve_rounds: int = 4
+    presolve_trim: float = 1.5           # in h: pairs farther apart are left to the regulariser
+    color_samples: int = 0               # GT samples for the colour least squares (0: off)
+    surface_points: int = 0              # GT samples per iteration for weights.surface's loss
+    lr_final: float = 1.0                # each stage's learning rates decay (cosine) to this fraction
+    keep_best: bool = False              # end on the better (exact chamfer) of pre-solve and refinement
 
     @property
     def iterations(self) -> int:
@@ -54,6 +72,17 @@ class FitConfig:
         base = dict(resolution=128, iters_stage1=5000, iters_stage2=5000, views=96,
                     views_per_iter=4, render=RenderConfig(resolution=512),
                     checkpoint_every=500, chamfer_points=20000, gt_points=100_000)
+        base.update(kw)
+        return cls(**base)
+
+    @classmethod
+    def fast(cls, **kw) -> "FitConfig":
+        # measured in BENCHMARKS.md ("Fast preset"): pre-solve, then a short rendered refinement
+        base = dict(resolution=128, iters_stage1=40, iters_stage2=80, views=24, views_per_iter=1,
+                    render=RenderConfig(resolution=256), checkpoint_every=40,
+                    chamfer_points=10_000, gt_points=50_000, parity=True, open_band=1.0, presolve=True,
+                    color_samples=300_000, surface_points=10_000, lr_final=0.05, keep_best=True,
+                    weights=LossWeights(surface=1000.0))
         base.update(kw)
         return cls(**base)
 
@@ -72,15 +101,28 @@ class FitConfig:
     @classmethod
     def preset(cls, name: str, **kw) -> "FitConfig":
         try:
-            return {"paper": cls.paper, "toy": cls.toy, "smoke": cls.smoke}[name](**kw)
+            make = {"fast": cls.fast, "paper": cls.paper, "toy": cls.toy, "smoke": cls.smoke}[name]
         except KeyError:
-            raise ValueError(f"unknown preset {name!r} (paper, toy, smoke)") from None
+            raise ValueError(f"unknown preset {name!r} ({', '.join(PRESETS)})") from None
+        return make(**kw)
 
     # ------------------------------------------------------------------ identity
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     def hash(self) -> str:
-        """Stable hash of everything that changes the fitted record."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, default=str).encode()
+        """Stable hash of everything that changes the fitted record (fields added later are
+        left out while at their off defaults, so older records keep their key)."""
+        d = self.to_dict()
+        for k, off in _ADDED_OFF.items():
+            if d.get(k) == off:
+                del d[k]
+        if d["weights"].get("surface") == 0.0:
+            del d["weights"]["surface"]
+        blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
+
+
+#: fields added after records existed, with the values that leave a fit as it was
+_ADDED_OFF = {"parity": False, "open_band": 0.0, "presolve": False, "presolve_rounds": 4, "presolve_trim": 1.5,
+              "color_samples": 0, "surface_points": 0, "lr_final": 1.0, "keep_best": False}

@@ -29,8 +29,9 @@ from scipy.spatial import ConvexHull, cKDTree
 from fitting.camera import fixed_cameras, sample_cameras
 from fitting.config import FitConfig
 from fitting.oracle import oracle_mesh, oracle_sdf
+from fitting import presolve
 from fitting.losses import (chamfer_loss, image_losses, sample_mesh_points, sdf_reg_loss,
-                            umbrella_laplacian, weighted_sum)
+                            surface_loss, umbrella_laplacian, weighted_sum)
 from fitting.render import Renderer, RenderOutput, setup_mitsuba
 from fitting.targets import TargetViews, load_or_render_targets
 from pipeline import atomic
@@ -135,6 +136,7 @@ class _State:
         self.lr_scale = lr_scale
         self.rollbacks = rollbacks
         self.opt: torch.optim.Optimizer | None = None
+        self.presolved: tuple[torch.Tensor, torch.Tensor] | None = None  # (raw_deform, color)
         self.gen = torch.Generator().manual_seed(0)
         self.np_rng = np.random.default_rng(0)
 
@@ -143,6 +145,8 @@ class _State:
                   {"params": [self.color], "lr": cfg.lr_color * self.lr_scale}]
         if self.stage == 1:
             groups.insert(0, {"params": [self.sdf], "lr": cfg.lr_sdf * self.lr_scale})
+        for g in groups:
+            g["base_lr"] = g["lr"]
         self.opt = torch.optim.Adam(groups)
 
     def to_bytes(self, meta: dict) -> bytes:
@@ -151,7 +155,8 @@ class _State:
                     "color": self.color.detach().clone(), "stage": self.stage, "it": self.it,
                     "lr_scale": self.lr_scale, "rollbacks": self.rollbacks,
                     "opt": self.opt.state_dict(), "gen": self.gen.get_state(),
-                    "np_rng": self.np_rng.bit_generator.state, "meta": meta}, buf)
+                    "np_rng": self.np_rng.bit_generator.state, "meta": meta,
+                    "presolved": self.presolved}, buf)
         return buf.getvalue()
 
     @classmethod
@@ -163,6 +168,7 @@ class _State:
         st.opt.load_state_dict(d["opt"])
         st.gen.set_state(d["gen"])
         st.np_rng.bit_generator.state = d["np_rng"]
+        st.presolved = d.get("presolved")
         return st, d["meta"]
 
 
@@ -188,6 +194,9 @@ class ShapeFitter:
         self.timings: dict[str, float] = {}
         self.warnings: list[str] = list(getattr(shape, "warnings", []))
         self.loss_hook = None   # tests may inject failures: f(it, loss) -> loss
+        # benchmarks watch convergence: f(fitter, state) after every `monitor_every` iterations
+        self.monitor = None
+        self.monitor_every = 100
 
     # -- set-up shared by fresh and resumed fits
     def _prepare(self) -> None:
@@ -209,13 +218,23 @@ class ShapeFitter:
         cfg, n = self.cfg, len(self.grid.vertices)
         t0 = time.perf_counter()
         self.oracle_sdf = oracle_sdf(self.shape, self.grid)
-        if cfg.init == "winding":
+        if cfg.init == "winding" and cfg.parity:
+            sdf = torch.from_numpy(presolve.parity_sdf(self.shape.vertices, self.shape.faces,
+                                                       self.grid.vertices))
+        elif cfg.init == "winding":
             sdf = torch.from_numpy(self.oracle_sdf.copy())
         elif cfg.init == "random":
             g = torch.Generator().manual_seed(cfg.seed)
             sdf = torch.rand(n, generator=g) * 0.2 - 0.1
         else:
             raise ValueError(f"unknown init {cfg.init!r} (winding, random)")
+        if cfg.open_band > 0:
+            # open sheets: a thin inside band the grid can carry (projected back in stage 2)
+            band, frac = presolve.open_band_sdf(self.shape.vertices, self.shape.faces,
+                                                self.grid.vertices, sdf.numpy(),
+                                                tau=cfg.open_band * self.h, eps=0.25 * self.h)
+            sdf = torch.from_numpy(band)
+            self.timings["open_area_fraction"] = frac
         self.timings["init_s"] = time.perf_counter() - t0
         sdf[self.outside] = sdf[self.outside].abs().clamp(min=1e-3)
         color0 = torch.from_numpy(np.asarray(
@@ -289,13 +308,44 @@ class ShapeFitter:
         with torch.no_grad():
             b1, b2 = self._bound(1), self._bound(2)
             d1 = (b1 * torch.tanh(st.raw_deform)).double().numpy()
-            d2 = _stage2_deform(self.grid, st.sdf.detach().double().numpy(), d1, self.h,
-                                self.cfg.deform_bound2)
+            if self.cfg.presolve:   # the projection starts from the stage-1 deformation
+                d2 = self._presolve(st, d1)
+            else:
+                d2 = _stage2_deform(self.grid, st.sdf.detach().double().numpy(), d1, self.h,
+                                    self.cfg.deform_bound2)
             st.raw_deform = torch.from_numpy(_atanh_bounded(d2, b2).astype(np.float32))
             st.raw_deform.requires_grad_(True)
             st.sdf = torch.where(st.sdf < 0, -1.0, 1.0).detach()
+            if self.cfg.presolve:
+                st.presolved = (st.raw_deform.detach().clone(), st.color.detach().clone())
         st.stage = 2
         st.make_optimizer(self.cfg)
+
+    def _presolve(self, st: _State, d_start: np.ndarray) -> np.ndarray:
+        """Stage-2 deformation projected onto the GT, and colours by least squares (in place)."""
+        cfg, h = self.cfg, self.h
+        t0 = time.perf_counter()
+        inside = st.sdf.detach().numpy() < 0
+        gv = self.grid.vertices.astype(np.float64)
+        ins_t = torch.from_numpy(inside)
+        _, faces, _ = presolve.marched_midpoints(self.marcher, self.gv,
+                                                 torch.from_numpy(d_start.astype(np.float32)), ins_t)
+        gt_pts, _, _ = self.shape.sample_surface(max(2 * len(faces), 20_000), seed=cfg.seed + 1)
+        d2, res = presolve.project_deformation(
+            gv, self.grid.edges, inside, d_start, self.shape.vertices, self.shape.faces,
+            bound=cfg.deform_bound2 * h * 0.98, rounds=cfg.presolve_rounds,
+            trim=cfg.presolve_trim * h, gt_points=gt_pts, surface_faces=faces)
+        self.timings["presolve_residuals"] = res
+        if cfg.color_samples > 0:
+            v, f, ve = presolve.marched_midpoints(self.marcher, self.gv,
+                                                  torch.from_numpy(d2.astype(np.float32)), ins_t)
+            pts, fid, _, bary = self.shape.sample_surface(cfg.color_samples, seed=cfg.seed + 2,
+                                                          return_bary=True)
+            col = presolve.solve_colors(v, f, ve, self.grid.edges, len(gv), pts,
+                                        self.shape.color_at(fid, bary), st.color.detach().numpy())
+            st.color = torch.from_numpy(col).requires_grad_(True)
+        self.timings["presolve_s"] = time.perf_counter() - t0
+        return d2
 
     # -- one iteration
     def _step(self, st: _State, prof: dict) -> float:
@@ -327,6 +377,18 @@ class ShapeFitter:
         else:
             terms["laplace"] = umbrella_laplacian(v, f) / self.h ** 2
             weights["laplace"] = w.laplace_start + (w.laplace_end - w.laplace_start) * frac
+            if cfg.surface_points > 0 and w.surface > 0:
+                sel = torch.randint(len(self.gt_points), (cfg.surface_points,), generator=st.gen)
+                terms["surface"] = surface_loss(v, f, self.shape.vertices, self.shape.faces,
+                                                self.gt_points[sel.numpy()],
+                                                trim=cfg.presolve_trim * self.h)
+                weights["surface"] = w.surface
+        if cfg.lr_final != 1.0:
+            # cosine decay over the stage: Adam's step size, not the gradient, sets how finely
+            # the end state can sit (a fixed lr jitters vertices by ~lr * bound)
+            scale = cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+            for g in st.opt.param_groups:
+                g["lr"] = g["base_lr"] * scale
         loss = weighted_sum(terms, weights)
         if self.loss_hook is not None:
             loss = self.loss_hook(st.it, loss)
@@ -348,6 +410,21 @@ class ShapeFitter:
         if not _finite(st.sdf, st.raw_deform, st.color):
             raise _NonFinite("non-finite parameters")
         return float(loss.detach())
+
+    def _keep_best(self, st: _State) -> None:
+        """End on the pre-solved geometry where the rendered refinement made it worse (exact
+        chamfer on an independent sample); the refined colours stay either way."""
+        def cd(raw):
+            with torch.no_grad():
+                v, f, _ = self.marcher(self.gv + self._bound(2) * torch.tanh(raw), self._sdf_used(st))
+            return surface_metrics(v.numpy(), f.numpy(), self.shape.vertices, self.shape.faces,
+                                   self.h, n_samples=20_000, seed=self.cfg.seed + 3)["chamfer_l1"]
+        refined, pre = cd(st.raw_deform.detach()), cd(st.presolved[0])
+        self.timings["keep_best_chamfer"] = {"presolve": pre, "refined": refined}
+        if pre < refined:
+            st.raw_deform = st.presolved[0].clone().requires_grad_(True)
+            self.warnings.append(f"kept the pre-solved geometry (refinement: chamfer_l1 "
+                                 f"{pre:.6f} -> {refined:.6f})")
 
     def _stage_progress(self, st: _State) -> float:
         cfg = self.cfg
@@ -389,11 +466,15 @@ class ShapeFitter:
                 raise ShapeError("diverged", getattr(self.shape, "path", None),
                                  f"empty surface at iteration {st.it}") from None
             st.it += 1
+            if self.monitor is not None and st.it % self.monitor_every == 0:
+                self.monitor(self, st)
             if st.it % cfg.checkpoint_every == 0 or st.it == cfg.iters_stage1:
                 self._save(st)
                 self.log(f"it {st.it}/{cfg.iterations} loss {last_loss:.4f}")
         if st.stage == 1:   # zero stage-2 iterations: still finish on the sign-fixed surface
             self._enter_stage2(st)
+        if cfg.keep_best and st.presolved is not None:
+            self._keep_best(st)
         n_it = st.it - it_start
         self.timings["fit_s"] = time.perf_counter() - t_fit
         self.timings["per_iteration_ms"] = {k: 1e3 * v / max(1, n_it) for k, v in prof.items()}

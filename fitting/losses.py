@@ -27,6 +27,7 @@ class LossWeights:
     sdf_reg_end: float = 0.01
     laplace_start: float = 1.0   # stage 2 umbrella Laplacian (in h^2 units), attenuated
     laplace_end: float = 0.05
+    surface: float = 0.0         # exact point-to-surface distance, both ways (fast preset)
 
 
 def sdf_reg_loss(sdf: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
@@ -96,6 +97,44 @@ def chamfer_loss(pred_points: torch.Tensor, gt_points: np.ndarray, gt_tree: cKDT
     d_pg = ((pred_points - tree_pts[torch.as_tensor(i_pg)]) ** 2).sum(-1).mean()
     d_gp = ((gt - pred_points[torch.as_tensor(i_gp)]) ** 2).sum(-1).mean()
     return d_pg + d_gp
+
+
+def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarray,
+                 gt_faces: np.ndarray, gt_points: np.ndarray, trim: float) -> torch.Tensor:
+    """Exact point-to-surface distance, both ways, differentiable in `verts`.
+
+    verts (V,3) with grad, faces (F,3) long: the marched mesh; gt_vertices (G,3) /
+    gt_faces (H,3) numpy: the GT; gt_points (S,3) numpy: GT surface samples. The mean over
+    marched vertices of |v - c(v)| (c the closest GT point, found without grad by libigl) plus
+    the mean over GT samples of |p(g) - g|, p(g) the closest point on the mesh as a fixed
+    barycentric mix of its triangle's (grad-carrying) vertices. Unlike images or point-to-point
+    chamfer, it sees sub-pixel, sub-sample error. Pairs farther apart than `trim` are left
+    out (parts the grid cannot carry: enclosed inner parts, caps over holes).
+    """
+    from pipeline.surface_metrics import point_mesh_distance
+    from pipeline.texture import _closest_point_on_triangles, barycentric
+
+    if faces.shape[0] == 0:
+        return verts.sum() * 0.0
+    v_np = verts.detach().double().numpy()
+    f_np = faces.numpy()
+    gv, gf = np.asarray(gt_vertices, np.float64), np.asarray(gt_faces, np.int64)
+    d1, fid1 = point_mesh_distance(v_np, gv, gf)
+    c1 = _closest_point_on_triangles(gv[gf[fid1]], v_np)
+    keep1 = torch.from_numpy(d1 <= trim)
+    c1 = torch.as_tensor(c1, dtype=verts.dtype)
+    r1 = ((verts - c1)[keep1] ** 2).sum(-1).add(1e-12).sqrt()
+    d2, fid2 = point_mesh_distance(gt_points, v_np, f_np)
+    keep2 = d2 <= trim
+    g = np.asarray(gt_points, np.float64)[keep2]
+    tri = f_np[fid2[keep2]]
+    b = np.clip(barycentric(v_np[tri], _closest_point_on_triangles(v_np[tri], g)), 0, 1)
+    b = torch.as_tensor(b / np.maximum(b.sum(1, keepdims=True), 1e-12), dtype=verts.dtype)
+    tri_t = torch.from_numpy(tri)
+    p = sum(b[:, k, None] * verts.index_select(0, tri_t[:, k]) for k in range(3))
+    r2 = ((p - torch.as_tensor(g, dtype=verts.dtype)) ** 2).sum(-1).add(1e-12).sqrt()
+    zero = verts.sum() * 0.0
+    return (r1.mean() if len(r1) else zero) + (r2.mean() if len(r2) else zero)
 
 
 def _facing(n: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:

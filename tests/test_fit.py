@@ -138,3 +138,52 @@ def test_random_init_option_runs(chair, grid):
     assert len(res.mesh_faces) > 0
     with pytest.raises(ValueError):
         fit_shape(chair, grid, FitConfig.smoke(init="bogus"))
+
+
+def _fast_small(**kw):
+    """The fast preset's pipeline at smoke sizes (R=16, a few iterations)."""
+    base = dict(resolution=16, iters_stage1=10, iters_stage2=20, views=8, heldout_views=2,
+                render=FitConfig.smoke().render, checkpoint_every=10, chamfer_points=1000,
+                gt_points=4000, metric_samples=20_000, color_samples=20_000, surface_points=2000)
+    base.update(kw)
+    return FitConfig.fast(**base)
+
+
+@pytest.fixture(scope="module")
+def fast_baseline(chair, grid):
+    return fit_shape(chair, grid, _fast_small())
+
+
+def test_fast_preset_beats_the_oracle_by_the_issue_margin(fast_baseline, grid):
+    res = fast_baseline
+    n = len(grid.vertices)
+    assert res.sdf.shape == (n,) and set(np.unique(res.sdf)) <= {-1.0, 1.0}
+    assert np.abs(res.deform).max() <= 2.0 and 0 <= res.color.min() and res.color.max() <= 1
+    assert "presolve_s" in res.timings and res.iterations == 30
+    kb = res.timings["keep_best_chamfer"]
+    kept_presolve = any("kept the pre-solved geometry" in w for w in res.warnings)
+    assert kept_presolve == (kb["presolve"] < kb["refined"])
+    # closed toy chair: geometry <= 0.8x the oracle's chamfer, colour no worse
+    assert res.metrics["chamfer_l1"] <= 0.8 * res.oracle["chamfer_l1"]
+    assert res.metrics["color_psnr"] >= res.oracle["color_psnr"]
+
+
+def test_fast_preset_resumes_mid_stage2_to_the_same_result(fast_baseline, chair, grid, tmp_path):
+    cfg = _fast_small()
+    stop_at = cfg.iters_stage1 + cfg.checkpoint_every + 3     # inside stage 2, past a checkpoint
+
+    def hook(it, loss):
+        if it == stop_at:
+            raise _Interrupt()
+        return loss
+
+    f = ShapeFitter(chair, grid, cfg, workdir=tmp_path)
+    f.loss_hook = hook
+    with pytest.raises(_Interrupt):
+        f.run()
+    resumed = fit_shape(chair, grid, cfg, workdir=tmp_path)
+    assert resumed.resumed_from == cfg.iters_stage1 + cfg.checkpoint_every
+    np.testing.assert_array_equal(resumed.sdf, fast_baseline.sdf)
+    np.testing.assert_allclose(resumed.deform, fast_baseline.deform, atol=1e-6)
+    np.testing.assert_allclose(resumed.color, fast_baseline.color, atol=1e-6)
+    assert resumed.warnings == fast_baseline.warnings     # the same keep-best decision

@@ -170,7 +170,7 @@ def svg_plot(series: dict[str, list[tuple[float, float]]], xlabel: str, ylabel: 
     y0, y1 = min(ys), max(ys)
     if y1 - y0 < 1e-9:
         y0, y1 = y0 - 0.5, y1 + 0.5
-    L, R, T, B = 60, 110, 28, 40
+    L, R, T, B = 60, 110, 40, 40
 
     def px(x):
         return L + (x - x0) / ((x1 - x0) or 1.0) * (w - L - R)
@@ -184,7 +184,7 @@ def svg_plot(series: dict[str, list[tuple[float, float]]], xlabel: str, ylabel: 
            f'<text x="{L}" y="16">{title}</text>',
            f'<rect x="{L}" y="{T}" width="{w - L - R}" height="{h - T - B}" fill="none" stroke="black"/>',
            f'<text x="{(w - R + L) // 2 - 30}" y="{h - 8}">{xlabel}</text>',
-           f'<text x="4" y="{T - 6}">{ylabel}</text>']
+           f'<text x="4" y="{T - 8}">{ylabel}</text>']
     for k in range(5):
         yv = y0 + k / 4 * (y1 - y0)
         lab = 10 ** yv if log_y else yv

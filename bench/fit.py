@@ -19,11 +19,15 @@ from pathlib import Path
 os.environ.setdefault("IGL_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import numpy as np  # noqa: E402
+
 from fitting.config import FitConfig  # noqa: E402
+from fitting.oracle import oracle_mesh  # noqa: E402
 from fitting.fit import fit_shape  # noqa: E402
 from fitting.render import RenderConfig  # noqa: E402
 from pipeline.grid import make_grid  # noqa: E402
 from pipeline.ingest import load_shape  # noqa: E402
+from pipeline.surface_metrics import cloud_metrics, sample_surface  # noqa: E402
 from pipeline.toy import make_toy_tree  # noqa: E402
 
 PARTS = ("marching", "raycast", "shading", "antialias", "losses", "backward", "optimizer")
@@ -49,24 +53,40 @@ def split(paths: list[Path], iters: int) -> None:
                       + f" {total:7.1f} {100 * frac:9.0f}%", flush=True)
 
 
+def _v1(pv, pf, shape, h, n, seed) -> tuple[float, float]:
+    """Metrics version 1 (point to point between two sample clouds): chamfer_l1, F@h/2."""
+    pred_seq, gt_seq = np.random.SeedSequence(seed).spawn(2)
+    g, gn = sample_surface(shape.vertices, shape.faces, n, gt_seq)
+    p, pn = sample_surface(pv, pf, n, pred_seq)
+    l1, _, fs, _ = cloud_metrics(p, pn, g, gn, (0.5 * h,))
+    return l1, fs[0]
+
+
 def quality(paths: list[Path]) -> None:
     cfg = FitConfig.toy()
     grid = make_grid(cfg.resolution)
+    h = grid.spacing
     print(f"toy preset (R={cfg.resolution}, {cfg.iters_stage1}+{cfg.iters_stage2} iterations, "
-          f"{cfg.render.resolution}^2 views), one core")
-    print(f"{'shape':28s} {'wall s':>7s}  {'CD-L1 fit':>9s} {'oracle':>7s} {'ratio':>6s}  "
-          f"{'F@h/2 fit':>9s} {'oracle':>7s}  {'F@h':>6s} {'PSNR':>6s} {'comp':>4s} {'gt':>3s}")
+          f"{cfg.render.resolution}^2 views), one core; exact metrics (v2) with the old "
+          f"point-to-point ones (v1, same samples) beside them")
+    print("| shape | wall s | CD-L1 fit v2 (v1) | oracle v2 (v1) | ratio v2 (v1) | "
+          "F@h/2 fit v2 (v1) | oracle v2 (v1) | F@h | PSNR dB | comp | GT parts |")
+    print("|---|---:|---|---|---|---|---|---:|---:|---:|---:|")
     for p in paths:
         shape = load_shape(p)
         t0 = time.perf_counter()
         r = fit_shape(shape, grid, cfg)
         wall = time.perf_counter() - t0
         m, o = r.metrics, r.oracle
+        ov, of, _ = oracle_mesh(shape, grid)
+        m1 = _v1(r.mesh_vertices, r.mesh_faces, shape, h, cfg.metric_samples, cfg.seed)
+        o1 = _v1(ov, of, shape, h, cfg.metric_samples, cfg.seed)
         name = f"{p.parent.parent.parent.name}/{p.parent.parent.name}"
-        print(f"{name:28s} {wall:7.1f}  {m['chamfer_l1']:9.4f} {o['chamfer_l1']:7.4f} "
-              f"{m['chamfer_l1'] / o['chamfer_l1']:6.2f}  {m['fscore_half_h']:9.3f} "
-              f"{o['fscore_half_h']:7.3f}  {m['fscore_h']:6.3f} {m['color_psnr']:6.1f} "
-              f"{m['components']:4d} {m['gt_components']:3d}", flush=True)
+        print(f"| {name} | {wall:.1f} | {m['chamfer_l1']:.5f} ({m1[0]:.4f}) | "
+              f"{o['chamfer_l1']:.5f} ({o1[0]:.4f}) | {m['chamfer_l1'] / o['chamfer_l1']:.2f} "
+              f"({m1[0] / o1[0]:.2f}) | {m['fscore_half_h']:.3f} ({m1[1]:.3f}) | "
+              f"{o['fscore_half_h']:.3f} ({o1[1]:.3f}) | {m['fscore_h']:.3f} | {m['color_psnr']:.1f} | "
+              f"{m['components']} | {m['gt_components']} |", flush=True)
 
 
 def main() -> None:

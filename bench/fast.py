@@ -1,0 +1,115 @@
+"""The fast preset per shape: wall time, peak RSS and exact quality against the oracle.
+
+    .venv/bin/python bench/fast.py [--shapes bunny,car,airplane,toyplane] [--resolution 128]
+                                   [--jobs 2] [--preset fast] [--set KEY=JSON ...]
+
+Each shape is fitted in its own fresh process (one core: torch and Dr.Jit on one thread),
+`--jobs` at a time. Besides the record's own metrics (held-out views at the preset's view
+resolution), the final mesh and the oracle are re-scored with the paper preset's held-out
+setting (8 views at 512^2, 100k exact samples), so figures compare with bench/convergence.py's
+paper-preset runs on the same shapes. `--set` overrides preset fields (JSON values), e.g.
+`--set iters_stage2=0` (the pre-solve alone) or `--set keep_best=false`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("IGL_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def _vmhwm_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q) -> None:
+    import torch
+
+    from fitting.config import FitConfig
+    from fitting.fit import ShapeFitter, fit_shape
+    from fitting.oracle import oracle_mesh
+    from pipeline.grid import make_grid
+    from pipeline.ingest import load_shape
+
+    cfg = FitConfig.preset(preset, resolution=resolution, **overrides)
+    shape = load_shape(path)
+    grid = make_grid(resolution)
+    t0 = time.perf_counter()
+    r = fit_shape(shape, grid, cfg)
+    wall = time.perf_counter() - t0
+    rss = _vmhwm_mb()
+    # the paper preset's held-out scoring (views=1: no training targets needed)
+    judge = ShapeFitter(shape, grid, FitConfig.paper(resolution=resolution, views=1))
+    judge._prepare()
+    fit512 = judge.evaluate(r.mesh_vertices, r.mesh_faces, torch.from_numpy(r.mesh_colors),
+                            torch.from_numpy(r.mesh_vertices))
+    ov, of, oc = oracle_mesh(shape, grid)
+    orc512 = judge.evaluate(ov, of, torch.from_numpy(oc), torch.from_numpy(ov))
+    q.put({"shape": name, "wall_s": wall, "peak_rss_mb": rss, "metrics": r.metrics,
+           "oracle": r.oracle, "metrics_512": fit512, "oracle_512": orc512,
+           "timings": r.timings, "warnings": r.warnings})
+
+
+def main() -> None:
+    from bench.machine import cpu_name
+    from convergence import shape_paths
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shapes", default="bunny,car,airplane,toyplane")
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--preset", default="fast")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON")
+    ap.add_argument("--json", help="also write the raw results here")
+    a = ap.parse_args()
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
+    ctx = mp.get_context("spawn")
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = shape_paths(Path(tmp))
+        names = a.shapes.split(",")
+        q = ctx.Queue()
+        pending = list(names)
+        running = []
+        while pending or running:
+            while pending and len(running) < a.jobs:
+                n = pending.pop(0)
+                p = ctx.Process(target=_one, args=(n, str(paths[n]), a.preset, a.resolution,
+                                                   overrides, q))
+                p.start()
+                running.append(p)
+            results.append(q.get())
+            for p in list(running):
+                p.join(timeout=5)
+                if not p.is_alive():
+                    running.remove(p)
+    print(f"machine: {cpu_name()}; preset {a.preset} R={a.resolution} {overrides or ''}; "
+          f"{a.jobs} shapes at a time, one core each")
+    print("| shape | wall s | peak RSS MB | CD-L1 fit / oracle (ratio) | F@h/2 fit / oracle | "
+          "PSNR dB fit / oracle | PSNR @512 fit / oracle | NC | kept |")
+    print("|---|---:|---:|---|---|---|---|---:|---|")
+    for r in sorted(results, key=lambda r: names.index(r["shape"])):
+        m, o, m5, o5 = r["metrics"], r["oracle"], r["metrics_512"], r["oracle_512"]
+        kept = "pre-solve" if any("kept the pre-solved" in w for w in r["warnings"]) else "refined"
+        print(f"| {r['shape']} | {r['wall_s']:.0f} | {r['peak_rss_mb']:.0f} | "
+              f"{m['chamfer_l1']:.5f} / {o['chamfer_l1']:.5f} ({m['chamfer_l1'] / o['chamfer_l1']:.2f}x) | "
+              f"{m['fscore_half_h']:.3f} / {o['fscore_half_h']:.3f} | "
+              f"{m['color_psnr']:.2f} / {o['color_psnr']:.2f} | {m5['color_psnr']:.2f} / {o5['color_psnr']:.2f} | "
+              f"{m['normal_consistency']:.3f} | {kept} |", flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(results, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

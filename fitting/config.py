@@ -60,6 +60,8 @@ class FitConfig:
     surface_points: int = 0              # GT samples per iteration for weights.surface's loss
     lr_final: float = 1.0                # each stage's learning rates decay (cosine) to this fraction
     keep_best: bool = False              # end on the better (exact chamfer) of pre-solve and refinement
+    device: str = "cpu"                  # torch device of the fit: "auto" | "cpu" | "cuda[:k]";
+                                         # where it runs, not what it computes: not hashed
 
     @property
     def iterations(self) -> int:
@@ -114,6 +116,7 @@ class FitConfig:
         """Stable hash of everything that changes the fitted record (fields added later are
         left out while at their off defaults, so older records keep their key)."""
         d = self.to_dict()
+        d.pop("device", None)
         for k, off in _ADDED_OFF.items():
             if d.get(k) == off:
                 del d[k]

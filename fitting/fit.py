@@ -35,6 +35,7 @@ from fitting.losses import (chamfer_loss, image_losses, sample_mesh_points, sdf_
 from fitting.render import Renderer, RenderOutput, setup_mitsuba
 from fitting.targets import TargetViews, load_or_render_targets
 from pipeline import atomic
+from pipeline.devices import resolve_device
 from pipeline.errors import ShapeError
 from pipeline.grid import TetGrid
 from pipeline.marching import MarchingTets
@@ -81,10 +82,10 @@ def _outside_hull(points: np.ndarray, gt_vertices: np.ndarray) -> np.ndarray:
     return out
 
 
-def _grid_torch(grid: TetGrid):
-    return (torch.from_numpy(np.ascontiguousarray(grid.vertices, np.float32)),
-            torch.from_numpy(np.ascontiguousarray(grid.tets, np.int64)),
-            torch.from_numpy(np.ascontiguousarray(grid.edges, np.int64)))
+def _grid_torch(grid: TetGrid, device=None):
+    return (torch.from_numpy(np.ascontiguousarray(grid.vertices, np.float32)).to(device),
+            torch.from_numpy(np.ascontiguousarray(grid.tets, np.int64)).to(device),
+            torch.from_numpy(np.ascontiguousarray(grid.edges, np.int64)).to(device))
 
 
 def _stage2_deform(grid: TetGrid, sdf: np.ndarray, deform_world: np.ndarray, h: float,
@@ -151,24 +152,31 @@ class _State:
 
     def to_bytes(self, meta: dict) -> bytes:
         buf = io.BytesIO()
-        torch.save({"sdf": self.sdf.detach().clone(), "raw_deform": self.raw_deform.detach().clone(),
-                    "color": self.color.detach().clone(), "stage": self.stage, "it": self.it,
+        torch.save({"sdf": self.sdf.detach().cpu().clone(),
+                    "raw_deform": self.raw_deform.detach().cpu().clone(),
+                    "color": self.color.detach().cpu().clone(), "stage": self.stage, "it": self.it,
                     "lr_scale": self.lr_scale, "rollbacks": self.rollbacks,
                     "opt": self.opt.state_dict(), "gen": self.gen.get_state(),
                     "np_rng": self.np_rng.bit_generator.state, "meta": meta,
-                    "presolved": self.presolved}, buf)
+                    "presolved": None if self.presolved is None
+                    else tuple(t.detach().cpu() for t in self.presolved)}, buf)
         return buf.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes, cfg: FitConfig) -> tuple["_State", dict]:
-        d = torch.load(io.BytesIO(data), weights_only=False)
-        st = cls(d["sdf"].requires_grad_(d["stage"] == 1), d["raw_deform"].requires_grad_(True),
-                 d["color"].requires_grad_(True), d["stage"], d["it"], d["lr_scale"], d["rollbacks"])
+    def from_bytes(cls, data: bytes, cfg: FitConfig, device=None) -> tuple["_State", dict]:
+        # CPU first: a checkpoint written on a GPU resumes anywhere
+        d = torch.load(io.BytesIO(data), weights_only=False, map_location="cpu")
+        dev = device if device is not None else torch.device("cpu")
+        st = cls(d["sdf"].to(dev).requires_grad_(d["stage"] == 1),
+                 d["raw_deform"].to(dev).requires_grad_(True),
+                 d["color"].to(dev).requires_grad_(True), d["stage"], d["it"], d["lr_scale"],
+                 d["rollbacks"])
         st.make_optimizer(cfg)
         st.opt.load_state_dict(d["opt"])
         st.gen.set_state(d["gen"])
         st.np_rng.bit_generator.state = d["np_rng"]
-        st.presolved = d.get("presolved")
+        pre = d.get("presolved")
+        st.presolved = None if pre is None else tuple(t.to(dev) for t in pre)
         return st, d["meta"]
 
 
@@ -189,8 +197,9 @@ class ShapeFitter:
         self.log = log or (lambda msg: None)
         self.h = float(grid.spacing)
         self.camera_config = dataclasses.replace(config.camera, resolution=config.render.resolution)
-        self.gv, self.tets, self.edges = _grid_torch(grid)
-        self.marcher = MarchingTets.from_grid(grid)
+        self.dev = resolve_device(config.device)
+        self.gv, self.tets, self.edges = _grid_torch(grid, self.dev)
+        self.marcher = MarchingTets.from_grid(grid, device=self.dev)
         self.timings: dict[str, float] = {}
         self.warnings: list[str] = list(getattr(shape, "warnings", []))
         self.loss_hook = None   # tests may inject failures: f(it, loss) -> loss
@@ -207,12 +216,15 @@ class ShapeFitter:
         cams = sample_cameras(cfg.views, self.camera_config, seed=cfg.seed)
         self.targets: TargetViews = load_or_render_targets(
             self.shape, cams, cfg.render, self.workdir, renderer=self.renderer)
+        if self.dev.type != "cpu":     # the cached views live where the renders do
+            self.targets = TargetViews(self.targets.views.to(self.dev), self.targets.cameras,
+                                       [d.to(self.dev) for d in self.targets.dirs])
         self.timings["targets_s"] = time.perf_counter() - t0
         gt_v = np.asarray(self.shape.vertices, np.float64)
         pts, _, _ = self.shape.sample_surface(cfg.gt_points, seed=cfg.seed)
         self.gt_points = np.asarray(pts, np.float32)
         self.gt_tree = cKDTree(self.gt_points)
-        self.outside = torch.from_numpy(_outside_hull(self.grid.vertices, gt_v))
+        self.outside = torch.from_numpy(_outside_hull(self.grid.vertices, gt_v)).to(self.dev)
 
     def _init_state(self) -> _State:
         cfg, n = self.cfg, len(self.grid.vertices)
@@ -236,10 +248,11 @@ class ShapeFitter:
             sdf = torch.from_numpy(band)
             self.timings["open_area_fraction"] = frac
         self.timings["init_s"] = time.perf_counter() - t0
+        sdf = sdf.to(self.dev)
         sdf[self.outside] = sdf[self.outside].abs().clamp(min=1e-3)
         color0 = torch.from_numpy(np.asarray(
-            self.shape.color_at_points(self.grid.vertices), np.float32)).clamp(0, 1)
-        st = _State(sdf.requires_grad_(True), torch.zeros(n, 3, requires_grad=True),
+            self.shape.color_at_points(self.grid.vertices), np.float32)).clamp(0, 1).to(self.dev)
+        st = _State(sdf.requires_grad_(True), torch.zeros(n, 3, device=self.dev, requires_grad=True),
                     color0.requires_grad_(True), stage=1, it=0, lr_scale=1.0, rollbacks=0)
         st.gen.manual_seed(cfg.seed)
         st.np_rng = np.random.default_rng(cfg.seed)
@@ -280,7 +293,7 @@ class ShapeFitter:
         if data is None:
             return None
         try:
-            st, meta = _State.from_bytes(data, self.cfg)
+            st, meta = _State.from_bytes(data, self.cfg, self.dev)
         except Exception as exc:  # corrupt checkpoint: start over, say so
             self.warnings.append(f"checkpoint unreadable, restarted: {exc}")
             return None
@@ -295,7 +308,7 @@ class ShapeFitter:
         if data is None or rollbacks > self.cfg.max_rollbacks:
             raise ShapeError("diverged", getattr(self.shape, "path", None),
                              f"{why}; {rollbacks - 1} rollbacks")
-        st, _ = _State.from_bytes(data, self.cfg)
+        st, _ = _State.from_bytes(data, self.cfg, self.dev)
         st.rollbacks = rollbacks
         st.lr_scale *= 0.5
         st.make_optimizer(self.cfg)       # fresh moments at the lower rate
@@ -307,13 +320,13 @@ class ShapeFitter:
     def _enter_stage2(self, st: _State) -> None:
         with torch.no_grad():
             b1, b2 = self._bound(1), self._bound(2)
-            d1 = (b1 * torch.tanh(st.raw_deform)).double().numpy()
+            d1 = (b1 * torch.tanh(st.raw_deform)).double().cpu().numpy()
             if self.cfg.presolve:   # the projection starts from the stage-1 deformation
                 d2 = self._presolve(st, d1)
             else:
-                d2 = _stage2_deform(self.grid, st.sdf.detach().double().numpy(), d1, self.h,
+                d2 = _stage2_deform(self.grid, st.sdf.detach().double().cpu().numpy(), d1, self.h,
                                     self.cfg.deform_bound2)
-            st.raw_deform = torch.from_numpy(_atanh_bounded(d2, b2).astype(np.float32))
+            st.raw_deform = torch.from_numpy(_atanh_bounded(d2, b2).astype(np.float32)).to(self.dev)
             st.raw_deform.requires_grad_(True)
             st.sdf = torch.where(st.sdf < 0, -1.0, 1.0).detach()
             if self.cfg.presolve:
@@ -325,11 +338,11 @@ class ShapeFitter:
         """Stage-2 deformation projected onto the GT, and colours by least squares (in place)."""
         cfg, h = self.cfg, self.h
         t0 = time.perf_counter()
-        inside = st.sdf.detach().numpy() < 0
+        inside = st.sdf.detach().cpu().numpy() < 0
         gv = self.grid.vertices.astype(np.float64)
-        ins_t = torch.from_numpy(inside)
-        _, faces, _ = presolve.marched_midpoints(self.marcher, self.gv,
-                                                 torch.from_numpy(d_start.astype(np.float32)), ins_t)
+        ins_t = torch.from_numpy(inside).to(self.dev)
+        as_t = lambda d: torch.from_numpy(d.astype(np.float32)).to(self.dev)  # noqa: E731
+        _, faces, _ = presolve.marched_midpoints(self.marcher, self.gv, as_t(d_start), ins_t)
         gt_pts, _, _ = self.shape.sample_surface(max(2 * len(faces), 20_000), seed=cfg.seed + 1)
         d2, res = presolve.project_deformation(
             gv, self.grid.edges, inside, d_start, self.shape.vertices, self.shape.faces,
@@ -337,13 +350,13 @@ class ShapeFitter:
             trim=cfg.presolve_trim * h, gt_points=gt_pts, surface_faces=faces)
         self.timings["presolve_residuals"] = res
         if cfg.color_samples > 0:
-            v, f, ve = presolve.marched_midpoints(self.marcher, self.gv,
-                                                  torch.from_numpy(d2.astype(np.float32)), ins_t)
+            v, f, ve = presolve.marched_midpoints(self.marcher, self.gv, as_t(d2), ins_t)
             pts, fid, _, bary = self.shape.sample_surface(cfg.color_samples, seed=cfg.seed + 2,
                                                           return_bary=True)
             col = presolve.solve_colors(v, f, ve, self.grid.edges, len(gv), pts,
-                                        self.shape.color_at(fid, bary), st.color.detach().numpy())
-            st.color = torch.from_numpy(col).requires_grad_(True)
+                                        self.shape.color_at(fid, bary),
+                                        st.color.detach().cpu().numpy())
+            st.color = torch.from_numpy(col).to(self.dev).requires_grad_(True)
         self.timings["presolve_s"] = time.perf_counter() - t0
         return d2
 
@@ -417,7 +430,7 @@ class ShapeFitter:
         def cd(raw):
             with torch.no_grad():
                 v, f, _ = self.marcher(self.gv + self._bound(2) * torch.tanh(raw), self._sdf_used(st))
-            return surface_metrics(v.numpy(), f.numpy(), self.shape.vertices, self.shape.faces,
+            return surface_metrics(v.cpu().numpy(), f.cpu().numpy(), self.shape.vertices, self.shape.faces,
                                    self.h, n_samples=20_000, seed=self.cfg.seed + 3)["chamfer_l1"]
         refined, pre = cd(st.raw_deform.detach()), cd(st.presolved[0])
         self.timings["keep_best_chamfer"] = {"presolve": pre, "refined": refined}
@@ -492,14 +505,15 @@ class ShapeFitter:
             v, f, c = self.mesh(st)
             deform_h = (self._bound(st.stage) * torch.tanh(st.raw_deform)) / self.h
             sdf_out = self._sdf_used(st)
+        v, f, c = v.cpu(), f.cpu(), c.cpu()
         v_np, f_np, c_np = v.numpy().astype(np.float32), f.numpy().astype(np.int64), c.numpy()
         metrics = self.evaluate(v_np, f_np, c, v)
         # oracle: GT signed distance at the undeformed grid + marching tets
         ov, of, oc = oracle_mesh(self.shape, self.grid, self.oracle_sdf)
         oracle = self.evaluate(ov, of, torch.from_numpy(oc), torch.from_numpy(ov))
-        return FitResult(sdf=sdf_out.numpy().astype(np.float32),
-                         deform=deform_h.numpy().astype(np.float32),
-                         color=st.color.detach().numpy().astype(np.float32),
+        return FitResult(sdf=sdf_out.cpu().numpy().astype(np.float32),
+                         deform=deform_h.cpu().numpy().astype(np.float32),
+                         color=st.color.detach().cpu().numpy().astype(np.float32),
                          mesh_vertices=v_np, mesh_faces=f_np, mesh_colors=c_np.astype(np.float32),
                          metrics=metrics, oracle=oracle, timings={}, warnings=self.warnings,
                          rollbacks=st.rollbacks, resumed_from=resumed_from)
@@ -515,7 +529,8 @@ class ShapeFitter:
             pred = RenderOutput.empty_like(gt)
         else:
             with torch.no_grad():
-                pred = self.renderer.render(v, torch.from_numpy(f_np), colors, cams)
+                pred = self.renderer.render(v.to(self.dev), torch.from_numpy(f_np).to(self.dev),
+                                            colors.to(self.dev), cams).to("cpu")
         m.update(image_metrics(pred.mask[:, 0, ..., 0].numpy(), pred.depth[:, 0, ..., 0].numpy(),
                                pred.color[:, 0].numpy(), gt.mask[:, 0, ..., 0].numpy(),
                                gt.depth[:, 0, ..., 0].numpy(), gt.color[:, 0].numpy()))

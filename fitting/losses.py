@@ -72,8 +72,9 @@ def sample_mesh_points(verts: torch.Tensor, faces: torch.Tensor, n: int,
     area = torch.linalg.cross(v1 - v0, v2 - v0).norm(dim=-1).detach()
     if float(area.sum()) <= 0:
         return verts[:0]
-    idx = torch.multinomial(area, n, replacement=True, generator=generator)
-    u = torch.rand(n, 2, generator=generator, dtype=verts.dtype)
+    # draws on the generator's (CPU) device, then moved: the same samples on any device
+    idx = torch.multinomial(area.cpu(), n, replacement=True, generator=generator).to(verts.device)
+    u = torch.rand(n, 2, generator=generator, dtype=verts.dtype).to(verts.device)
     flip = u.sum(-1) > 1
     u = torch.where(flip[:, None], 1 - u, u)
     return v0[idx] + u[:, :1] * (v1[idx] - v0[idx]) + u[:, 1:] * (v2[idx] - v0[idx])
@@ -94,8 +95,9 @@ def chamfer_loss(pred_points: torch.Tensor, gt_points: np.ndarray, gt_tree: cKDT
     _, i_gp = cKDTree(p, balanced_tree=False, compact_nodes=False).query(gt_points, k=1, workers=1)
     tree_pts = torch.as_tensor(gt_tree.data, dtype=pred_points.dtype, device=pred_points.device)
     gt = torch.as_tensor(gt_points, dtype=pred_points.dtype, device=pred_points.device)
-    d_pg = ((pred_points - tree_pts[torch.as_tensor(i_pg)]) ** 2).sum(-1).mean()
-    d_gp = ((gt - pred_points[torch.as_tensor(i_gp)]) ** 2).sum(-1).mean()
+    dev = pred_points.device
+    d_pg = ((pred_points - tree_pts[torch.as_tensor(i_pg, device=dev)]) ** 2).sum(-1).mean()
+    d_gp = ((gt - pred_points[torch.as_tensor(i_gp, device=dev)]) ** 2).sum(-1).mean()
     return d_pg + d_gp
 
 
@@ -116,23 +118,25 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
 
     if faces.shape[0] == 0:
         return verts.sum() * 0.0
-    v_np = verts.detach().double().numpy()
-    f_np = faces.numpy()
+    dev = verts.device
+    v_np = verts.detach().double().cpu().numpy()
+    f_np = faces.cpu().numpy()
     gv, gf = np.asarray(gt_vertices, np.float64), np.asarray(gt_faces, np.int64)
     d1, fid1 = point_mesh_distance(v_np, gv, gf)
     c1 = _closest_point_on_triangles(gv[gf[fid1]], v_np)
-    keep1 = torch.from_numpy(d1 <= trim)
-    c1 = torch.as_tensor(c1, dtype=verts.dtype)
+    keep1 = torch.from_numpy(d1 <= trim).to(dev)
+    c1 = torch.as_tensor(c1, dtype=verts.dtype, device=dev)
     r1 = ((verts - c1)[keep1] ** 2).sum(-1).add(1e-12).sqrt()
     d2, fid2 = point_mesh_distance(gt_points, v_np, f_np)
     keep2 = d2 <= trim
     g = np.asarray(gt_points, np.float64)[keep2]
     tri = f_np[fid2[keep2]]
     b = np.clip(barycentric(v_np[tri], _closest_point_on_triangles(v_np[tri], g)), 0, 1)
-    b = torch.as_tensor(b / np.maximum(b.sum(1, keepdims=True), 1e-12), dtype=verts.dtype)
-    tri_t = torch.from_numpy(tri)
+    b = torch.as_tensor(b / np.maximum(b.sum(1, keepdims=True), 1e-12), dtype=verts.dtype,
+                        device=dev)
+    tri_t = torch.from_numpy(tri).to(dev)
     p = sum(b[:, k, None] * verts.index_select(0, tri_t[:, k]) for k in range(3))
-    r2 = ((p - torch.as_tensor(g, dtype=verts.dtype)) ** 2).sum(-1).add(1e-12).sqrt()
+    r2 = ((p - torch.as_tensor(g, dtype=verts.dtype, device=dev)) ** 2).sum(-1).add(1e-12).sqrt()
     zero = verts.sum() * 0.0
     return (r1.mean() if len(r1) else zero) + (r2.mean() if len(r2) else zero)
 

@@ -226,4 +226,5 @@ def marched_midpoints(marcher, grid_vertices: torch.Tensor, deform: torch.Tensor
     with torch.no_grad():
         sdf = torch.where(inside, -1.0, 1.0)
         s = marcher.extract(grid_vertices + deform, sdf)
-    return s.verts.numpy(), s.faces.numpy().astype(np.int64), s.vert_edges.numpy()
+    return (s.verts.cpu().numpy(), s.faces.cpu().numpy().astype(np.int64),
+            s.vert_edges.cpu().numpy())

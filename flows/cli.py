@@ -99,17 +99,20 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
         preset: str = typer.Option("toy", help="fast | paper | toy | smoke"),
         seed: int = typer.Option(0, help="random seed"),
         workdir: Optional[Path] = typer.Option(None, help="checkpoints + target views (default OUTDIR/.work)"),
+        device: str = typer.Option("cpu", help="torch device of the fit: cpu | cuda | auto (Mitsuba's variant follows it)"),
         as_json: bool = typer.Option(False, "--json", help="print meta.json on stdout")):
     """Fit one mesh onto the A15 grid (two-stage, Mitsuba renderer) and write its record."""
     from fitting.config import FitConfig
     from fitting.fit import fit_shape
     from fitting.record import write_fit_record
+    from pipeline.devices import resolve_device
     from pipeline.errors import ShapeError
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 
     try:
-        cfg = FitConfig.preset(preset, seed=seed)
+        cfg = FitConfig.preset(preset, seed=seed, device=device)
+        resolve_device(device)
     except ValueError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -434,6 +437,7 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
                   batch: Optional[int] = typer.Option(None, help="batch size (default: the preset's)"),
                   max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this much training"),
                   seed: Optional[int] = typer.Option(None, help="seed (default: the preset's)"),
+                  device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default: the preset's, cpu)"),
                   as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
     _quiet_prefect()
@@ -441,7 +445,8 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
 
     try:
         s = train_flow(dataset=str(dataset), run=str(run), preset=preset, steps=steps, batch=batch,
-                       max_seconds=None if max_minutes is None else 60.0 * max_minutes, seed=seed)
+                       max_seconds=None if max_minutes is None else 60.0 * max_minutes, seed=seed,
+                       device=device)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -462,6 +467,7 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    interpolate: Optional[tuple[int, int]] = typer.Option(None, "--interpolate", metavar="SEED_A SEED_B",
                                                                          help="slerp between the noises of two seeds"),
                    frames: int = typer.Option(8, help="interpolation frames"),
+                   device: str = typer.Option("cpu", help="cpu | cuda | auto"),
                    as_json: bool = typer.Option(False, "--json", help="print samples.json on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
     _quiet_prefect()
@@ -469,7 +475,8 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
 
     try:
         doc = sample_flow(run=str(run), out=str(out), count=count, steps=steps, seed=seed,
-                          interpolate=list(interpolate) if interpolate else None, frames=frames)
+                          interpolate=list(interpolate) if interpolate else None, frames=frames,
+                          device=device)
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)

@@ -29,7 +29,7 @@ def summary_markdown(doc: dict) -> str:
 
 @flow(name=FLOW_NAME, log_prints=True)
 def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
-           interpolate: list[int] | None = None, frames: int = 8) -> dict:
+           interpolate: list[int] | None = None, frames: int = 8, device: str = "cpu") -> dict:
     """Sample `count` meshes (or `frames` slerp frames between the two `interpolate` seeds)
     from the EMA weights of `run` into `out`; returns the samples.json document."""
     from pipeline.model.sample import sample as _sample
@@ -46,7 +46,7 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
 
     doc = _sample(run, out, count, steps=steps, seed=seed,
                   interpolate=tuple(interpolate) if interpolate else None, frames=frames,
-                  progress=on_event)
+                  progress=on_event, device=device)
     safe_artifact(create_markdown_artifact, summary_markdown(doc), key="sample-summary",
           description=f"samples of {run}")
     return doc

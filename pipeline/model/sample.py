@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from pipeline import atomic
+from pipeline.devices import resolve_device
 
 SAMPLES_NAME = "samples.json"
 PREVIEW_NAME = "preview.png"
@@ -149,7 +150,8 @@ class LoadedRun:
     """
 
     def __init__(self, run_dir: str | Path, ema: bool = True,
-                 model_factory: Callable | None = None, threads: int | None = 1):
+                 model_factory: Callable | None = None, threads: int | None = 1,
+                 device: str = "cpu"):
         from pipeline.grid import make_grid
         from pipeline.model.diffusion import EMA, Diffusion, DiffusionConfig
         from pipeline.model.train import (CHECKPOINT_NAME, default_model_factory,
@@ -184,7 +186,8 @@ class LoadedRun:
             e = EMA(model, decay=float(ck["train_config"]["ema_decay"]))
             e.load_state_dict(ck["ema"])
             e.copy_to(model)
-        model.eval()
+        self.device = resolve_device(device)
+        model.to(self.device).eval()
         self.model = model
         self.diffusion = Diffusion(DiffusionConfig(**ck["diffusion_config"]))
         self.grid = make_grid(self.resolution)
@@ -202,7 +205,7 @@ class LoadedRun:
         from pipeline.dataset import denormalize
 
         x = self.diffusion.sample(self.model, (1, *noise.shape), steps, generator=generator,
-                                  noise=noise[None])[0]
+                                  noise=noise[None].to(self.device))[0].cpu()
         if self.pruning is not None:
             x = self.pruning.unprune(x)       # dropped vertices: sdf sign of their region
         return denormalize(x.numpy(), self.deform_bound)
@@ -212,7 +215,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
            seed: int = 0, interpolate: tuple[int, int] | None = None, frames: int = 8, *,
            ema: bool = True, preview: bool = True, preview_tile: int = 128,
            model_factory: Callable | None = None,
-           progress: Callable[[dict], None] | None = None) -> dict:
+           progress: Callable[[dict], None] | None = None, device: str = "cpu") -> dict:
     """Write `count` sampled meshes (or `frames` interpolation frames) into out_dir.
 
     Returns the samples.json document: {"run_dir", "step", "steps", "seed", "interpolate",
@@ -221,7 +224,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    run = LoadedRun(run_dir, ema=ema, model_factory=model_factory)
+    run = LoadedRun(run_dir, ema=ema, model_factory=model_factory, device=device)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     emit = progress or (lambda _e: None)
@@ -266,6 +269,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     doc = {"run_dir": str(run.run_dir), "step": run.step, "steps": steps, "seed": seed,
            "interpolate": list(interpolate) if interpolate is not None else None,
            "ema": ema, "resolution": run.resolution, "samples": entries,
+           "device": str(run.device),
            "seconds_per_sample": float(np.mean([e["seconds"] for e in entries])),
            "seconds": elapsed, "preview": None}
     if preview:

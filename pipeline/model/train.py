@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from pipeline import atomic
+from pipeline.devices import resolve_device
 
 CHECKPOINT_NAME = "checkpoint.pt"
 LOSS_CSV_NAME = "loss.csv"
@@ -83,6 +84,7 @@ class TrainConfig:
     diffusion: dict = field(default_factory=dict)
     preload_max_bytes: int = 2 << 30
     prune: str | int | None = None
+    device: str = "cpu"                  # "auto" | "cpu" | "cuda[:k]" (pipeline.devices)
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
@@ -518,7 +520,8 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
     torch.manual_seed(config.seed)       # initial weights (and dropout) from the seed
     model = factory(model_config, resolution) if pruning is None else \
         default_model_factory(model_config, resolution, pruning)
-    model.train()
+    device = resolve_device(config.device)
+    model.to(device).train()
     n_params = int(sum(p.numel() for p in model.parameters()))
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, betas=config.betas,
                             weight_decay=config.weight_decay)
@@ -566,7 +569,7 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
         lr = config.lr_at(step)
         for g in opt.param_groups:
             g["lr"] = lr
-        x0 = batches.batch(step)
+        x0 = batches.batch(step).to(device, non_blocking=True)
         loss = diffusion.loss(model, x0, generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -614,6 +617,9 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
         "parameters": n_params, "dataset": data_facts["folder"], "split": ds.split,
         "shapes": len(ds), "resolution": resolution,
         "pruning": None if pruning is None else {"mode": config.prune, **pruning.stats},
+        "device": str(device),
+        "peak_device_memory_mb": (torch.cuda.max_memory_allocated(device) / 2**20
+                                  if device.type == "cuda" else None),
     }
     atomic.write_json(run_dir / SUMMARY_NAME, summary)
     emit({"event": "end", **summary})

@@ -164,15 +164,21 @@ def mesh_metrics(pred_points, pred_normals, pred_vertices, pred_faces, gt_points
     gf, gfn = _nondegenerate(np.asarray(gt_vertices, np.float64), np.asarray(gt_faces, np.int64))
     d_pg, i_pg = point_mesh_distance(pred_points, gt_vertices, gf)
     d_gp, i_gp = point_mesh_distance(gt_points, pred_vertices, pf)
+    return _scores(d_pg, d_gp, pred_normals, gfn[i_pg], gt_normals, pfn[i_gp], thresholds)
+
+
+def _scores(d_pg, d_gp, pn, pn_match, gn, gn_match, thresholds):
+    """Chamfer L1/L2, F-scores and normal consistency from the two directions' distances and
+    each sample's normal with the normal it was matched to."""
     chamfer_l1 = 0.5 * (d_pg.mean() + d_gp.mean())
     chamfer_l2 = 0.5 * (np.mean(d_pg ** 2) + np.mean(d_gp ** 2))
     fscores = []
     for t in thresholds:
         prec, rec = np.mean(d_pg < t), np.mean(d_gp < t)
         fscores.append(float(2 * prec * rec / (prec + rec)) if prec + rec > 0 else 0.0)
-    pn, gn = np.asarray(pred_normals, np.float64), np.asarray(gt_normals, np.float64)
-    nc_p = np.abs(np.einsum("ij,ij->i", pn, gfn[i_pg])).mean()
-    nc_g = np.abs(np.einsum("ij,ij->i", gn, pfn[i_gp])).mean()
+    pn, gn = np.asarray(pn, np.float64), np.asarray(gn, np.float64)
+    nc_p = np.abs(np.einsum("ij,ij->i", pn, np.asarray(pn_match, np.float64))).mean()
+    nc_g = np.abs(np.einsum("ij,ij->i", gn, np.asarray(gn_match, np.float64))).mean()
     return float(chamfer_l1), float(chamfer_l2), fscores, float(0.5 * (nc_p + nc_g))
 
 
@@ -188,16 +194,8 @@ def cloud_metrics(pred_points, pred_normals, gt_points, gt_normals, thresholds
     pp, gp = np.asarray(pred_points, np.float64), np.asarray(gt_points, np.float64)
     d_pg, i_pg = cKDTree(gp).query(pp, k=1, workers=1)
     d_gp, i_gp = cKDTree(pp).query(gp, k=1, workers=1)
-    chamfer_l1 = 0.5 * (d_pg.mean() + d_gp.mean())
-    chamfer_l2 = 0.5 * (np.mean(d_pg ** 2) + np.mean(d_gp ** 2))
-    fscores = []
-    for t in thresholds:
-        prec, rec = np.mean(d_pg < t), np.mean(d_gp < t)
-        fscores.append(float(2 * prec * rec / (prec + rec)) if prec + rec > 0 else 0.0)
     pn, gn = np.asarray(pred_normals, np.float64), np.asarray(gt_normals, np.float64)
-    nc_p = np.abs(np.einsum("ij,ij->i", pn, gn[i_pg])).mean()
-    nc_g = np.abs(np.einsum("ij,ij->i", gn, pn[i_gp])).mean()
-    return float(chamfer_l1), float(chamfer_l2), fscores, float(0.5 * (nc_p + nc_g))
+    return _scores(d_pg, d_gp, pn, gn[i_pg], gn, pn[i_gp], thresholds)
 
 
 def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, h: float,

@@ -68,20 +68,23 @@ class _Interrupt(Exception):
     pass
 
 
-def test_interrupted_fit_resumes_from_checkpoint(baseline, chair, grid, tmp_path, monkeypatch):
-    res, _ = baseline
-    cfg = FitConfig.smoke()
-    stop_at = cfg.checkpoint_every + 5            # past the first periodic checkpoint
-
+def _interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
+    """Run a fit in `workdir` that dies (as a kill would) at iteration `stop_at`."""
     def hook(it, loss):
         if it == stop_at:
             raise _Interrupt()
         return loss
 
-    f = ShapeFitter(chair, grid, cfg, workdir=tmp_path)
+    f = ShapeFitter(shape, grid, cfg, workdir=workdir)
     f.loss_hook = hook
     with pytest.raises(_Interrupt):
         f.run()
+
+
+def test_interrupted_fit_resumes_from_checkpoint(baseline, chair, grid, tmp_path, monkeypatch):
+    res, _ = baseline
+    cfg = FitConfig.smoke()
+    _interrupt_at(chair, grid, cfg, tmp_path, cfg.checkpoint_every + 5)  # past a checkpoint
     assert (tmp_path / fit_mod.CKPT_NAME).exists()
     # the resumed fit must not render the targets again: they are cached in the workdir
     calls = []
@@ -170,17 +173,7 @@ def test_fast_preset_beats_the_oracle_by_the_issue_margin(fast_baseline, grid):
 
 def test_fast_preset_resumes_mid_stage2_to_the_same_result(fast_baseline, chair, grid, tmp_path):
     cfg = _fast_small()
-    stop_at = cfg.iters_stage1 + cfg.checkpoint_every + 3     # inside stage 2, past a checkpoint
-
-    def hook(it, loss):
-        if it == stop_at:
-            raise _Interrupt()
-        return loss
-
-    f = ShapeFitter(chair, grid, cfg, workdir=tmp_path)
-    f.loss_hook = hook
-    with pytest.raises(_Interrupt):
-        f.run()
+    _interrupt_at(chair, grid, cfg, tmp_path, cfg.iters_stage1 + cfg.checkpoint_every + 3)
     resumed = fit_shape(chair, grid, cfg, workdir=tmp_path)
     assert resumed.resumed_from == cfg.iters_stage1 + cfg.checkpoint_every
     np.testing.assert_array_equal(resumed.sdf, fast_baseline.sdf)

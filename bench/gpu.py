@@ -78,8 +78,6 @@ def render_once(variant: str, device: str, tmp: str, res: int) -> dict:
 
 
 def fit_bench(preset: str, device: str, tmp: str, resolution: int, quick: bool) -> dict:
-    import torch
-
     from fitting.config import FitConfig
     from fitting.fit import fit_shape
     from pipeline.grid import make_grid
@@ -150,7 +148,7 @@ def train_bench(device: str, tmp: str, resolution: int, quick: bool) -> dict:
     with torch.no_grad():
         for k in range(1 if quick else 3):
             t0 = time.perf_counter()
-            z = diffusion.sample(model, (1, x.shape[1], x.shape[2]), 4 if quick else 32,
+            diffusion.sample(model, (1, x.shape[1], x.shape[2]), 4 if quick else 32,
                                  generator=torch.Generator().manual_seed(k), device=dev)
             if dev.type == "cuda":
                 torch.cuda.synchronize()

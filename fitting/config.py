@@ -80,7 +80,7 @@ class FitConfig:
     @classmethod
     def fast(cls, **kw) -> "FitConfig":
         # measured in BENCHMARKS.md ("Fast preset"): pre-solve, then a short rendered refinement
-        base = dict(resolution=128, iters_stage1=40, iters_stage2=80, views=24, views_per_iter=1,
+        base = dict(resolution=128, iters_stage1=40, iters_stage2=160, views=64, views_per_iter=1,
                     render=RenderConfig(resolution=256), checkpoint_every=40,
                     chamfer_points=10_000, gt_points=50_000, parity=True, open_band=1.0, presolve=True,
                     color_samples=300_000, surface_points=10_000, lr_final=0.05, keep_best=True,

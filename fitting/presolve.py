@@ -43,9 +43,9 @@ def parity_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> n
 
 
 def open_faces(vertices: np.ndarray, faces: np.ndarray, eps: float) -> np.ndarray:
-    """(F,) bool: GT faces whose two sides, `eps` off the centroid along the normal, get the
-    same inside/outside answer from the winding number (|w| > 0.5): open sheets, and faces
-    inside a closed solid (inner parts), which need no band; the caller tells them apart."""
+    """(F,) bool: GT faces whose two sides, `eps` off the centroid along the normal, are both
+    outside by the winding number (|w| <= 0.5): open sheets in the open, which the
+    winding-number sign loses. (Both sides inside is a face within a solid: no band.)"""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     tri = v[f]
@@ -196,7 +196,7 @@ def solve_colors(surface_vertices: np.ndarray, surface_faces: np.ndarray, vert_e
     """
     from pipeline.texture import barycentric
 
-    d, fid = point_mesh_distance(sample_points, surface_vertices, surface_faces)
+    _, fid = point_mesh_distance(sample_points, surface_vertices, surface_faces)
     cp = _closest_on(surface_vertices, surface_faces, sample_points, fid)
     bary = np.clip(barycentric(np.asarray(surface_vertices, np.float64)[surface_faces[fid]], cp), 0, 1)
     bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)

@@ -25,7 +25,7 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
              sample_steps: int = 32, echo=print, err=print) -> int:
     """Toy tree (with malformed entries) -> build-dataset -> status -> train -> sample.
 
-    preset: the fit preset of the build (toy | smoke | paper); the model is always the toy
+    preset: the fit preset of the build (toy | smoke | fast | paper); the model is always the toy
     one (scaled to the dataset's grid). train=False stops after the build. train_minutes /
     train_steps: training stops at whichever comes first (a rerun resumes the run and trains
     another train_minutes, up to the preset's steps). Returns the build's exit status (3: the

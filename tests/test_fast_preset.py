@@ -52,7 +52,7 @@ def test_build_fast_preset_with_workers_and_gate(procedural_tree, tmp_path, pref
     out = tmp_path / "out"
     s = build_dataset(source=str(procedural_tree), out=str(out), preset="fast", resolution=16,
                       limit=2, workers=2, runner="process")
-    assert (s["done"], s["failed"], s["fitted"]) == (2, 0, 2)
+    assert (s["done"], s["failed"], s["fitted"], s["low_quality"]) == (2, 0, 2, 0)
     assert (out / "report.html").exists()
     for syn, model in mf.scan_output(out):
         meta = json.loads((out / syn / model / "meta.json").read_text())
@@ -95,7 +95,8 @@ def test_r128_fast_build_survives_kill_9_mid_fit(procedural_tree, tmp_path):
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     summary = json.loads(r.stdout)
-    assert summary["done"] == 1 and summary["fitted"] == 1
+    assert summary["done"] == 1 and summary["fitted"] == 1 and summary["low_quality"] == 0
+    assert (out / "report.html").exists()
     (meta_path,) = out.glob("*/*/meta.json")
     meta = json.loads(meta_path.read_text())
     assert meta["grid"]["resolution"] == 128 and meta["resumed_from"] is not None

@@ -10,6 +10,11 @@ Beyond the anchors: the SDF starts from the GT's signed distance with a winding-
 (so the fit starts at the oracle and only has to improve it), colour starts from the GT surface
 colour at the nearest point, and stage 2 starts from deformations that reproduce the stage-1
 surface (least squares), so the stage switch does not throw the fit back.
+
+The fast preset (FitConfig.fast) adds: an odd-winding inside and a band around open sheets at
+the start; a stage-2 hand-over that projects the surface onto the GT and solves colours by least
+squares (fitting.presolve); an exact point-to-surface loss and cosine learning-rate decay; and
+keep-best, which ends on the pre-solved geometry where the refinement made it worse.
 """
 from __future__ import annotations
 
@@ -137,7 +142,7 @@ class _State:
         self.lr_scale = lr_scale
         self.rollbacks = rollbacks
         self.opt: torch.optim.Optimizer | None = None
-        self.presolved: tuple[torch.Tensor, torch.Tensor] | None = None  # (raw_deform, color)
+        self.presolved: torch.Tensor | None = None   # raw_deform right after the pre-solve
         self.gen = torch.Generator().manual_seed(0)
         self.np_rng = np.random.default_rng(0)
 
@@ -159,7 +164,7 @@ class _State:
                     "opt": self.opt.state_dict(), "gen": self.gen.get_state(),
                     "np_rng": self.np_rng.bit_generator.state, "meta": meta,
                     "presolved": None if self.presolved is None
-                    else tuple(t.detach().cpu() for t in self.presolved)}, buf)
+                    else self.presolved.detach().cpu()}, buf)
         return buf.getvalue()
 
     @classmethod
@@ -176,7 +181,7 @@ class _State:
         st.gen.set_state(d["gen"])
         st.np_rng.bit_generator.state = d["np_rng"]
         pre = d.get("presolved")
-        st.presolved = None if pre is None else tuple(t.to(dev) for t in pre)
+        st.presolved = None if pre is None else pre.to(dev)
         return st, d["meta"]
 
 
@@ -330,7 +335,7 @@ class ShapeFitter:
             st.raw_deform.requires_grad_(True)
             st.sdf = torch.where(st.sdf < 0, -1.0, 1.0).detach()
             if self.cfg.presolve:
-                st.presolved = (st.raw_deform.detach().clone(), st.color.detach().clone())
+                st.presolved = st.raw_deform.detach().clone()
         st.stage = 2
         st.make_optimizer(self.cfg)
 
@@ -432,10 +437,10 @@ class ShapeFitter:
                 v, f, _ = self.marcher(self.gv + self._bound(2) * torch.tanh(raw), self._sdf_used(st))
             return surface_metrics(v.cpu().numpy(), f.cpu().numpy(), self.shape.vertices, self.shape.faces,
                                    self.h, n_samples=20_000, seed=self.cfg.seed + 3)["chamfer_l1"]
-        refined, pre = cd(st.raw_deform.detach()), cd(st.presolved[0])
+        refined, pre = cd(st.raw_deform.detach()), cd(st.presolved)
         self.timings["keep_best_chamfer"] = {"presolve": pre, "refined": refined}
         if pre < refined:
-            st.raw_deform = st.presolved[0].clone().requires_grad_(True)
+            st.raw_deform = st.presolved.clone().requires_grad_(True)
             self.warnings.append(f"kept the pre-solved geometry (refinement: chamfer_l1 "
                                  f"{pre:.6f} -> {refined:.6f})")
 

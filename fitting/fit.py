@@ -44,7 +44,7 @@ from pipeline.devices import resolve_device
 from pipeline.errors import ShapeError
 from pipeline.grid import TetGrid
 from pipeline.marching import MarchingTets
-from pipeline.surface_metrics import image_metrics, surface_metrics
+from pipeline.surface_metrics import TriangleIndex, image_metrics, surface_metrics
 
 CKPT_NAME = "checkpoint.pt"
 
@@ -397,9 +397,12 @@ class ShapeFitter:
             weights["laplace"] = w.laplace_start + (w.laplace_end - w.laplace_start) * frac
             if cfg.surface_points > 0 and w.surface > 0:
                 sel = torch.randint(len(self.gt_points), (cfg.surface_points,), generator=st.gen)
+                if getattr(self, "gt_index", None) is None:   # the GT's tree, once per fit
+                    self.gt_index = TriangleIndex(self.shape.vertices, self.shape.faces)
                 terms["surface"] = surface_loss(v, f, self.shape.vertices, self.shape.faces,
                                                 self.gt_points[sel.numpy()],
-                                                trim=cfg.presolve_trim * self.h)
+                                                trim=cfg.presolve_trim * self.h,
+                                                gt_index=self.gt_index)
                 weights["surface"] = w.surface
         if cfg.lr_final != 1.0:
             # cosine decay over the stage: Adam's step size, not the gradient, sets how finely

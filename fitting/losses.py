@@ -102,7 +102,8 @@ def chamfer_loss(pred_points: torch.Tensor, gt_points: np.ndarray, gt_tree: cKDT
 
 
 def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarray,
-                 gt_faces: np.ndarray, gt_points: np.ndarray, trim: float) -> torch.Tensor:
+                 gt_faces: np.ndarray, gt_points: np.ndarray, trim: float,
+                 gt_index=None) -> torch.Tensor:
     """Exact point-to-surface distance, both ways, differentiable in `verts`.
 
     verts (V,3) with grad, faces (F,3) long: the marched mesh; gt_vertices (G,3) /
@@ -111,9 +112,10 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
     the mean over GT samples of |p(g) - g|, p(g) the closest point on the mesh as a fixed
     barycentric mix of its triangle's (grad-carrying) vertices. Unlike images or point-to-point
     chamfer, it sees sub-pixel, sub-sample error. Pairs farther apart than `trim` are left
-    out (parts the grid cannot carry: enclosed inner parts, caps over holes).
+    out (parts the grid cannot carry: enclosed inner parts, caps over holes). gt_index: the
+    GT's pipeline.surface_metrics.TriangleIndex, so a fit builds its tree once, not per call.
     """
-    from pipeline.surface_metrics import point_mesh_distance
+    from pipeline.surface_metrics import TriangleIndex, point_mesh_distance
     from pipeline.texture import _closest_point_on_triangles, barycentric
 
     if faces.shape[0] == 0:
@@ -121,9 +123,8 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
     dev = verts.device
     v_np = verts.detach().double().cpu().numpy()
     f_np = faces.cpu().numpy()
-    gv, gf = np.asarray(gt_vertices, np.float64), np.asarray(gt_faces, np.int64)
-    d1, fid1 = point_mesh_distance(v_np, gv, gf)
-    c1 = _closest_point_on_triangles(gv[gf[fid1]], v_np)
+    index = gt_index if gt_index is not None else TriangleIndex(gt_vertices, gt_faces)
+    d1, _, c1 = index.query(v_np)
     keep1 = torch.from_numpy(d1 <= trim).to(dev)
     c1 = torch.as_tensor(c1, dtype=verts.dtype, device=dev)
     r1 = ((verts - c1)[keep1] ** 2).sum(-1).add(1e-12).sqrt()

@@ -151,6 +151,30 @@ def point_mesh_distance(points, vertices, faces) -> tuple[np.ndarray, np.ndarray
     return np.sqrt(np.maximum(d2, 0.0)), np.asarray(idx, np.int64)
 
 
+class TriangleIndex:
+    """A fixed mesh's AABB tree, built once for repeated exact point-to-triangle queries
+    (a fit asks the same GT every iteration). vertices (V, 3), faces (F, 3) int (F >= 1)."""
+
+    def __init__(self, vertices, faces):
+        self.vertices = np.ascontiguousarray(vertices, np.float64)
+        self.faces = np.ascontiguousarray(faces, np.int64)
+        self._tree = None
+        if _igl is not None:
+            self._tree = _igl.AABB()
+            self._tree.init(self.vertices, self.faces)
+
+    def query(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """points (P, 3) -> distance (P,) float64, face (P,) int64, closest point (P, 3)."""
+        p = np.ascontiguousarray(points, np.float64)
+        if self._tree is None:  # pragma: no cover - only without libigl
+            d, fid = point_mesh_distance(p, self.vertices, self.faces)
+            from pipeline.texture import _closest_point_on_triangles
+            return d, fid, _closest_point_on_triangles(self.vertices[self.faces[fid]], p)
+        d2, fid, cp = self._tree.squared_distance(self.vertices, self.faces, p)
+        return (np.sqrt(np.maximum(np.asarray(d2, np.float64), 0.0)),
+                np.asarray(fid, np.int64), np.asarray(cp, np.float64))
+
+
 def mesh_metrics(pred_points, pred_normals, pred_vertices, pred_faces, gt_points, gt_normals,
                  gt_vertices, gt_faces, thresholds) -> tuple[float, float, list[float], float]:
     """Chamfer L1/L2, F-scores and normal consistency, each sample against the other mesh's

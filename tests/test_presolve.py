@@ -136,6 +136,11 @@ def test_surface_loss_is_the_mean_distance_both_ways_and_pulls_towards_the_gt():
     assert (verts.grad[:, 2] > 0).all() and torch.allclose(verts.grad[:, :2], torch.zeros(1, dtype=torch.float64), atol=1e-12)
     same = torch.tensor(sv, dtype=torch.float64, requires_grad=True)
     assert float(surface_loss(same, torch.from_numpy(sf), plane_v, plane_f, gt_pts, trim=0.1)) < 1e-5
+    # a prebuilt GT index gives the very same loss (the fit builds it once)
+    from pipeline.surface_metrics import TriangleIndex
+    again = surface_loss(verts.detach().requires_grad_(True), torch.from_numpy(sf), plane_v,
+                         plane_f, gt_pts, trim=0.1, gt_index=TriangleIndex(plane_v, plane_f))
+    assert float(again.detach()) == float(loss.detach())
     # pairs beyond `trim` are left out
     far = torch.tensor(sv + [0, 0, 0.5], dtype=torch.float64, requires_grad=True)
     assert float(surface_loss(far, torch.from_numpy(sf), plane_v, plane_f, gt_pts, trim=0.1)) == 0.0

@@ -11,12 +11,17 @@ from pathlib import Path
 REASONS = (
     "missing_mesh",   # a model folder without its mesh file
     "unreadable",     # the file cannot be parsed as a mesh of its format
+    "not_a_file",     # the mesh path is a FIFO, device, socket, ... (never opened)
+    "outside_source", # a symlink leads outside the source tree (discover(follow_symlinks=False))
+    "refused",        # a file the mesh needs (a glTF buffer) lies outside the model folder or
+                      # is an absolute path: never opened
     "unsupported",    # the extension is not a known mesh format
     "empty",          # zero-byte file or no vertices
     "no_faces",       # vertices but no (triangle-able) faces: lines or points only
     "non_finite",     # NaN / inf coordinates
     "degenerate",     # every face has zero area, or zero extent
-    "too_large",      # over the configured face / vertex / byte limits
+    "too_large",      # over IngestLimits' max_faces / max_vertices / max_bytes, counted from
+                      # the file's headers / records before the mesh is allocated
     "diverged",       # the fit produced NaN / inf after its retries
     # recorded by batch builds (not raised as ShapeError):
     "worker_died",    # transient: the worker process died, retries ran out

@@ -12,8 +12,11 @@ exists and validates is a complete record.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import hashlib
 import json
+import os
+import stat
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -24,6 +27,72 @@ from pipeline import atomic
 
 FORMAT_VERSION = 1
 SAMPLE_NAME, META_NAME, MESH_NAME, PREVIEW_NAME = "sample.npz", "meta.json", "mesh.ply", "preview.png"
+
+
+class NotRegularFile(OSError):
+    """A path that is not a regular file (FIFO, device, socket, folder): never opened."""
+
+
+def file_kind(mode: int) -> str:
+    """st_mode -> 'regular file', 'FIFO', 'character device', ... (for messages)."""
+    for test, name in ((stat.S_ISREG, "regular file"), (stat.S_ISDIR, "folder"),
+                       (stat.S_ISFIFO, "FIFO"), (stat.S_ISCHR, "character device"),
+                       (stat.S_ISBLK, "block device"), (stat.S_ISSOCK, "socket")):
+        if test(mode):
+            return name
+    return "special file"
+
+
+def open_regular(path: str | Path) -> int:
+    """os.open a regular file for reading -> fd; anything else raises NotRegularFile.
+
+    The type is checked with os.stat (follows symlinks, never blocks) before the open, and
+    again with fstat on the descriptor (the path may have been swapped in between). The open
+    uses O_NONBLOCK, so even a FIFO swapped in at the last moment cannot block it.
+    """
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise NotRegularFile(errno.EINVAL, f"not a regular file ({file_kind(st.st_mode)})",
+                             str(path))
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) \
+        | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(path, flags)
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise NotRegularFile(errno.EINVAL, f"not a regular file "
+                                 f"({file_kind(st.st_mode)})", str(path))
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def read_regular(path: str | Path, max_bytes: int | None = None) -> bytes:
+    """The bytes of a regular file (NotRegularFile otherwise); with max_bytes, a larger file
+    raises OSError(EFBIG) before anything is read."""
+    fd = open_regular(path)
+    with os.fdopen(fd, "rb", closefd=True) as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if max_bytes is not None and size > max_bytes:
+            raise OSError(errno.EFBIG, f"{size} bytes over the limit of {max_bytes}", str(path))
+        # the size from fstat bounds the buffer (read(max_bytes + 1) would allocate it all)
+        data = fh.read() if max_bytes is None else fh.read(min(size, max_bytes) + 1)
+        if max_bytes is not None and len(data) > size:  # grew since the fstat: read on
+            data += fh.read(max_bytes + 1 - len(data))
+    if max_bytes is not None and len(data) > max_bytes:  # grew while being read
+        raise OSError(errno.EFBIG, f"over the limit of {max_bytes} bytes", str(path))
+    return data
+
+
+def hash_source_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """sha256 hex of a regular file's bytes; a FIFO, device, socket or folder raises
+    NotRegularFile (an OSError) instead of blocking or reading forever."""
+    h = hashlib.sha256()
+    with os.fdopen(open_regular(path), "rb", closefd=True) as fh:
+        for block in iter(lambda: fh.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def code_version() -> str:

@@ -7,6 +7,13 @@ normalised frame (bounding box centred, longest side spanning [-0.95, 0.95]).
 
 Bad input raises `ShapeError(reason, path, detail)` and nothing else; recoverable problems
 (missing MTL or texture, refused texture path) become `Shape.warnings` and fallback colours.
+Messages never quote file contents (a record number or byte offset and a type instead).
+
+Resource policy: only regular files are opened (`not_a_file` otherwise, never blocking on a
+FIFO); faces and vertices are counted from headers / record prefixes before anything is
+allocated (`too_large` against IngestLimits); textures are decoded only for materials the
+cleaned mesh's faces use, as uint8, under a per-shape pixel budget (downsampled above it,
+with a warning) and a per-image decode cap checked from the image header.
 
 Asset policy: a referenced file must resolve, after following symlinks, inside the model's
 folder tree (the mesh's folder, or its parent when the mesh sits in a `models/` folder as in
@@ -22,18 +29,23 @@ vertex colours carry the colour).
 """
 from __future__ import annotations
 
-import hashlib
+import errno
+import json
+import math
 import os
 import re
+import stat
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
 import numpy as np
 
 from pipeline.errors import ShapeError
-from pipeline.obj import ObjSyntaxError, decode_text, parse_mtl, parse_obj, parse_off
-from pipeline.texture import SurfaceIndex, barycentric, image_to_array, load_texture, \
-    sample_bilinear
+from pipeline.obj import ObjSyntaxError, decode_text, parse_mtl, parse_obj, parse_off, quote_ref
+from pipeline.store import NotRegularFile, file_kind, hash_source_file, read_regular
+from pipeline.texture import MAX_DECODE_PIXELS, SurfaceIndex, barycentric, decode_uint8, \
+    open_image, safe_message, sample_bilinear
 
 #: file suffixes load_shape reads
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")
@@ -45,6 +57,9 @@ class IngestLimits:
 
     max_faces: int = 5_000_000        # triangles after triangulation, before cleaning
     max_bytes: int = 1 << 30          # mesh file size; larger textures are skipped (warning)
+    # vertices as stored in the file, before merging (STL: 3 per triangle; glTF: per scene
+    # instance); 3 x max_faces, so a triangle soup at the face limit still loads
+    max_vertices: int = 15_000_000
 
 
 @dataclass(frozen=True)
@@ -54,7 +69,13 @@ class IngestConfig:
     half_extent: float = 0.95         # longest bbox side spans [-half_extent, half_extent]
     degenerate_area: float = 1e-12    # faces below this area (bbox extent scaled to 1) drop
     fallback_color: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    max_texture_side: int = 4096      # larger textures are downscaled (with a warning)
+    max_texture_side: int = 4096      # larger textures are downscaled
+    # per shape: total pixels of the textures its faces use, after the side cap; above it
+    # every texture is downsampled by the same factor (with a warning in Shape.warnings)
+    max_texture_pixels: int = 1 << 24
+    # one texture's width x height, read from its header: above it the texture is refused
+    # (warning, material colour) without being decoded; below Pillow's own bomb limit
+    max_decode_pixels: int = MAX_DECODE_PIXELS
 
 
 @dataclass(eq=False)
@@ -63,10 +84,16 @@ class Material:
 
     name: str
     kd: np.ndarray                      # (3,) float32 in [0, 1]
-    texture: np.ndarray | None = None   # (H, W, 3) float32 in [0, 1], row 0 = image top
+    # (H, W, 3) uint8, row 0 = image top (float32 in [0, 1] is accepted too); converted to
+    # float per lookup only (sample_bilinear)
+    texture: np.ndarray | None = None
     texture_path: Path | None = None
     uv_scale: tuple[float, float] = (1.0, 1.0)   # uv' = uv * scale + offset (MTL -s / -o)
     uv_offset: tuple[float, float] = (0.0, 0.0)
+    texture_factor: np.ndarray | None = None     # (3,) multiplies texture lookups (glTF)
+    # the texture before decoding (a Path or a lazily opened PIL image): load_shape decodes
+    # it only when a face of the cleaned mesh uses this material, then clears it
+    texture_source: object = field(default=None, repr=False)
 
 
 @dataclass(eq=False)
@@ -140,7 +167,10 @@ class Shape:
                 if ok.any():
                     m = self.materials[i]
                     uv = uv[ok] * np.asarray(m.uv_scale) + np.asarray(m.uv_offset)
-                    out[sel[ok]] = sample_bilinear(m.texture, uv)
+                    val = sample_bilinear(m.texture, uv)
+                    if m.texture_factor is not None:
+                        val = val * np.asarray(m.texture_factor, np.float32)
+                    out[sel[ok]] = val
         if self.corner_colors is not None:
             out = out * np.einsum("mk,mkc->mc", bary, self.corner_colors[face_ids])
         return np.clip(out, 0.0, 1.0).astype(np.float32)
@@ -182,15 +212,11 @@ class Shape:
         return points, face_ids, normals
 
     def file_hashes(self) -> dict[str, str]:
-        """{str(path): sha256 hex} of every file read for this shape."""
-        out = {}
-        for p in self.source_files:
-            h = hashlib.sha256()
-            with open(p, "rb") as fh:
-                for chunk in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(chunk)
-            out[str(p)] = h.hexdigest()
-        return out
+        """{str(path): sha256 hex} of every file read for this shape.
+
+        Regular files only: a path swapped for a FIFO or device since loading raises
+        pipeline.store.NotRegularFile (an OSError) instead of blocking."""
+        return {str(p): hash_source_file(p) for p in self.source_files}
 
     def info(self) -> dict:
         """Small JSON-able summary (counts, colour sources, warnings)."""
@@ -220,6 +246,7 @@ class AssetResolver:
         self.warnings = warnings
         self.max_bytes = max_bytes
         self.read: list[Path] = []
+        self.refused = False   # whether the last resolve() refused its reference
 
     def _inside(self, p: Path) -> Path | None:
         r = p.resolve()
@@ -243,13 +270,14 @@ class AssetResolver:
         Problems are appended to the warnings unless `quiet`.
         """
         ref = ref.strip().strip('"').strip()
+        self.refused = False
         if not ref:
             return None
         saved = len(self.warnings)
         try:
             found = self._resolve(ref, Path(base_dir), what)
         except OSError as exc:  # permissions, too many symlink levels, ...
-            self.warnings.append(f"{what} {ref!r} unusable: {exc}")
+            self.warnings.append(f"{what} {quote_ref(ref)} unusable: {exc.strerror or 'OSError'}")
             found = None
         if quiet:
             del self.warnings[saved:]
@@ -267,57 +295,115 @@ class AssetResolver:
             if found is None or not found.is_file():
                 found = self._case_insensitive(local)
             if found is None:
-                self.warnings.append(f"{what} {ref!r} refused: absolute path")
+                self.refused = True
+                self.warnings.append(f"{what} {quote_ref(ref)} refused: absolute path")
             else:
-                self.warnings.append(f"{what} {ref!r}: absolute path not opened; using "
-                                     f"{found.name} found next to it")
+                self.warnings.append(f"{what} {quote_ref(ref)}: absolute path not opened; using "
+                                     f"{quote_ref(found.name)} found next to it")
             return found
         cand = base_dir / norm
         inside = self._inside(cand)
         if inside is None:
-            self.warnings.append(f"{what} {ref!r} refused: outside the model folder {self.root}")
+            self.refused = True
+            self.warnings.append(f"{what} {quote_ref(ref)} refused: outside the model folder "
+                                 f"{self.root}")
             return None
         if inside.is_file():
             return inside
         found = self._case_insensitive(cand)
         if found is None:
-            self.warnings.append(f"{what} {ref!r} not found")
+            self.warnings.append(f"{what} {quote_ref(ref)} not found")
         return found
 
     def read_bytes(self, path: Path, what: str) -> bytes | None:
+        """The file's bytes (regular files only, never blocking), or None with a warning."""
         try:
             size = path.stat().st_size
             if size > self.max_bytes:
-                self.warnings.append(f"{what} {path.name} skipped: {size} bytes over the limit")
+                self.warnings.append(f"{what} {quote_ref(path.name)} skipped: {size} bytes "
+                                     f"over the limit")
                 return None
-            data = path.read_bytes()
+            data = read_regular(path, self.max_bytes)
         except OSError as exc:
-            self.warnings.append(f"{what} {path.name} unreadable: {exc}")
+            self.warnings.append(f"{what} {quote_ref(path.name)} unreadable: "
+                                 f"{exc.strerror or type(exc).__name__}")
             return None
         if path not in self.read:
             self.read.append(path)
         return data
 
 
-def _texture(assets: AssetResolver, path: Path, cfg: IngestConfig,
-             cache: dict[Path, np.ndarray | None]) -> np.ndarray | None:
-    """Decode a texture once per file; corrupt or oversized files -> warning, None."""
-    if path in cache:
-        return cache[path]
-    tex = None
-    try:
-        size = path.stat().st_size
-        if size > assets.max_bytes:
-            assets.warnings.append(f"texture {path.name} skipped: {size} bytes over the limit")
-        else:
-            if path not in assets.read:
-                assets.read.append(path)
-            tex = load_texture(path, cfg.max_texture_side)
-    except Exception as exc:  # Pillow raises many types for corrupt images
-        assets.warnings.append(f"texture {path.name} unreadable: {type(exc).__name__}: {exc}")
-        tex = None
-    cache[path] = tex
-    return tex
+def _texture_size(img, max_side: int) -> tuple[int, int]:
+    """Header size -> size after the per-texture side cap."""
+    w, h = img.size
+    if max(w, h) <= max_side:
+        return w, h
+    scale = max_side / max(w, h)
+    return max(1, round(w * scale)), max(1, round(h * scale))
+
+
+def decode_textures(materials: list[Material], assets: AssetResolver, cfg: IngestConfig,
+                    warnings: list[str]) -> None:
+    """Decode the pending textures of `materials` (the ones faces use) as uint8, in place.
+
+    Each file is decoded once. Sizes come from the image headers first: an image over
+    `cfg.max_decode_pixels` is refused undecoded (JPEGs are first reduced in the DCT domain
+    when that brings them under), each side is capped at `cfg.max_texture_side`, and when
+    the total exceeds `cfg.max_texture_pixels` every texture is downsampled by one common
+    factor, with a warning. Problems become warnings; the material keeps its colour.
+    """
+    groups: dict = {}
+    for m in materials:
+        src = m.texture_source
+        m.texture_source = None
+        if src is None:
+            continue
+        key = ("path", src) if isinstance(src, Path) else ("image", id(src))
+        groups.setdefault(key, [src, []])[1].append(m)
+    opened = []   # (source, materials, lazily opened image, size after the side cap)
+    for src, mats in groups.values():
+        name = quote_ref(src.name) if isinstance(src, Path) else f"of {quote_ref(mats[0].name)}"
+        img = src
+        if isinstance(src, Path):
+            data = assets.read_bytes(src, "texture")
+            if data is None:
+                continue
+            try:
+                img = open_image(data)
+            except Exception as exc:  # Pillow raises many types for corrupt images
+                warnings.append(f"texture {name} unreadable: {safe_message(exc)}")
+                continue
+        try:
+            w, h = img.size
+            if w * h > cfg.max_decode_pixels and getattr(img, "format", None) == "JPEG":
+                # DCT-domain reduction by 2, 4 or 8; draft keeps each side >= the request,
+                # so asking for half the cap's side lands at or under the cap
+                f = math.sqrt(cfg.max_decode_pixels / (w * h)) / 2.0
+                img.draft("RGB", (max(1, int(w * f)), max(1, int(h * f))))
+            if img.size[0] * img.size[1] > cfg.max_decode_pixels:
+                warnings.append(f"texture {name} refused: {w}x{h} pixels over the decode cap of "
+                                f"{cfg.max_decode_pixels}")
+                continue
+            opened.append((src, mats, img, _texture_size(img, cfg.max_texture_side)))
+        except Exception as exc:
+            warnings.append(f"texture {name} unreadable: {safe_message(exc)}")
+    total = sum(w * h for *_, (w, h) in opened)
+    factor = 1.0
+    if total > cfg.max_texture_pixels:
+        factor = math.sqrt(cfg.max_texture_pixels / total)
+        warnings.append(f"textures downsampled x{factor:.3g}: {total} pixels over the per-shape "
+                        f"texture budget of {cfg.max_texture_pixels}")
+    for src, mats, img, (w, h) in opened:
+        size = (max(1, int(w * factor)), max(1, int(h * factor)))
+        try:
+            tex = decode_uint8(img, size, cfg.max_decode_pixels)
+        except Exception as exc:
+            name = quote_ref(src.name) if isinstance(src, Path) else f"of {quote_ref(mats[0].name)}"
+            warnings.append(f"texture {name} unreadable: {safe_message(exc)}")
+            continue
+        for m in mats:
+            m.texture = tex
+            m.texture_path = src if isinstance(src, Path) else None
 
 
 # ---------------------------------------------------------------- format readers
@@ -372,16 +458,15 @@ def _read_obj(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
             try:
                 mats, mw = parse_mtl(decode_text(text))
             except ObjSyntaxError as exc:
-                warnings.append(f"mtl {p.name} unreadable: {exc}")
+                warnings.append(f"mtl {quote_ref(p.name)} unreadable: {exc}")
                 continue
-            warnings.extend(f"mtl {p.name}: {w}" for w in mw)
+            warnings.extend(f"mtl {quote_ref(p.name)}: {w}" for w in mw)
             n_read += 1
             for k, v in mats.items():
                 mtl.setdefault(k, (v, p.parent))
     has_vc = obj.vertex_colors is not None
     default = Material("(default)", _kd((1.0, 1.0, 1.0) if has_vc else None, cfg.fallback_color))
     materials = [default]
-    cache: dict = {}
     missing = []
     for name in obj.material_names:
         if name not in mtl:
@@ -393,13 +478,12 @@ def _read_obj(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
                        uv_offset=m.uv_offset)
         if m.map_kd:
             tp = assets.resolve(m.map_kd, mdir, "texture")
-            if tp is not None:
-                mat.texture = _texture(assets, tp, cfg, cache)
-                mat.texture_path = tp if mat.texture is not None else None
+            if tp is not None:  # decoded later, only if a face of the cleaned mesh uses it
+                mat.texture_source = tp
         materials.append(mat)
     if missing and n_read:
         warnings.append(f"{len(missing)} material(s) not defined in the MTL: "
-                        + ", ".join(repr(n) for n in missing[:5]))
+                        + ", ".join(quote_ref(n, 40) for n in missing[:5]))
     elif obj.material_names and not obj.mtllibs:
         warnings.append("usemtl without any mtllib: fallback colour")
 
@@ -487,9 +571,9 @@ def _check_stl(path: Path, data: bytes) -> None:
     raise ShapeError("unreadable", path, "neither binary nor ASCII STL")
 
 
-def _material_from_trimesh(mat, name: str, cfg: IngestConfig) -> tuple[np.ndarray,
-                                                                         np.ndarray | None]:
-    """trimesh material -> (kd (3,) float32, texture or None). PBR: texture x factor."""
+def _material_from_trimesh(mat, name: str, cfg: IngestConfig):
+    """trimesh material -> (kd (3,) float32, lazily opened PIL image or None, factor (3,) or
+    None). PBR: the texture is multiplied by the factor at lookup time."""
     from trimesh.visual.material import PBRMaterial, SimpleMaterial
 
     kd, img, multiply = None, None, False
@@ -507,12 +591,7 @@ def _material_from_trimesh(mat, name: str, cfg: IngestConfig) -> tuple[np.ndarra
     # glTF's default base colour factor is white; a texture-only SimpleMaterial is too
     kd = _kd(np.clip(kd, 0.0, 1.0) if kd is not None else None, (1.0, 1.0, 1.0)
              if multiply or img is not None else cfg.fallback_color)
-    tex = None
-    if img is not None:
-        tex = image_to_array(img, cfg.max_texture_side)
-        if multiply:
-            tex = tex * kd[None, None, :]
-    return kd, tex
+    return kd, img, (kd.copy() if multiply and img is not None else None)
 
 
 def _unit_colors(colors) -> np.ndarray:
@@ -547,7 +626,7 @@ def _read_trimesh(path: Path, data: bytes, assets: AssetResolver, cfg: IngestCon
     except ShapeError:
         raise
     except Exception as exc:  # the format libraries raise anything on bad bytes
-        raise ShapeError("unreadable", path, f"{type(exc).__name__}: {exc}"[:300]) from None
+        raise ShapeError("unreadable", path, safe_message(exc)) from None
     geoms = [(g, m) for g, m in geoms if len(g.faces)]
     if not geoms:
         n = sum(len(getattr(g, "vertices", ())) for g in scene.geometry.values())
@@ -572,11 +651,12 @@ def _read_trimesh(path: Path, data: bytes, assets: AssetResolver, cfg: IngestCon
         face_m = np.full(len(f), mid, np.int64)
         if kind == "texture":
             try:
-                kd, tex = _material_from_trimesh(vis.material, f"geometry{gi}", cfg)
+                kd, img, factor = _material_from_trimesh(vis.material, f"geometry{gi}", cfg)
             except Exception as exc:
-                warnings.append(f"material of geometry {gi} unusable: {exc}")
-                kd, tex = _kd(None, cfg.fallback_color), None
-            materials.append(Material(f"geometry{gi}", kd, tex))
+                warnings.append(f"material of geometry {gi} unusable: {safe_message(exc)}")
+                kd, img, factor = _kd(None, cfg.fallback_color), None, None
+            materials.append(Material(f"geometry{gi}", kd, texture_factor=factor,
+                                      texture_source=img))
             uv = getattr(vis, "uv", None)
             if uv is not None and len(uv) == len(v):
                 uv_c = np.asarray(uv, dtype=np.float32)[f]
@@ -692,12 +772,197 @@ def normalise_transform(vertices: np.ndarray, half_extent: float = 0.95,
     return t
 
 
+# ---------------------------------------------------------------- counting before reading
+
+def _count_records(buf, key: str) -> int:
+    """Lines of `buf` (bytes or str) starting with `key` then a blank: a cheap lower bound on
+    the records the parser will read (no allocation; leading blanks are not counted)."""
+    if isinstance(buf, bytes):
+        k = key.encode()
+        nl, sp, tab = b"\n", b" ", b"\t"
+    else:
+        k, nl, sp, tab = key, "\n", " ", "\t"
+    n = buf.count(nl + k + sp) + buf.count(nl + k + tab)
+    return n + (buf.startswith(k + sp) or buf.startswith(k + tab))
+
+
+_WIDE_BOMS = (b"\xff\xfe", b"\xfe\xff", b"\x00\x00\xfe\xff")
+
+
+def _text_for_counting(data: bytes):
+    """UTF-16/32 text must be decoded before its records can be counted; others are not."""
+    if data.startswith(_WIDE_BOMS):
+        try:
+            return decode_text(data)
+        except ObjSyntaxError:
+            return data
+    return data
+
+
+def _gltf_json(data: bytes, suffix: str) -> dict | None:
+    """The JSON of a GLB (first chunk) or glTF file, or None when it does not parse."""
+    try:
+        if suffix == ".glb":
+            if len(data) < 20 or data[:4] != b"glTF":
+                return None
+            clen, ctype = struct.unpack_from("<II", data, 12)
+            if ctype != 0x4E4F534A:  # 'JSON'
+                return None
+            raw = data[20:20 + clen]
+        else:
+            raw = data
+        tree = json.loads(raw.decode("utf-8-sig"))
+    except (ValueError, struct.error, UnicodeDecodeError, RecursionError):
+        return None
+    return tree if isinstance(tree, dict) else None
+
+
+def _gltf_counts(tree: dict) -> tuple[int | None, int | None]:
+    """(vertices, triangles) a glTF scene instantiates: accessor counts of each mesh times
+    the nodes of the default scene that instance it (as trimesh builds the scene graph)."""
+    try:
+        accessors = tree.get("accessors") or []
+
+        def count(i) -> int:
+            c = accessors[i].get("count", 0) if isinstance(i, int) and 0 <= i < len(accessors) \
+                else 0
+            return c if isinstance(c, int) and c > 0 else 0
+
+        per_mesh = []
+        for mesh in tree.get("meshes") or []:
+            nv = nf = 0
+            for prim in (mesh or {}).get("primitives") or []:
+                v = count((prim.get("attributes") or {}).get("POSITION"))
+                n = count(prim["indices"]) if "indices" in prim else v
+                mode = prim.get("mode", 4)
+                nv += v
+                nf += n // 3 if mode == 4 else max(n - 2, 0) if mode in (5, 6) else 0
+            per_mesh.append((nv, nf))
+        nodes = tree.get("nodes") or []
+        scenes = tree.get("scenes")
+        uses = [0] * len(per_mesh)
+        if scenes:
+            idx = tree.get("scene", 0)
+            idx = idx if isinstance(idx, int) and 0 <= idx < len(scenes) else 0
+            stack = list((scenes[idx] or {}).get("nodes") or [])
+            seen: set[int] = set()
+            while stack:
+                n = stack.pop()
+                if not isinstance(n, int) or not 0 <= n < len(nodes) or n in seen:
+                    continue
+                seen.add(n)
+                node = nodes[n] or {}
+                stack.extend(node.get("children") or [])
+                m = node.get("mesh")
+                if isinstance(m, int) and 0 <= m < len(uses):
+                    uses[m] += 1
+        else:  # no scene: every mesh once
+            uses = [1] * len(per_mesh)
+        return (sum(u * v for u, (v, _) in zip(uses, per_mesh)),
+                sum(u * f for u, (_, f) in zip(uses, per_mesh)))
+    except (AttributeError, TypeError, KeyError, IndexError, ValueError):
+        return None, None
+
+
+def _ply_counts(data: bytes) -> tuple[int | None, int | None]:
+    """(vertices, polygons) from a PLY header's `element` lines."""
+    if not data.startswith(b"ply"):
+        return None, None
+    end = data.find(b"end_header", 0, 1 << 16)
+    nv = nf = None
+    for line in data[:end if end >= 0 else 1 << 16].splitlines():
+        t = line.split()
+        if len(t) >= 3 and t[0] == b"element":
+            try:
+                n = int(t[2])
+            except ValueError:
+                continue
+            if t[1] == b"vertex":
+                nv = n
+            elif t[1] == b"face":
+                nf = n
+    return nv, nf
+
+
+def _off_counts(data: bytes) -> tuple[int | None, int | None]:
+    """(vertices, polygons) from an OFF header (the first numbers after the keyword)."""
+    head = _text_for_counting(data[:4096])
+    if isinstance(head, bytes):
+        head = head.decode("latin-1")
+    toks = re.sub(r"#[^\n]*", " ", head).split()
+    if len(toks) < 3 or not re.match(r"^(ST)?(C)?(N)?(4)?(n)?OFF$", toks[0]):
+        return None, None
+    try:
+        return int(toks[1]), int(toks[2])
+    except ValueError:
+        return None, None
+
+
+def _stl_counts(data: bytes) -> tuple[int | None, int | None]:
+    if len(data) >= 84:
+        n = int.from_bytes(data[80:84], "little")
+        if len(data) == 84 + 50 * n:
+            return 3 * n, n
+    if data[:512].lstrip().lower().startswith(b"solid"):
+        n = data.count(b"endfacet") + data.count(b"ENDFACET")
+        return 3 * n, n
+    return None, None
+
+
+def count_elements(path: Path, data: bytes, suffix: str,
+                   gltf: dict | None = None) -> tuple[int | None, int | None]:
+    """(vertices, faces) a mesh file holds, counted from its headers or record prefixes before
+    anything is parsed or allocated (None: unknown). Lower bounds of what the readers build
+    (OBJ: `v` / `f` records; PLY, OFF: header counts, polygons as one face each; STL: header
+    or facets; glTF/GLB: accessor counts summed over the scene's node instances; `gltf`: its
+    JSON when already parsed)."""
+    if suffix == ".obj":
+        buf = _text_for_counting(data)
+        return _count_records(buf, "v"), _count_records(buf, "f")
+    if suffix == ".ply":
+        return _ply_counts(data)
+    if suffix == ".off":
+        return _off_counts(data)
+    if suffix == ".stl":
+        return _stl_counts(data)
+    if suffix in (".glb", ".gltf"):
+        tree = gltf if gltf is not None else _gltf_json(data, suffix)
+        return _gltf_counts(tree) if tree is not None else (None, None)
+    return None, None
+
+
+def _check_limits(path: Path, nv: int | None, nf: int | None, limits: IngestLimits,
+                  how: str) -> None:
+    if nf is not None and nf > limits.max_faces:
+        raise ShapeError("too_large", path, f"{nf} faces > {limits.max_faces} ({how})")
+    if nv is not None and nv > limits.max_vertices:
+        raise ShapeError("too_large", path, f"{nv} vertices > {limits.max_vertices} ({how})")
+
+
+def _check_gltf_buffers(path: Path, tree: dict, assets: AssetResolver) -> None:
+    """A glTF buffer URI that would be refused -> ShapeError('refused'); it is never opened.
+    (A missing buffer is left to the reader: `unreadable`.)"""
+    from urllib.parse import unquote
+
+    buffers = tree.get("buffers")
+    for i, b in enumerate(buffers if isinstance(buffers, list) else []):
+        uri = b.get("uri") if isinstance(b, dict) else None
+        if not isinstance(uri, str) or uri.startswith("data:"):
+            continue
+        found = assets.resolve(unquote(uri), path.parent, "buffer", quiet=True)
+        if found is None and assets.refused:
+            raise ShapeError("refused", path, f"buffer {i} URI {quote_ref(uri)} lies outside the "
+                             f"model folder or is an absolute path; not opened")
+
+
 def load_shape(path: str | Path, *, limits: IngestLimits | None = None,
                config: IngestConfig | None = None) -> Shape:
     """Read, clean and normalise one mesh file (OBJ, GLB, GLTF, PLY, OFF, STL).
 
-    Raises ShapeError (missing_mesh, unreadable, unsupported, empty, no_faces, non_finite,
-    degenerate, too_large) for bad input, never another exception type.
+    Raises ShapeError (missing_mesh, not_a_file, unreadable, unsupported, empty, no_faces,
+    non_finite, degenerate, too_large, refused) for bad input, never another exception type.
+    Only regular files are opened (a FIFO or /dev/zero behind the name: `not_a_file`), and
+    face / vertex counts are checked against `limits` before the mesh is parsed.
     """
     limits = limits or IngestLimits()
     cfg = config or IngestConfig()
@@ -708,8 +973,10 @@ def load_shape(path: str | Path, *, limits: IngestLimits | None = None,
         raise ShapeError("missing_mesh", path, "no such file") from None
     except OSError as exc:
         raise ShapeError("unreadable", path, str(exc)) from None
-    if path.is_dir():
+    if stat.S_ISDIR(st.st_mode):
         raise ShapeError("missing_mesh", path, "a folder, not a mesh file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ShapeError("not_a_file", path, f"a {file_kind(st.st_mode)}, not a regular file")
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise ShapeError("unsupported", path, f"extension {suffix or '(none)'!r}; expected one "
@@ -719,9 +986,12 @@ def load_shape(path: str | Path, *, limits: IngestLimits | None = None,
     if st.st_size > limits.max_bytes:
         raise ShapeError("too_large", path, f"{st.st_size} bytes > {limits.max_bytes}")
     try:
-        data = path.read_bytes()
+        data = read_regular(path, limits.max_bytes)
+    except NotRegularFile as exc:  # swapped since the stat
+        raise ShapeError("not_a_file", path, exc.strerror) from None
     except OSError as exc:
-        raise ShapeError("unreadable", path, str(exc)) from None
+        raise ShapeError("too_large" if exc.errno == errno.EFBIG else "unreadable", path,
+                         exc.strerror or str(exc)) from None
 
     try:
         return _build(path, data, suffix, limits, cfg)
@@ -729,31 +999,51 @@ def load_shape(path: str | Path, *, limits: IngestLimits | None = None,
         raise
     except (MemoryError, ValueError, IndexError, TypeError, OverflowError, KeyError) as exc:
         # a corner of a format the readers did not anticipate: still a bad input, not a crash
-        raise ShapeError("unreadable", path, f"{type(exc).__name__}: {exc}"[:300]) from None
+        raise ShapeError("unreadable", path, safe_message(exc)) from None
 
 
 def _build(path: Path, data: bytes, suffix: str, limits: IngestLimits,
            cfg: IngestConfig) -> Shape:
     warnings: list[str] = []
     assets = AssetResolver(path, warnings, limits.max_bytes)
+    tree = _gltf_json(data, suffix) if suffix in (".glb", ".gltf") else None
+    _check_limits(path, *count_elements(path, data, suffix, tree), limits,
+                  "counted before reading")
+    if tree is not None:
+        _check_gltf_buffers(path, tree, assets)
     reader = {".obj": _read_obj, ".off": _read_off}.get(suffix, _read_trimesh)
     raw = reader(path, data, assets, cfg, warnings)
     if len(raw.faces) > limits.max_faces:
         raise ShapeError("too_large", path, f"{len(raw.faces)} faces > {limits.max_faces}")
+    if len(raw.vertices) > limits.max_vertices:
+        raise ShapeError("too_large", path,
+                         f"{len(raw.vertices)} vertices > {limits.max_vertices}")
 
     clean = clean_mesh(raw.vertices, raw.faces, degenerate_area=cfg.degenerate_area, path=path)
     transform = normalise_transform(clean.vertices, cfg.half_extent, path)
     vertices = clean.vertices @ transform[:3, :3].T + transform[:3, 3]
     keep = clean.face_index
     used_mats, fm = np.unique(raw.face_materials[keep], return_inverse=True)
+    fm = fm.reshape(-1).astype(np.int64)
+    materials = [raw.materials[i] for i in used_mats]
+    corner_uvs = None if raw.corner_uvs is None else raw.corner_uvs[keep]
+    # textures are decoded (uint8, within the budget) only for materials whose kept faces
+    # have UVs: the only ones color_at can look up
+    looked_up = set()
+    if corner_uvs is not None:
+        looked_up = set(np.unique(fm[np.isfinite(corner_uvs).all(axis=2).any(axis=1)]).tolist())
+    decode_textures([m for i, m in enumerate(materials) if i in looked_up], assets, cfg,
+                    warnings)
+    for m in raw.materials:
+        m.texture_source = None  # never decoded, never pickled
     return Shape(
         path=path,
         vertices=vertices,
         faces=clean.faces,
         transform=transform,
-        face_materials=fm.reshape(-1).astype(np.int64),
-        materials=[raw.materials[i] for i in used_mats],
-        corner_uvs=None if raw.corner_uvs is None else raw.corner_uvs[keep],
+        face_materials=fm,
+        materials=materials,
+        corner_uvs=corner_uvs,
         corner_colors=None if raw.corner_colors is None else raw.corner_colors[keep],
         source_files=[path.absolute(), *[p for p in assets.read if p != path.absolute()]],
         warnings=warnings,

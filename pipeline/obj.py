@@ -8,6 +8,8 @@ One regex pass classifies the records; numbers are parsed in bulk with numpy, so
 few C-level passes over the text rather than a Python loop per vertex or face.
 
 Malformed content raises `ObjSyntaxError` (a ValueError); the caller names the file.
+Messages never quote the file's bytes: they give a record number or byte offset and what
+was expected (a file may be anything a symlink points at).
 """
 from __future__ import annotations
 
@@ -20,6 +22,14 @@ import numpy as np
 
 class ObjSyntaxError(ValueError):
     """The text is not a well-formed OBJ / MTL file."""
+
+
+def quote_ref(name: str, limit: int = 80) -> str:
+    """A name or file reference written in a mesh file, quoted for a message: non-printable
+    characters escaped, at most `limit` characters."""
+    name = str(name)
+    short = name if len(name) <= limit else name[:limit] + "..."
+    return repr("".join(c if c.isprintable() else "?" for c in short))
 
 
 # keyword at the start of a line (after blanks), then the body up to a comment or line end
@@ -47,7 +57,7 @@ def decode_text(data: bytes) -> str:
             try:
                 text = data.decode(codec)
             except UnicodeDecodeError as exc:
-                raise ObjSyntaxError(f"bad {codec} text: {exc}") from None
+                raise ObjSyntaxError(f"bad {codec} text at byte {exc.start}") from None
             if "\x00" in text:
                 raise ObjSyntaxError(f"NUL characters in {codec} text")
             return text
@@ -86,13 +96,28 @@ def _tokenise(text: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]
     return tokens, rows.astype(np.int64), starts, raw
 
 
+def _first_bad(tokens: list[str], dtype) -> int:
+    """Index of the first token numpy cannot convert to dtype (bisection, vectorised)."""
+    lo, hi = 0, len(tokens)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        try:
+            np.array(tokens[lo:mid], dtype=dtype)
+            lo = mid
+        except (ValueError, OverflowError):
+            hi = mid
+    return lo
+
+
 def _numeric_rows(bodies: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Record bodies (R,) object -> (values (T,) float64, row starts (R,), counts (R,))."""
     tokens, rows, _, _ = _tokenise("\n".join(bodies))
     try:
         values = np.array(tokens, dtype=np.float64)
-    except ValueError as exc:
-        raise ObjSyntaxError(f"bad number in a '{what}' record: {exc}") from None
+    except ValueError:
+        row = int(rows[_first_bad(tokens, np.float64)]) + 1
+        raise ObjSyntaxError(f"bad number in '{what}' record #{row} (not a decimal number)") \
+            from None
     counts = np.bincount(rows, minlength=len(bodies)).astype(np.int64)
     return values, np.cumsum(counts) - counts, counts
 
@@ -186,8 +211,11 @@ def parse_obj(text: str) -> ObjData:
         raise ObjSyntaxError("a face corner has more than three '/'-separated fields")
     try:
         nums = np.array(ftext.replace("/", " ").split(), dtype=np.int64)
-    except ValueError as exc:
-        raise ObjSyntaxError(f"bad index in an 'f' record: {exc}") from None
+    except (ValueError, OverflowError):
+        bad = _first_bad(ftext.replace("/", " ").split(), np.int64)
+        tok = int(np.searchsorted(np.cumsum(fields), bad, side="right"))
+        row = int(rows[min(tok, len(rows) - 1)]) + 1 if len(rows) else 1
+        raise ObjSyntaxError(f"bad index in 'f' record #{row} (not an integer)") from None
     if len(nums) != fields.sum():
         raise ObjSyntaxError("malformed face corner")
     off = np.cumsum(fields) - fields
@@ -305,7 +333,7 @@ def parse_mtl(text: str) -> tuple[dict[str, MtlMaterial], list[str]]:
     mats: dict[str, MtlMaterial] = {}
     warnings: list[str] = []
     cur: MtlMaterial | None = None
-    for line in text.splitlines():  # MTL files are a few dozen lines
+    for lineno, line in enumerate(text.splitlines(), 1):  # MTL files are a few dozen lines
         line = _COMMENT.sub("", line).strip()
         if not line:
             continue
@@ -326,9 +354,11 @@ def parse_mtl(text: str) -> tuple[dict[str, MtlMaterial], list[str]]:
                 if len(nums) == 3 and all(np.isfinite(nums)):
                     cur.kd = tuple(float(np.clip(v, 0.0, 1.0)) for v in nums)
                 else:
-                    warnings.append(f"material {cur.name!r}: bad Kd {rest!r} ignored")
+                    warnings.append(f"material {quote_ref(cur.name)}: bad Kd on line {lineno} "
+                                    f"ignored (not 1 or 3 finite numbers)")
             else:
-                warnings.append(f"material {cur.name!r}: unsupported Kd {rest!r} ignored")
+                warnings.append(f"material {quote_ref(cur.name)}: unsupported Kd on line "
+                                f"{lineno} ignored (not numbers)")
         elif key == "map_kd":
             ref, opts = parse_map_statement(rest)
             if ref:
@@ -337,11 +367,18 @@ def parse_mtl(text: str) -> tuple[dict[str, MtlMaterial], list[str]]:
                 if opt in opts and opts[opt]:
                     vals = [float(v) for v in opts[opt]]
                     default = getattr(cur, attr)
+                    if not np.isfinite(vals).all():  # nan, inf, 1e400
+                        warnings.append(f"material {quote_ref(cur.name)}: map_Kd {opt} on line "
+                                        f"{lineno} is not finite; default {default} used")
+                        continue
                     setattr(cur, attr, (vals[0], vals[1] if len(vals) > 1 else default[1]))
-        elif key == "d" and rest.split() and _is_number(rest.split()[0]):
-            cur.opacity = float(rest.split()[0])
-        elif key == "tr" and rest.split() and _is_number(rest.split()[0]):
-            cur.opacity = 1.0 - float(rest.split()[0])
+        elif key in ("d", "tr") and rest.split() and _is_number(rest.split()[0]):
+            val = float(rest.split()[0])
+            if np.isfinite(val):
+                cur.opacity = val if key == "d" else 1.0 - val
+            else:
+                warnings.append(f"material {quote_ref(cur.name)}: {parts[0]} on line {lineno} is "
+                                f"not finite; ignored")
         elif key == "map_d":
             ref, _ = parse_map_statement(rest)
             cur.map_d = ref or None
@@ -383,7 +420,8 @@ def parse_off(text: str) -> OffData:
     head = lines[0].split()
     m = _OFF_HEADER.match(head[0]) if head else None
     if m is None:
-        raise ObjSyntaxError(f"not an OFF file (header {head[0][:20]!r})" if head else "no header")
+        kind = "binary" if any(not c.isprintable() for c in head[0]) else "text"
+        raise ObjSyntaxError(f"not an OFF file (bad header at byte 0, {kind})")
     if m.group(4) or m.group(5) or (len(head) > 1 and head[1].upper() == "BINARY"):
         raise ObjSyntaxError("only 3D text OFF is supported")
     counts_tok = head[1:] if len(head) > 1 else (lines[1].split() if len(lines) > 1 else [])

@@ -8,17 +8,30 @@ Layouts recognised while walking the tree (os.scandir, one visit per folder):
   unique within the synset.
 Every sub-folder of an 8-digit synset folder is a model folder, so one without its mesh still
 yields a record (path None) that fails later with reason `missing_mesh` (see `load_record`).
+
+Symlinks: real paths are resolved, and an entry (file or folder) whose real path lies outside
+the root yields a record that fails with reason `outside_source`; nothing behind it is listed,
+stat'ed or opened. `follow_symlinks=True` lifts that (pseudo file systems such as /proc are
+still never walked). A mesh name that is not a regular file (a FIFO, a link to /dev/zero)
+yields a record that fails with `not_a_file`. Such refused records have `path` None, so no
+later step opens or hashes them; `problem` holds the reason.
 """
 from __future__ import annotations
 
 import csv
+import io
+import logging
 import os
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import ShapeError
 from pipeline.ingest import MESH_SUFFIXES, IngestConfig, IngestLimits, Shape, load_shape
+from pipeline.store import NotRegularFile, file_kind, read_regular
+
+log = logging.getLogger(__name__)
 
 #: ShapeNetCore v2's 55 categories: synset id -> short name.
 SYNSETS: dict[str, str] = {
@@ -89,6 +102,9 @@ class ShapeRecord:
     split: str | None            # train / val / test from the split CSV, if given
     root: Path                   # the tree discover() walked
     folder: Path | None = None   # the model folder (v1/v2 layouts)
+    problem: str | None = None   # why discovery refused it (outside_source, not_a_file)
+    problem_path: Path | None = None  # the refused entry (path is None then)
+    follow_symlinks: bool = False     # discover(follow_symlinks=...): load_record re-checks
 
     @property
     def key(self) -> str:
@@ -99,46 +115,108 @@ class ShapeRecord:
         return {"synset": self.synset, "synset_name": self.synset_name,
                 "model_id": self.model_id, "path": None if self.path is None else str(self.path),
                 "split": self.split, "root": str(self.root),
-                "folder": None if self.folder is None else str(self.folder)}
+                "folder": None if self.folder is None else str(self.folder),
+                "problem": self.problem,
+                "problem_path": None if self.problem_path is None else str(self.problem_path),
+                "follow_symlinks": self.follow_symlinks}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ShapeRecord":
         return cls(d["synset"], d["synset_name"], d["model_id"],
                    None if d.get("path") is None else Path(d["path"]), d.get("split"),
-                   Path(d["root"]), None if d.get("folder") is None else Path(d["folder"]))
+                   Path(d["root"]), None if d.get("folder") is None else Path(d["folder"]),
+                   d.get("problem"),
+                   None if d.get("problem_path") is None else Path(d["problem_path"]),
+                   bool(d.get("follow_symlinks", False)))
 
 
 def _is_mesh(name: str) -> bool:
     return name.lower().endswith(MESH_SUFFIXES) and not name.startswith(".")
 
 
+def _exists(p: Path) -> bool:
+    """Whether a name exists at all (a dangling link counts); never raises."""
+    try:
+        os.lstat(p)
+        return True
+    except OSError:
+        return False
+
+
+def _is_dir(p: Path) -> bool:
+    try:
+        return stat.S_ISDIR(os.stat(p).st_mode)
+    except OSError:
+        return False
+
+
 def _model_mesh(folder: Path) -> Path | None:
-    """The mesh of a ShapeNet model folder: v2, then v1, then any single-folder fallback."""
+    """The mesh of a ShapeNet model folder: v2, then v1, then any single-folder fallback.
+
+    Any non-folder entry of the canonical names counts (a FIFO there must fail `not_a_file`,
+    not `missing_mesh`); in the fallback, regular files win over special ones."""
     for rel in ("models/model_normalized.obj", "model.obj"):
         p = folder / rel
-        if p.is_file():
+        if _exists(p) and not _is_dir(p):
             return p
     for sub in (folder / "models", folder):
-        if sub.is_dir():
-            meshes = sorted(e.name for e in os.scandir(sub) if e.is_file() and _is_mesh(e.name))
-            if meshes:
-                return sub / meshes[0]
+        if not _is_dir(sub):
+            continue
+        regular, special = [], []
+        try:
+            with os.scandir(sub) as it:
+                for e in it:
+                    if not _is_mesh(e.name):
+                        continue
+                    try:
+                        if e.is_file():
+                            regular.append(e.name)
+                        elif not e.is_dir():
+                            special.append(e.name)
+                    except OSError:
+                        special.append(e.name)
+        except OSError:
+            continue
+        meshes = sorted(regular) or sorted(special)
+        if meshes:
+            return sub / meshes[0]
     return None
 
 
 def _looks_like_model(folder: Path) -> bool:
     """A v2 or v1 model folder outside an 8-digit synset folder (which needs no such test)."""
-    return (folder / "models" / "model_normalized.obj").is_file() or \
-        (folder / "model.obj").is_file()
+    return any(_exists(folder / rel) and not _is_dir(folder / rel)
+               for rel in ("models/model_normalized.obj", "model.obj"))
 
 
-def _walk(root: Path):
-    """Yield ('model', synset, model_folder) and ('file', synset, path) items.
+#: never walked, even with follow_symlinks=True
+_PSEUDO_FS = ("/proc", "/sys", "/dev")
+
+
+def _within(real: str, top: str) -> bool:
+    return real == top or real.startswith(top.rstrip(os.sep) + os.sep)
+
+
+def _escapes(p: Path, root_real: str, follow: bool) -> bool:
+    """Whether `p` must not be used: its real path is outside the root (unless `follow`), or
+    inside a pseudo file system (always, unless the root itself is there)."""
+    real = os.path.realpath(p)
+    if any(_within(real, fs) and not _within(root_real, fs) for fs in _PSEUDO_FS):
+        return True
+    return not follow and not _within(real, root_real)
+
+
+def _walk(root: Path, follow_symlinks: bool = False):
+    """Yield ('model', synset, model_folder), ('file', synset, path) and
+    ('outside', synset, entry) items.
 
     The synset of a model folder is its parent's name when that is an 8-digit id, else the
     parent's path relative to the root; plain files get their folder's relative path. Each
-    folder is listed once (symlink loops are skipped); hidden entries are ignored.
+    folder is listed once (symlink loops are skipped); hidden entries are ignored. An entry
+    that is a symlink whose real path is outside the root is yielded as 'outside' and not
+    looked into, unless follow_symlinks.
     """
+    root_real = os.path.realpath(root)
     seen: set[tuple[int, int]] = set()
     top = root.name if _SYNSET_ID.match(root.name) else ""
     stack = [(root, top)]
@@ -149,18 +227,24 @@ def _walk(root: Path):
             if (st.st_dev, st.st_ino) in seen:
                 continue
             seen.add((st.st_dev, st.st_ino))
-            entries = sorted(os.scandir(folder), key=lambda e: e.name)
+            with os.scandir(folder) as it:
+                entries = sorted(it, key=lambda e: e.name)
         except OSError:
             continue
         synset_folder = bool(_SYNSET_ID.match(folder.name))
         for e in entries:
             if e.name.startswith("."):
                 continue
+            p = Path(e.path)
             try:
+                link = e.is_symlink()
+                if link and _escapes(p, root_real, follow_symlinks):
+                    if _is_mesh(e.name) or _is_dir(p):
+                        yield ("outside", folder.name if synset_folder else rel, p)
+                    continue
                 is_dir = e.is_dir()
             except OSError:
                 continue
-            p = Path(e.path)
             if is_dir and (synset_folder or _looks_like_model(p)):
                 yield ("model", folder.name if synset_folder else rel, p)
             elif is_dir:
@@ -169,63 +253,120 @@ def _walk(root: Path):
                 yield ("file", rel, p)
 
 
+def _refusal(p: Path | None, root_real: str, follow: bool) -> tuple[str, str] | None:
+    """(reason, detail) when the mesh path `p` must not be opened, else None."""
+    if p is None:
+        return None
+    try:
+        if _escapes(p, root_real, follow):
+            return "outside_source", "its real path lies outside the source tree (a symlink)"
+        st = os.stat(p)
+    except FileNotFoundError:
+        return None  # load_shape says missing_mesh
+    except OSError as exc:
+        return "not_a_file", exc.strerror or "cannot stat"
+    if not stat.S_ISREG(st.st_mode):
+        return "not_a_file", f"a {file_kind(st.st_mode)}, not a regular file"
+    return None
+
+
 def read_split_csv(path: str | Path) -> dict[tuple[str, str], str]:
-    """Split CSV (id, synsetId, subSynsetId, modelId, split) -> {(synset, model_id): split}."""
+    """Split CSV (id, synsetId, subSynsetId, modelId, split) -> {(synset, model_id): split}.
+
+    Raises ValueError naming the file and the problem, never quoting its contents (it may be
+    any file, /etc/passwd included). Regular files only: a FIFO or device is refused unread.
+    """
     path = Path(path)
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        reader = csv.DictReader(fh)
+    try:
+        data = read_regular(path, 1 << 30)
+    except NotRegularFile as exc:
+        raise ValueError(f"{path}: split CSV is {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a split CSV (not UTF-8 text: bad byte at offset "
+                         f"{exc.start})") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
         cols = {c.strip(): c for c in reader.fieldnames or []}
         for need in ("synsetId", "modelId", "split"):
             if need not in cols:
-                raise ValueError(f"{path}: split CSV lacks column {need!r} (has {list(cols)})")
+                raise ValueError(f"{path}: not a split CSV: its header (line 1, "
+                                 f"{len(cols)} column(s)) has no {need!r} column; need "
+                                 f"synsetId, modelId and split")
         out = {}
         for row in reader:
-            syn = str(row[cols["synsetId"]]).strip()
+            syn = str(row[cols["synsetId"]] or "").strip()
             syn = syn.zfill(8) if syn.isdigit() else syn
-            out[(syn, str(row[cols["modelId"]]).strip())] = str(row[cols["split"]]).strip()
+            out[(syn, str(row[cols["modelId"]] or "").strip())] = \
+                str(row[cols["split"]] or "").strip()
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a split CSV (line {reader.line_num}: {exc})") from None
     return out
 
 
 def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None,
-             split: str | None = None, limit: int | None = None) -> list[ShapeRecord]:
+             split: str | None = None, limit: int | None = None, *,
+             follow_symlinks: bool = False) -> list[ShapeRecord]:
     """Walk a source tree -> records sorted by (synset, model_id).
 
     synsets: ids or names (str or iterable); unknown names match folder names. split_csv +
     split: keep that split only and set record.split (split_csv alone just labels records).
-    limit applies after filtering.
+    limit applies after filtering. follow_symlinks: walk and read through symlinks whose
+    real path is outside `root` (default: such entries become records failing with
+    `outside_source`, nothing behind them is read).
     """
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"{root}: not a folder")
     if split is not None and split_csv is None:
         raise ValueError("split needs split_csv")
+    root_real = os.path.realpath(root)
 
-    raw: list[tuple[str, str, str, Path | None, Path | None]] = []
+    # (synset, stem, sort key, mesh path, model folder, (reason, detail, entry) or None)
+    raw: list[tuple] = []
+
+    def add(synset, stem, p, mesh, folder):
+        bad = _refusal(mesh, root_real, follow_symlinks)
+        if bad is not None:
+            raw.append((synset, stem, str(p), None, folder, (*bad, mesh)))
+        else:
+            raw.append((synset, stem, str(p), mesh, folder, None))
+
     if _looks_like_model(root):  # the root is itself one model folder
         syn = root.parent.name if _SYNSET_ID.match(root.parent.name) else ""
-        raw.append((syn, root.name, str(root), _model_mesh(root), root))
+        add(syn, root.name, root, _model_mesh(root), root)
     else:
-        for kind, synset, p in _walk(root):
+        for kind, synset, p in _walk(root, follow_symlinks):
             if kind == "model":
-                raw.append((synset, p.name, str(p), _model_mesh(p), p))
-            else:
-                raw.append((synset, p.stem, str(p), p, None))
+                add(synset, p.name, p, _model_mesh(p), p)
+            elif kind == "file":
+                add(synset, p.stem, p, p, None)
+            else:  # a symlink out of the tree: refused unread
+                log.warning("%s: symlink to outside the source tree refused "
+                            "(follow_symlinks=False)", p)
+                stem = p.stem if _is_mesh(p.name) else p.name
+                raw.append((synset, stem, str(p), None, None,
+                            ("outside_source", "a symlink to outside the source tree", p)))
 
     # safe, unique ids within each synset; sorted first so the suffixes are deterministic
     raw.sort(key=lambda r: (r[0], r[2]))
     taken: set[tuple[str, str]] = set()
     records: list[ShapeRecord] = []
-    for synset, stem, _, path, folder in raw:
+    for synset, stem, _, path, folder, bad in raw:
         mid = safe_id(stem)
-        if (synset, mid) in taken and path is not None:
-            alt = safe_id(f"{stem}-{path.suffix.lstrip('.').lower()}")
+        named = path if path is not None else (bad[2] if bad and folder is None else None)
+        if (synset, mid) in taken and named is not None and named.suffix:
+            alt = safe_id(f"{stem}-{named.suffix.lstrip('.').lower()}")
             mid = alt if (synset, alt) not in taken else mid
         base, n = mid, 2
         while (synset, mid) in taken:
             mid, n = f"{base}-{n}", n + 1
         taken.add((synset, mid))
         name = SYNSETS.get(synset, synset.rsplit("/", 1)[-1])
-        records.append(ShapeRecord(synset, name, mid, path, None, root, folder))
+        problem, ppath = (bad[0], bad[2]) if bad else (None, None)
+        records.append(ShapeRecord(synset, name, mid, path, None, root, folder, problem, ppath,
+                                   follow_symlinks))
 
     if split_csv is not None:
         table = read_split_csv(split_csv)
@@ -249,13 +390,27 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
 
 
 def _with_split(r: ShapeRecord, split: str | None) -> ShapeRecord:
-    return ShapeRecord(r.synset, r.synset_name, r.model_id, r.path, split, r.root, r.folder)
+    return ShapeRecord(r.synset, r.synset_name, r.model_id, r.path, split, r.root, r.folder,
+                       r.problem, r.problem_path, r.follow_symlinks)
+
+
+_PROBLEM_DETAIL = {"outside_source": "its real path lies outside the source tree (a symlink); "
+                                     "discover with follow_symlinks=True to allow it",
+                   "not_a_file": "not a regular file (FIFO, device, socket, ...); never opened"}
 
 
 def load_record(record: ShapeRecord, *, limits: IngestLimits | None = None,
                 config: IngestConfig | None = None) -> Shape:
-    """load_shape for a record; a model folder without its mesh -> ShapeError('missing_mesh')."""
+    """load_shape for a record; a model folder without its mesh -> ShapeError('missing_mesh');
+    a record discovery refused -> ShapeError(record.problem). The mesh path is checked again
+    (outside the root, not a regular file) in case the tree changed since discovery."""
+    if record.problem is not None:
+        where = record.problem_path or record.folder or record.root / record.key
+        raise ShapeError(record.problem, where, _PROBLEM_DETAIL.get(record.problem, ""))
     if record.path is None:
         folder = record.folder or record.root / record.key
         raise ShapeError("missing_mesh", folder, "model folder has no mesh file")
+    bad = _refusal(record.path, os.path.realpath(record.root), record.follow_symlinks)
+    if bad is not None:
+        raise ShapeError(bad[0], record.path, bad[1])
     return load_shape(record.path, limits=limits, config=config)

@@ -113,7 +113,7 @@ def test_discovery_records_fifo_as_not_a_file(tmp_path):
     fifo = root / "02691156" / "fifo" / "models" / "model_normalized.obj"
     fifo.parent.mkdir(parents=True)
     os.mkfifo(fifo)
-    os.mkfifo(root / "02691156" / "loose.obj")  # plain-layout file in a synset folder: ignored
+    os.mkfifo(root / "02691156" / "loose.obj")  # a loose file beside the model folders
     plain = tmp_path / "plain"
     put(plain / "a.obj")
     os.mkfifo(plain / "b.obj")
@@ -123,6 +123,7 @@ def test_discovery_records_fifo_as_not_a_file(tmp_path):
     assert bad.problem == "not_a_file" and bad.path is None  # nothing downstream opens it
     assert ShapeRecord.from_dict(bad.to_dict()) == bad
     assert error_of(load_record, bad).reason == "not_a_file"
+    assert recs["loose"].problem == "not_a_file" and recs["loose"].path is None
     precs = {r.model_id: r for r in within(10, discover, plain)}
     assert precs["a"].problem is None and precs["b"].problem == "not_a_file"
     assert error_of(load_record, precs["b"]).reason == "not_a_file"

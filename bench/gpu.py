@@ -190,7 +190,7 @@ def _run(fn_name: str, args: tuple, limit_s: float) -> dict:
 def _compare(a: str, b: str) -> dict:
     import numpy as np
 
-    x, y = np.load(a), np.load(b)
+    x, y = np.load(a, allow_pickle=False), np.load(b, allow_pickle=False)
     ma, mb = x["mask"][:, 0, ..., 0] > 0.5, y["mask"][:, 0, ..., 0] > 0.5
     both = ma & mb
     union = (ma | mb).sum()

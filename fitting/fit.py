@@ -19,8 +19,11 @@ keep-best, which ends on the pre-solved geometry where the refinement made it wo
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
+import json
 import math
+import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +50,73 @@ from pipeline.marching import MarchingTets
 from pipeline.surface_metrics import TriangleIndex, image_metrics, surface_metrics
 
 CKPT_NAME = "checkpoint.pt"
+
+
+def shape_source_hash(shape) -> str:
+    """sha256 identity of the shape a fit (its checkpoint, its cached target views) belongs to.
+
+    The source files' sha256 (`shape.file_hashes()`, paths left out so a moved tree still
+    resumes) plus the loaded geometry and normalisation; a shape without file hashes (built in
+    memory, or its files gone) is identified by its geometry, colour and texture arrays.
+    """
+    h = hashlib.sha256(b"tetrapipe-source-v1\0")
+    hashes = None
+    fh = getattr(shape, "file_hashes", None)
+    if callable(fh):
+        try:
+            hashes = fh()
+        except OSError:         # the files went away after loading: the arrays still identify it
+            hashes = None
+    names = ["vertices", "faces", "transform"]
+    if hashes:
+        h.update(json.dumps(sorted(hashes.values())).encode())
+    else:
+        names += ["face_materials", "corner_uvs", "corner_colors"]
+
+    def arr(name, a) -> None:
+        a = np.ascontiguousarray(a)
+        h.update(f"{name}:{a.dtype.str}:{a.shape}\0".encode())
+        h.update(a.tobytes())
+
+    for name in names:
+        a = getattr(shape, name, None)
+        if a is not None:
+            arr(name, a)
+    if not hashes:
+        for i, m in enumerate(getattr(shape, "materials", None) or []):
+            for name in ("kd", "texture", "uv_scale", "uv_offset"):
+                a = getattr(m, name, None)
+                if a is not None:
+                    arr(f"material{i}.{name}", a)
+    return h.hexdigest()
+
+
+class CheckpointRefused(ValueError):
+    """A checkpoint that holds anything but tensors, numbers, strings and plain containers."""
+
+
+_CKPT_TENSORS = ("sdf", "raw_deform", "color", "gen")
+
+
+def _check_ckpt(d) -> dict:
+    """The loaded checkpoint `d` if it has the layout `_State.to_bytes` writes, else raise."""
+    if not isinstance(d, dict):
+        raise CheckpointRefused(f"checkpoint holds a {type(d).__name__}, not a dict")
+    missing = [k for k in (*_CKPT_TENSORS, "stage", "it", "lr_scale", "rollbacks", "opt",
+                           "np_rng", "meta") if k not in d]
+    if missing:
+        raise CheckpointRefused(f"checkpoint lacks {', '.join(missing)}")
+    bad = [k for k in _CKPT_TENSORS if not isinstance(d[k], torch.Tensor)]
+    bad += [k for k in ("stage", "it", "rollbacks")
+            if not isinstance(d[k], int) or isinstance(d[k], bool)]
+    bad += [k for k in ("opt", "np_rng", "meta") if not isinstance(d[k], dict)]
+    if not isinstance(d["lr_scale"], (int, float)):
+        bad.append("lr_scale")
+    if d.get("presolved") is not None and not isinstance(d["presolved"], torch.Tensor):
+        bad.append("presolved")
+    if bad:
+        raise CheckpointRefused(f"checkpoint fields of the wrong type: {', '.join(bad)}")
+    return d
 
 
 @dataclass
@@ -156,6 +226,8 @@ class _State:
         self.opt = torch.optim.Adam(groups)
 
     def to_bytes(self, meta: dict) -> bytes:
+        """torch.save of tensors, numbers, strings and plain containers only, so that
+        `from_bytes` loads it with weights_only=True (no pickled objects)."""
         buf = io.BytesIO()
         torch.save({"sdf": self.sdf.detach().cpu().clone(),
                     "raw_deform": self.raw_deform.detach().cpu().clone(),
@@ -169,8 +241,9 @@ class _State:
 
     @classmethod
     def from_bytes(cls, data: bytes, cfg: FitConfig, device=None) -> tuple["_State", dict]:
-        # CPU first: a checkpoint written on a GPU resumes anywhere
-        d = torch.load(io.BytesIO(data), weights_only=False, map_location="cpu")
+        # CPU first: a checkpoint written on a GPU resumes anywhere. weights_only: tensors,
+        # numbers, strings and plain containers, never a pickled object (it could run code)
+        d = _check_ckpt(torch.load(io.BytesIO(data), weights_only=True, map_location="cpu"))
         dev = device if device is not None else torch.device("cpu")
         st = cls(d["sdf"].to(dev).requires_grad_(d["stage"] == 1),
                  d["raw_deform"].to(dev).requires_grad_(True),
@@ -194,7 +267,7 @@ class ShapeFitter:
     """One shape, one grid, one config. `run()` returns a FitResult; resumable via workdir."""
 
     def __init__(self, shape, grid: TetGrid, config: FitConfig, workdir: str | Path | None = None,
-                 log=None):
+                 log=None, source_hash: str | None = None):
         if grid.resolution != config.resolution:
             config = FitConfig(**{**config.__dict__, "resolution": grid.resolution})
         self.shape, self.grid, self.cfg = shape, grid, config
@@ -207,6 +280,8 @@ class ShapeFitter:
         self.marcher = MarchingTets.from_grid(grid, device=self.dev)
         self.timings: dict[str, float] = {}
         self.warnings: list[str] = list(getattr(shape, "warnings", []))
+        # what the work folder's checkpoint and target views belong to (shape_source_hash)
+        self.source_hash = source_hash if source_hash is not None else shape_source_hash(shape)
         self.loss_hook = None   # tests may inject failures: f(it, loss) -> loss
         # benchmarks watch convergence: f(fitter, state) after every `monitor_every` iterations
         self.monitor = None
@@ -220,7 +295,8 @@ class ShapeFitter:
         self.renderer = Renderer(cfg.render)
         cams = sample_cameras(cfg.views, self.camera_config, seed=cfg.seed)
         self.targets: TargetViews = load_or_render_targets(
-            self.shape, cams, cfg.render, self.workdir, renderer=self.renderer)
+            self.shape, cams, cfg.render, self.workdir, renderer=self.renderer,
+            source_hash=self.source_hash)
         if self.dev.type != "cpu":     # the cached views live where the renders do
             self.targets = TargetViews(self.targets.views.to(self.dev), self.targets.cameras,
                                        [d.to(self.dev) for d in self.targets.dirs])
@@ -279,7 +355,8 @@ class ShapeFitter:
 
     # -- checkpoints
     def _ckpt_meta(self) -> dict:
-        return {"config_hash": self.cfg.hash(), "grid_hash": self.grid.hash}
+        return {"config_hash": self.cfg.hash(), "grid_hash": self.grid.hash,
+                "source_hash": self.source_hash}
 
     def _save(self, st: _State) -> None:
         if self.workdir is None:
@@ -299,11 +376,27 @@ class ShapeFitter:
             return None
         try:
             st, meta = _State.from_bytes(data, self.cfg, self.dev)
-        except Exception as exc:  # corrupt checkpoint: start over, say so
-            self.warnings.append(f"checkpoint unreadable, restarted: {exc}")
+        except (pickle.UnpicklingError, CheckpointRefused) as exc:
+            # not what _State.to_bytes writes (a pickled object, say): nothing of it was run;
+            # the fresh state's checkpoint replaces it
+            first = (str(exc).strip().splitlines() or [""])[0][:200]
+            self.warnings.append(f"checkpoint refused (not a weights-only checkpoint), "
+                                 f"restarted: {first}")
             return None
-        if meta != self._ckpt_meta():
+        except Exception as exc:  # corrupt checkpoint: start over, say so
+            first = (str(exc).strip().splitlines() or [""])[0][:200]
+            self.warnings.append(f"checkpoint unreadable, restarted: {first}")
+            return None
+        want = self._ckpt_meta()
+        if {k: meta.get(k) for k in ("config_hash", "grid_hash")} != \
+                {k: want[k] for k in ("config_hash", "grid_hash")}:
             self.warnings.append("checkpoint from another config/grid ignored")
+            return None
+        if meta.get("source_hash") != want["source_hash"]:
+            # another shape's fit in this work folder, or the source changed since: its state
+            # must not be continued (the fresh state's checkpoint replaces it)
+            self.warnings.append("checkpoint of another source (sha256 differs) ignored, "
+                                 "restarted from the ground truth")
             return None
         return st
 
@@ -560,11 +653,15 @@ class _EmptyMesh(Exception):
 
 
 def fit_shape(shape, grid: TetGrid, config: FitConfig | None = None,
-              workdir: str | Path | None = None, log=None) -> FitResult:
+              workdir: str | Path | None = None, log=None,
+              source_hash: str | None = None) -> FitResult:
     """Fit `shape` (an ingested, normalised Shape) onto `grid`.
 
     With a `workdir`, target views and checkpoints live there and an existing checkpoint of the
-    same config and grid is resumed. Raises ShapeError('diverged') when NaN/inf persists after
+    same config, grid and source (`source_hash`; by default `shape_source_hash(shape)`: the
+    source files' sha256 and the geometry) is resumed; any other checkpoint is replaced, with a
+    warning. Raises ShapeError('diverged') when NaN/inf persists after
     `config.max_rollbacks` rollbacks (each halves the learning rate).
     """
-    return ShapeFitter(shape, grid, config or FitConfig.toy(), workdir, log=log).run()
+    return ShapeFitter(shape, grid, config or FitConfig.toy(), workdir, log=log,
+                       source_hash=source_hash).run()

@@ -1,7 +1,8 @@
 """Ground-truth target views: rendered once per shape, cached in the shape's work folder.
 
-The cache key covers the shape's source files (sha256), the cameras and the render settings, so
-a resumed fit reuses the views and a changed config renders new ones. Colours and normals are
+The cache key covers the shape's source (the sha256 of its files, or the fit's `source_hash`),
+the cameras and the render settings, so a resumed fit reuses the views and a changed config or
+source (another shape in the same work folder) renders new ones. Colours and normals are
 stored as float16 (quantisation 1e-3, far below the fit's error), depth as float32 (metric).
 """
 from __future__ import annotations
@@ -34,9 +35,12 @@ class TargetViews:
         return self.views.index(idx)
 
 
-def _key(shape, cameras: list[Camera], config: RenderConfig) -> str:
+def _key(shape, cameras: list[Camera], config: RenderConfig, source_hash: str | None = None) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps(shape.file_hashes(), sort_keys=True).encode())
+    if source_hash is not None:
+        h.update(f"source:{source_hash}".encode())
+    else:
+        h.update(json.dumps(shape.file_hashes(), sort_keys=True).encode())
     h.update(np.asarray(shape.transform, np.float64).tobytes())
     for c in cameras:
         h.update(repr(c.key()).encode())
@@ -59,20 +63,24 @@ def _from_arrays(z) -> RenderOutput:
 
 def _load(path: Path) -> RenderOutput | None:
     try:
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             return _from_arrays(z)
     except Exception:  # corrupt or partial cache: render again
         return None
 
 
 def load_or_render_targets(shape, cameras: list[Camera], config: RenderConfig,
-                           workdir: str | Path | None, renderer: Renderer | None = None) -> TargetViews:
-    """Target views for `cameras`, from `workdir/targets_<key>.npz` when present."""
+                           workdir: str | Path | None, renderer: Renderer | None = None,
+                           source_hash: str | None = None) -> TargetViews:
+    """Target views for `cameras`, from `workdir/targets_<key>.npz` when present.
+
+    `source_hash` (fitting.fit.shape_source_hash) keys the cache by the shape's source; without
+    it the key hashes `shape.file_hashes()`."""
     renderer = renderer or Renderer(config)
     out = None
     path = None
     if workdir is not None:
-        path = Path(workdir) / f"targets_{_key(shape, cameras, config)}.npz"
+        path = Path(workdir) / f"targets_{_key(shape, cameras, config, source_hash)}.npz"
         if path.exists():
             out = _load(path)
     if out is None:
@@ -80,6 +88,9 @@ def load_or_render_targets(shape, cameras: list[Camera], config: RenderConfig,
                                                    cameras))
         if path is not None:
             atomic.save_npz(path, **arrays)
+            for old in Path(workdir).glob("targets_*.npz"):   # another source's or config's
+                if old != path:
+                    old.unlink(missing_ok=True)
         # use the stored precision either way: a resumed fit sees the very same targets
         out = _from_arrays(arrays)
     dirs = [rays(c)[1].reshape(c.resolution, c.resolution, 3) for c in cameras]

@@ -13,7 +13,7 @@ from fitting.camera import fixed_cameras
 from fitting.config import FitConfig
 from fitting.fit import FitResult
 from fitting.render import Renderer, RenderOutput
-from pipeline import store
+from pipeline import atomic, store
 from pipeline.grid import TetGrid
 from pipeline.surface_metrics import METRICS_VERSION
 
@@ -77,6 +77,11 @@ def write_fit_record(folder: str | Path, shape, grid: TetGrid, config: FitConfig
     renderer = renderer or Renderer(config.render)
     meta = build_meta(shape, grid, config, result, **extra)
     png = preview_png(renderer, shape, result, config)
-    return store.write_record(folder, sdf=result.sdf, deform=result.deform, color=result.color,
-                              meta=meta, mesh=(result.mesh_vertices, result.mesh_faces,
-                                               result.mesh_colors), preview_png=png)
+    folder = Path(folder)
+    written = store.write_record(folder, sdf=result.sdf, deform=result.deform, color=result.color,
+                                 meta=meta, mesh=(result.mesh_vertices, result.mesh_faces,
+                                                  result.mesh_colors), preview_png=png)
+    # the record folder's own entry (atomic.makedirs fsyncs the folders it creates; this also
+    # covers a folder someone else created without): a power loss must not drop a finished record
+    atomic.fsync_dir(folder.parent)
+    return written

@@ -1,7 +1,9 @@
 """Atomic file writes: temp file in the same folder + fsync + rename.
 
 A reader (or a resumed run after kill -9) sees either the old file or the complete new one,
-never a half-written file.
+never a half-written file. The rename and every folder created on the way are fsynced in their
+parent folder, so a power loss cannot drop a finished file or a new record folder. Files get
+the mode a plain open() would give them: 0666 less the umask (mkstemp alone gives 0600).
 """
 from __future__ import annotations
 
@@ -21,9 +23,12 @@ import numpy as np
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temp path next to `path`; on success fsync it and rename it over `path`."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    makedirs(path.parent)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, 0o666 & ~current_umask())
+    finally:
+        os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
@@ -61,9 +66,26 @@ def sweep_temps(root: str | Path) -> list[Path]:
     return removed
 
 
-def _fsync_dir(folder: Path) -> None:
+def current_umask() -> int:
+    """The process umask, read without changing it (os.umask can only set it, and setting it
+    to read it races with other threads creating files)."""
     try:
-        fd = os.open(folder, os.O_RDONLY)
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    old = os.umask(0o022)      # no /proc (not Linux): the racy way
+    os.umask(old)
+    return old
+
+
+def fsync_dir(folder: str | Path) -> None:
+    """fsync a folder, which makes the names created or renamed in it durable (best effort:
+    a file system that cannot fsync a folder is left as it is)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     except OSError:
         return
     try:
@@ -72,6 +94,30 @@ def _fsync_dir(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+_fsync_dir = fsync_dir
+
+
+def makedirs(folder: str | Path) -> Path:
+    """mkdir -p `folder`, fsyncing the parent of every folder it creates (then the new folder's
+    own entry survives a power loss). Returns `folder` as a Path."""
+    folder = Path(folder)
+    missing = []
+    p = folder
+    while not p.is_dir():
+        missing.append(p)
+        if p.parent == p:
+            break
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            d.mkdir()
+        except FileExistsError:
+            if not d.is_dir():
+                raise
+        fsync_dir(d.parent)   # also when a racer made it: it may not have fsynced yet
+    return folder
 
 
 def write_bytes(path: str | Path, data: bytes) -> None:

@@ -354,7 +354,7 @@ class Manifest:
         self.path = Path(out) / MANIFEST_NAME
 
     def _locked(self, mode: str):
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic.makedirs(self.path.parent)      # a new OUT is fsynced in its parent
         while True:
             fh = open(self.path, mode)
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
@@ -379,6 +379,8 @@ class Manifest:
             fh.write(line.encode())
             fh.flush()
             os.fsync(fh.fileno())
+            if not size:   # a new manifest: its name must survive a power loss too
+                atomic.fsync_dir(self.path.parent)
         finally:
             fh.close()
 

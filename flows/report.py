@@ -12,6 +12,7 @@ import html
 import json
 import os
 from pathlib import Path
+from urllib.parse import quote
 
 from pipeline import atomic
 from pipeline import manifest as mf
@@ -73,6 +74,13 @@ def _e(x) -> str:
     return html.escape("" if x is None else str(x))
 
 
+def rel_url(rel: str | Path) -> str:
+    """A relative URL for the relative path `rel`: every component percent-quoted (so a folder
+    named `javascript:...`, or one with `#`, `?` or `%`, stays a path) behind `./`."""
+    parts = [c for c in str(rel).replace(os.sep, "/").split("/") if c not in ("", ".")]
+    return "./" + "/".join(quote(c, safe="") for c in parts)
+
+
 def _num(v, fmt: str) -> tuple[str, str]:
     if isinstance(v, (int, float)) and v == v:
         return fmt.format(v), repr(float(v))
@@ -96,7 +104,7 @@ def render_report(out: str | Path, status: dict, info: dict | None = None) -> st
 
     def preview(st: dict) -> str | None:
         p = mf.record_folder(out, st["synset"], st["model_id"]) / PREVIEW_NAME
-        return os.path.relpath(p, out).replace(os.sep, "/") if p.is_file() else None
+        return rel_url(os.path.relpath(p, out)) if p.is_file() else None
 
     cards = [("done", status.get("done", 0), "done"), ("low", status.get("low_quality", 0), "low quality"),
              ("failed", status.get("failed", 0), "failed"), ("stale", status.get("stale", 0), "stale"),

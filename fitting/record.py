@@ -14,7 +14,7 @@ from fitting.config import FitConfig
 from fitting.fit import FitResult
 from fitting.render import Renderer, RenderOutput
 from pipeline import atomic, store
-from pipeline.grid import TetGrid
+from pipeline.grid import TetGrid, grid_meta
 from pipeline.surface_metrics import METRICS_VERSION
 
 
@@ -23,8 +23,7 @@ def build_meta(shape, grid: TetGrid, config: FitConfig, result: FitResult, **ext
     meta = {
         "source": str(shape.path),
         "source_files": hashes,
-        "grid": {"resolution": grid.resolution, "hash": grid.hash, "spacing": grid.spacing,
-                 "num_vertices": int(len(grid.vertices)), "source": grid.source},
+        "grid": grid_meta(grid),
         "config": config.to_dict(),
         "config_hash": config.hash(),
         "key": store.record_key(hashes, config.hash(), grid.hash),

@@ -158,16 +158,15 @@ def rescore_record(folder: str | Path, *, shape=None, grid=None, source: str | P
     if problems:
         raise RescoreError(f"{folder}: not a valid record: {'; '.join(problems)}")
     if grid is None:
-        from pipeline.grid import make_grid
+        from pipeline.grid import grid_from_doc
 
+        gdoc = meta.get("grid") or {}
+        if not isinstance(gdoc, dict) or "resolution" not in gdoc:
+            raise RescoreError(f"{folder}: meta.json has no grid.resolution")
         try:
-            res = int((meta.get("grid") or {})["resolution"])
-        except (KeyError, TypeError, ValueError):
-            raise RescoreError(f"{folder}: meta.json has no grid.resolution") from None
-        try:
-            grid = make_grid(res)
-        except ValueError as exc:
-            raise RescoreError(f"{folder}: grid R={res}: {exc}") from None
+            grid = grid_from_doc({k: v for k, v in gdoc.items() if k != "hash"})
+        except (ValueError, TypeError) as exc:
+            raise RescoreError(f"{folder}: grid R={gdoc.get('resolution')}: {exc}") from None
     check_grid(meta, grid, folder)      # before the (slower) ingest
     mesh = read_mesh(folder / store.MESH_NAME)
     if shape is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline import manifest as mf
+from pipeline.grid import grid_from_doc
 
 
 class StatusError(ValueError):
@@ -28,7 +29,7 @@ def build_status(out: str | Path, source: str | Path | None = None) -> dict:
 
     src = Path(source) if source is not None else Path(info["source"])
     cfg = make_config(info["preset"], info.get("overrides"))
-    grid = grid_for(cfg.resolution)
+    grid = grid_from_doc(info["grid"], out) if info.get("grid") else grid_for(cfg.resolution)
     gate = mf.QualityGate.from_dict(info.get("quality"))
     try:
         records = discover(src, synsets=info.get("synsets"), split_csv=info.get("split_csv"),

@@ -8,16 +8,18 @@ manifest's done shapes (re-validated against their checksums); low-quality ones 
 out unless asked for. Shapes without a split (no split CSV in the build) go to split "all".
 
 `TetDataset(root, split)` reads one split with np.load(mmap_mode="c") (nothing is read until
-an item is, and the raw items share the mapping), applying TetraDiffusion's normalisation
-(each channel to [-1, 1]: sdf is already +-1 after the sign-fixed stage, deformation divided
-by its bound, colour * 2 - 1) and non-surface masking (vertices on no sign-crossing grid
-edge get sdf +-1 and deformation 0) as options.
+an item is, and the raw items share the mapping), applying a fixed normalisation (each
+channel to [-1, 1] by its known bound: sdf is already +-1 after the sign-fixed stage,
+deformation divided by its bound, colour * 2 - 1; TetraDiffusion itself instead scales each
+channel by the training set's min and max, and masks colour to -0.01 off the surface) and
+non-surface masking (vertices on no sign-crossing grid edge get sdf +-1 and deformation 0)
+as options.
 
-`export_td(out, dest)` writes TetraDiffusion's per-shape layout (see its docstring).
+`export_td(out, dest)` writes the layout TetraDiffusion's loader reads (see its docstring
+and `pipeline.td`).
 """
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,12 +29,14 @@ import numpy as np
 from pipeline import atomic
 from pipeline import manifest as mf
 from pipeline import store
+from pipeline import td
+from pipeline.grid import GRID_FILE_NAME, copy_grid_file, grid_from_doc, make_grid
 
 CHANNELS = ("sdf", "deform_x", "deform_y", "deform_z", "r", "g", "b")
 CONSOLIDATED_DIR = "consolidated"
 SPLITS_NAME = "splits.json"
 NO_SPLIT = "all"
-TD_SAMPLE_NAME = "sample.pth"
+TD_SAMPLE_NAME = td.SAMPLE_NAME
 
 
 @dataclass(frozen=True)
@@ -123,12 +127,32 @@ def consolidate(out: str | Path, include_low_quality: bool = False,
     for old in folder.glob("*.npy"):
         if old.stem not in splits:
             old.unlink()
+    grid_file = None
+    if ((info.get("grid") or {}).get("file") and (info["grid"].get("hash") == grid_hash)
+            and (out / info["grid"]["file"]).is_file()):
+        copy_grid_file(out / info["grid"]["file"], folder)    # consolidated/ stands alone
+        grid_file = GRID_FILE_NAME
     doc = {"splits": splits, "channels": list(CHANNELS), "num_vertices": int(n),
-           "grid_hash": grid_hash, "resolution": (first.get("grid") or {}).get("resolution"),
+           "grid_hash": grid_hash, "grid_file": grid_file,
+           "grid_source": (first.get("grid") or {}).get("source"),
+           "resolution": (first.get("grid") or {}).get("resolution"),
            "deform_units": "h", "deform_bound": bound, "include_low_quality": include_low_quality,
            "excluded_low_quality": low, "created_at": mf.now_iso()}
     atomic.write_json(folder / SPLITS_NAME, doc)
     return doc
+
+
+def dataset_grid(root: str | Path):
+    """The TetGrid of a consolidated dataset (OUT or OUT/consolidated): its copy of an
+    external grid file when it has one, else the generated A15 grid; hash-checked."""
+    folder = _consolidated(root)
+    info = json.loads((folder / SPLITS_NAME).read_text())
+    try:
+        return grid_from_doc({"file": info.get("grid_file"), "resolution": info["resolution"],
+                              "source": info.get("grid_source"), "hash": info["grid_hash"]},
+                             folder)
+    except ValueError as exc:
+        raise ValueError(f"{folder}: {exc}; pass the grid's edges") from None
 
 
 def _consolidated(root: str | Path) -> Path:
@@ -180,9 +204,9 @@ def denormalize(y: np.ndarray, deform_bound: float) -> np.ndarray:
 class TetDataset:
     """torch Dataset over one consolidated split; item i: (N, 7) float32 tensor.
 
-    root: OUT or OUT/consolidated. normalize: TetraDiffusion's [-1, 1] scaling;
-    mask_non_surface: sdf +-1 and deform 0 away from the surface (needs the grid's edges:
-    pipeline.grid.make_grid of the consolidated resolution, or pass `edges`). With neither
+    root: OUT or OUT/consolidated. normalize: each channel to [-1, 1] by its fixed bound
+    (module docstring); mask_non_surface: sdf +-1 and deform 0 away from the surface (needs
+    the grid's edges: `dataset_grid(root)`, or pass `edges`). With neither
     option an item is a view of the memory map (no copy).
     """
 
@@ -204,13 +228,7 @@ class TetDataset:
         self.edges = None
         if mask_non_surface:
             if edges is None:
-                from pipeline.grid import make_grid
-
-                grid = make_grid(int(self.info["resolution"]))
-                if grid.hash != self.info["grid_hash"]:
-                    raise ValueError(f"grid R={self.info['resolution']} of this code differs "
-                                     f"from the consolidated one; pass its edges")
-                edges = grid.edges
+                edges = dataset_grid(folder).edges
             self.edges = np.asarray(edges, np.int64)
 
     def __len__(self) -> int:
@@ -236,27 +254,82 @@ class TetDataset:
 
 
 def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = False,
-              gate: mf.QualityGate | None = None) -> list[Path]:
-    """Write DEST/<synset>/<model_id>/sample.pth for every done record (TetraDiffusion layout).
+              gate: mf.QualityGate | None = None, td_grid: str | Path | None = None) -> list[Path]:
+    """Write the dataset OUT in TetraDiffusion's layout, readable by its loader unchanged.
 
-    Each file is `torch.save` of a dict of float32 CPU tensors:
-    {"sdf": (N,) (+-1 after the sign-fixed stage; < 0 inside), "deform": (N, 3) in units of
-    the grid spacing h = 2/R (vertex position = grid vertex + deform * h), "color": (N, 3)
-    RGB in [0, 1]}, N the grid's vertex count, in pipeline.grid's vertex order.
-    (TetraDiffusion's own preprocessing saves a list [sdf, deform, color] of numpy arrays;
-    load ours with torch.load(path)["sdf"] etc.) Written atomically; returns the paths.
+    DEST/<synset>/<model_id>/mesh_data/sample.pth per done record: ``[sdf, deform, color]``
+    float32 tensors in the grid file's vertex order, deform in TD's units (ours / 2), colour
+    linear RGB; DEST/all.csv (split from the build's split CSV, else train);
+    DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `pipeline.td`).
+
+    The dataset's grid must be a grid file (``build --grid FILE``), or with `td_grid` the
+    generated ``make_grid(R, "quartet")``, which is mapped onto that file's order by exact
+    coordinate match. Anything else (the default cube grid) raises td.TDError before a file
+    is written. Every file is written atomically; a rerun rewrites the same bytes. Returns
+    the sample paths.
     """
-    import torch
-
+    out, dest = Path(out), Path(dest)
     chosen, _ = select_records(out, include_low_quality, gate)
-    paths = []
+    if not chosen:
+        raise td.TDError(f"{out}: no done records to export")
+    for s in chosen:                      # names come from a file: never a path outside DEST
+        if s.synset:
+            td.check_name(s.synset, "synset")
+        td.check_name(s.model_id, "model id")
+    grids = {}
+    for s in chosen:
+        g = json.loads((s.folder / store.META_NAME).read_text()).get("grid") or {}
+        grids.setdefault(g.get("hash"), g)
+    if len(grids) != 1:
+        raise td.TDError(f"{out}: records on {len(grids)} different grids; rebuild")
+    (ghash, gdoc), = grids.items()
+    info = (mf.read_build_info(out) or {}).get("grid") or {}
+    r = int(gdoc.get("resolution") or 0)
+    perm = None
+    if td_grid is not None:
+        if gdoc.get("source") != "a15-quartet":
+            raise td.TDError(f"{out}: --td-grid maps a dataset fitted on make_grid(R, "
+                             f"'quartet') onto a TD grid file; this one was fitted on "
+                             f"{gdoc.get('source')!r}")
+        ours = make_grid(r, boundary="quartet")
+        if ours.hash != ghash:
+            raise td.TDError(f"{out}: the records' quartet grid differs from this code's")
+        tv, tt = td.grid_arrays(td_grid)
+        perm = td.lattice_permutation(ours.vertices, r, tv)
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(len(perm))
+        if not _same_tets(inv[ours.tets], tt):
+            raise td.TDError(f"{td_grid}: same vertices as the dataset grid but other tets")
+        grid_src = Path(td_grid)
+    elif info.get("hash") == ghash and info.get("file") and (out / info["file"]).is_file():
+        grid_src = out / info["file"]          # built with --grid FILE: the file's own order
+    else:
+        raise td.TDError(
+            f"{out}: fitted on tetrapipe's generated {gdoc.get('source', 'a15')!r} grid (R={r}), "
+            f"which is not TetraDiffusion's grid file and cannot be mapped onto it exactly; "
+            f"rebuild with --grid tetrahedra/{r}/{r}_tets.npz (TD's own file) to export for "
+            f"TetraDiffusion")
+    tv, tt = td.grid_arrays(grid_src)
+    paths, rows = [], []
     for s in chosen:
         rec = store.read_record(s.folder)
-        buf = io.BytesIO()
-        torch.save({"sdf": torch.from_numpy(np.ascontiguousarray(rec.sdf, np.float32)),
-                    "deform": torch.from_numpy(np.ascontiguousarray(rec.deform, np.float32)),
-                    "color": torch.from_numpy(np.ascontiguousarray(rec.color, np.float32))}, buf)
-        p = mf.record_folder(dest, s.synset, s.model_id) / TD_SAMPLE_NAME
-        atomic.write_bytes(p, buf.getvalue())
+        arrays = td.to_td(rec.sdf, rec.deform, rec.color, store.read_extra(s.folder, "color_linear"))
+        if perm is not None:
+            arrays = tuple(a[perm] for a in arrays)
+        if len(arrays[0]) != len(tv):
+            raise td.TDError(f"{s.folder}: {len(arrays[0])} vertices, the grid file {len(tv)}")
+        p = td.sample_path(dest, s.synset, s.model_id)
+        td.write_sample(p, *arrays)
         paths.append(p)
+        rows.append((s.synset or td.NO_SYNSET, s.model_id, s.split if s.split in td.SPLITS else "train"))
+    atomic.save_npz(td.grid_path(dest, r), compressed=True, vertices=tv, indices=tt)
+    td.write_splits_csv(dest / td.SPLITS_NAME, rows)
     return paths
+
+
+def _same_tets(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two (T, 4) tet arrays hold the same tets (corner order and row order free)."""
+    if a.shape != b.shape:
+        return False
+    ka, kb = np.sort(a, axis=1), np.sort(b, axis=1)
+    return np.array_equal(ka[np.lexsort(ka.T[::-1])], kb[np.lexsort(kb.T[::-1])])

@@ -32,8 +32,10 @@ Quartet's tets plus ``9R - 12`` tets along the cube edges, its vertices Quartet'
     (R=32: 5,130 / 24,720 vs Quartet's 5,034 / 24,444; R=128: +0.14% V, +0.07% T)
 
 ``boundary="quartet"`` reproduces Quartet's cube exactly (same vertex set, same tets,
-counts V = R^3/8 + 15R^2/16 - 3R/4 + 2, T = 23R^3/32 + 9R^2/8 - 17R/2 + 12), for
-comparison with grids made by Quartet; it does not cover the cube's edges.
+counts V = R^3/8 + 15R^2/16 - 3R/4 + 2, T = 23R^3/32 + 9R^2/8 - 17R/2 + 12), in Quartet's
+axis convention: its tile is this module's with the x and y axes swapped, so its vertex set
+equals the grid files TetraDiffusion and nvdiffrec ship (``{R}_tets.npz``; checked against
+two of them in tests/test_td.py), in another vertex order. It does not cover the cube's edges.
 
 Vertex order: along a Morton (Z-order) curve of the integer lattice coordinates, so
 vertices close in space are close in memory (gathers over tet / edge neighbours stay
@@ -53,13 +55,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import save_npz
+from pipeline.atomic import save_npz, write_bytes
 from pipeline.paths import cache_dir as _cache_root
 
 log = logging.getLogger(__name__)
 
 #: Bump whenever the generator's output (vertices, tets, their order) changes.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2   # 2: boundary="quartet" in Quartet's axis convention
 
 #: A15 sites of one period-4 block, in lattice units (Quartet's acute tile).
 A15_SITES = np.array(
@@ -90,6 +92,8 @@ class TetGrid:
     spacing   lattice spacing h = 2 / resolution (world units)
     resolution R (inferred for loaded grids)
     source    "a15", "a15-quartet", or the path of a loaded file
+    frame     loaded grids: {"lo": [3], "hi": [3]}, the file's bounding box, mapped affinely
+              onto [-1, 1]^3 (our frame); None for generated grids
 
     The arrays are plain writable numpy arrays (so consumers can wrap them with
     `torch.from_numpy`); do not modify them in place. `hash` is computed from their
@@ -103,6 +107,7 @@ class TetGrid:
     spacing: float
     resolution: int
     source: str
+    frame: dict | None = None
 
     @property
     def num_vertices(self) -> int:
@@ -307,9 +312,12 @@ def a15_lattice(resolution: int, boundary: str = "cube") -> tuple[np.ndarray, np
         for axis in range(3):
             outer = _clip(outer, axis, 0, keep_above=True)
             outer = _clip(outer, axis, r, keep_above=False)
+        x = np.concatenate([inner, outer])
     else:
-        outer = _quartet_cut(outer, r)
-    x = np.concatenate([inner, outer])
+        x = np.concatenate([inner, _quartet_cut(outer, r)])
+        # Quartet's axis convention: x and y swapped (a reflection, so two corners swap too
+        # to keep every tet positively oriented)
+        x = x[:, :, [1, 0, 2]][:, [0, 1, 3, 2]]
 
     # vertices: the used lattice points, numbered along the Morton curve
     side = r + 1
@@ -491,7 +499,85 @@ def load_grid(path: str | Path) -> TetGrid:
     edges, tet_edges = build_edges(t, len(v))
     r = _infer_resolution(v, edges)
     return TetGrid(vertices=v.astype(np.float32), tets=t, edges=edges, tet_edges=tet_edges,
-                   spacing=2.0 / r, resolution=r, source=str(path))
+                   spacing=2.0 / r, resolution=r, source=str(path),
+                   frame={"lo": lo.tolist(), "hi": hi.tolist()})
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 hex of a file's bytes (a grid file's identity before loading)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def resolve_grid(resolution: int | None = None, grid_file: str | Path | None = None,
+                 cache_dir: str | Path | None = None, boundary: str = "cube") -> TetGrid:
+    """The grid a fit or build runs on: `load_grid(grid_file)` when a file is given (its R is
+    the file's; a different `resolution` raises ValueError), else `make_grid(resolution,
+    boundary=boundary)`."""
+    if grid_file is None:
+        if resolution is None:
+            raise ValueError("need a resolution or a grid file")
+        return make_grid(resolution, cache_dir=cache_dir, boundary=boundary)
+    if boundary != "cube":
+        raise ValueError("a grid file brings its own boundary: leave --boundary out with --grid")
+    path = Path(grid_file).absolute()
+    if not path.is_file():
+        raise ValueError(f"{path}: grid file not found")
+    grid = load_grid(path)
+    if resolution is not None and int(resolution) != grid.resolution:
+        raise ValueError(f"{path}: the grid file is R={grid.resolution}, but resolution "
+                         f"{resolution} was asked for (leave --resolution out with --grid)")
+    return grid
+
+
+#: Name of a dataset's copy of its external grid file (OUT/, consolidated/, a training run).
+GRID_FILE_NAME = "grid.npz"
+
+
+def copy_grid_file(src: str | Path, folder: str | Path) -> Path:
+    """Copy an external grid file's bytes into ``folder/grid.npz`` (atomic; skipped when the
+    copy is already identical), so a dataset does not depend on the user's path."""
+    src, dest = Path(src), Path(folder) / GRID_FILE_NAME
+    data = src.read_bytes()
+    if not (dest.is_file() and dest.read_bytes() == data):
+        write_bytes(dest, data)
+    return dest
+
+
+def grid_from_doc(doc: dict, folder: str | Path | None = None) -> TetGrid:
+    """The grid a dataset or record document describes (`grid_meta`, build.json's "grid",
+    splits.json's facts): ``doc["file"]`` (a copy in `folder`, see `copy_grid_file`) when
+    present, else ``folder/grid.npz`` or the file named by ``doc["source"]`` for a loaded
+    grid, else the generated A15 grid of ``doc["resolution"]`` (boundary from the source).
+    Its hash must equal ``doc["hash"]`` (ValueError)."""
+    name, src = doc.get("file"), doc.get("source")
+    if not name and src and src not in ("a15", "a15-quartet"):
+        copy = None if folder is None else Path(folder) / GRID_FILE_NAME
+        name = str(copy) if copy is not None and copy.is_file() else src
+    if name:
+        path = Path(name) if (Path(name).is_absolute() or folder is None) else Path(folder) / name
+        if not path.is_file():
+            raise ValueError(f"{path}: the grid file is missing")
+        grid = load_grid(path)
+    else:
+        boundary = "quartet" if doc.get("source") == "a15-quartet" else "cube"
+        grid = make_grid(int(doc["resolution"]), boundary=boundary)
+    want = doc.get("hash")
+    if want and grid.hash != want:
+        raise ValueError(f"grid R={grid.resolution} ({grid.source}) has hash {grid.hash[:12]}, "
+                         f"the dataset's is {str(want)[:12]}")
+    return grid
+
+
+def grid_meta(grid: TetGrid) -> dict:
+    """What a record's meta.json says about its grid: resolution, hash, spacing, vertex
+    count, source ("a15", "a15-quartet" or the file), and for a file its frame (bbox)."""
+    doc = {"resolution": grid.resolution, "hash": grid.hash, "spacing": grid.spacing,
+           "num_vertices": int(len(grid.vertices)), "source": grid.source}
+    if grid.frame is not None:
+        doc["frame"] = {"lo": list(grid.frame["lo"]), "hi": list(grid.frame["hi"]),
+                        "maps_to": [-1.0, 1.0], "by": "bounding box, per axis"}
+    return doc
 
 
 def _infer_resolution(v: np.ndarray, edges: np.ndarray) -> int:

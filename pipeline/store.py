@@ -131,8 +131,12 @@ class Record:
 
 
 def write_record(folder: str | Path, *, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray,
-                 meta: dict, mesh: tuple | None = None, preview_png: bytes | None = None) -> dict:
-    """Write one record atomically (meta.json last). Returns the meta written."""
+                 meta: dict, mesh: tuple | None = None, preview_png: bytes | None = None,
+                 extra: dict[str, np.ndarray] | None = None) -> dict:
+    """Write one record atomically (meta.json last). Returns the meta written.
+
+    extra: further arrays kept in sample.npz beside the three channels (e.g. an imported
+    record's exact source colour, ``color_linear``); readers of the channels ignore them."""
     folder = Path(folder)
     sdf = np.ascontiguousarray(sdf, np.float32)
     deform = np.ascontiguousarray(deform, np.float32)
@@ -140,7 +144,10 @@ def write_record(folder: str | Path, *, sdf: np.ndarray, deform: np.ndarray, col
     problems = validate_arrays(sdf, deform, color)
     if problems:
         raise ValueError(f"{folder}: refusing to write an invalid record: {'; '.join(problems)}")
-    atomic.save_npz(folder / SAMPLE_NAME, sdf=sdf, deform=deform, color=color)
+    extra = {k: np.ascontiguousarray(v) for k, v in (extra or {}).items()}
+    if {"sdf", "deform", "color"} & extra.keys():
+        raise ValueError(f"{folder}: extra arrays may not replace a channel")
+    atomic.save_npz(folder / SAMPLE_NAME, sdf=sdf, deform=deform, color=color, **extra)
     if mesh is not None:
         atomic.write_bytes(folder / MESH_NAME, ply_bytes(*mesh))
     if preview_png is not None:
@@ -176,6 +183,12 @@ def validate_arrays(sdf: np.ndarray, deform: np.ndarray, color: np.ndarray,
         if (color < 0).any() or (color > 1).any():
             out.append("color outside [0,1]")
     return out
+
+
+def read_extra(folder: str | Path, name: str) -> np.ndarray | None:
+    """An extra array of a record's sample.npz (see `write_record`), or None."""
+    with np.load(Path(folder) / SAMPLE_NAME, allow_pickle=False) as z:
+        return z[name] if name in z.files else None
 
 
 def read_record(folder: str | Path) -> Record:

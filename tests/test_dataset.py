@@ -11,6 +11,7 @@ import torch
 from pipeline import dataset as ds
 from pipeline import manifest as mf
 from pipeline import store
+from pipeline import td
 from pipeline.grid import make_grid
 
 R = 8
@@ -163,18 +164,14 @@ def test_non_surface_masking(built, grid):
     np.testing.assert_array_equal(raw[~surf, 1:4], 0.0)
 
 
-def test_export_td_layout(built, tmp_path):
-    out, recs = built
+def test_export_td_refuses_the_cube_grid(built, tmp_path):
+    # TD's loader needs its own grid file's vertex order: a dataset on the default cube grid
+    # cannot be mapped onto it, so nothing is written and the message says what to do
+    out, _ = built
     dest = tmp_path / "td"
-    paths = ds.export_td(out, dest)
-    assert sorted(p.relative_to(dest).as_posix() for p in paths) == [
-        "s1/a/sample.pth", "s1/b/sample.pth", "s2/c/sample.pth"]
-    d = torch.load(dest / "s1" / "b" / "sample.pth")
-    assert set(d) == {"sdf", "deform", "color"}
-    sdf, deform, color = recs["s1/b"]
-    assert d["sdf"].shape == (len(sdf),) and d["deform"].shape == (len(sdf), 3)
-    assert d["sdf"].dtype == torch.float32
-    np.testing.assert_array_equal(d["sdf"].numpy(), sdf)
-    np.testing.assert_array_equal(d["deform"].numpy(), deform)
-    np.testing.assert_array_equal(d["color"].numpy(), color)
-    assert len(ds.export_td(out, tmp_path / "td2", include_low_quality=True)) == 4
+    with pytest.raises(td.TDError, match="rebuild with --grid"):
+        ds.export_td(out, dest)
+    assert not dest.exists()
+    with pytest.raises(td.TDError, match="quartet"):
+        ds.export_td(out, dest, td_grid=tmp_path / "unused.npz")
+    assert not dest.exists()

@@ -91,7 +91,7 @@ def test_quartet_boundary_matches_quartet_exactly(r):
 def test_quartet_without_stuffing(r):
     # Quartet's tets minus the stuffed ones = background tets inside the closed cube
     g = G.build_grid(r, boundary="quartet")
-    p = lattice(g)
+    p = lattice(g)[:, [1, 0, 2]]                            # Quartet's axes -> ours
     sites = np.isin(p % 4 @ [16, 4, 1], G.A15_SITES @ [16, 4, 1])
     only_sites = sites[g.tets].all(1)
     assert sites.sum() == QUARTET_NO_STUFFING[r][0] == len(G.a15_sites(0, r))
@@ -107,8 +107,9 @@ def test_cube_counts_and_quartet_submesh(r):
     if r in QUARTET:
         assert g.num_vertices - QUARTET[r][0] == 3 * r
         assert g.num_tets - QUARTET[r][1] == 9 * r - 12
-    # Quartet's cube is a sub-mesh: same lattice points and tets, plus a fill along the edges
-    pg, pq = lattice(g), lattice(q)
+    # Quartet's cube (its x and y swapped back into our axes) is a sub-mesh: same lattice
+    # points and tets, plus a fill along the edges
+    pg, pq = lattice(g), lattice(q)[:, [1, 0, 2]]
     code = lambda p: p @ np.array([(r + 1) ** 2, r + 1, 1])  # noqa: E731
     assert np.all(np.isin(code(pq), code(pg)))
     extra = pg[~np.isin(code(pg), code(pq))]
@@ -215,11 +216,11 @@ def test_deterministic_morton_order_and_pinned_hash():
     assert np.all(np.diff(codes.astype(np.int64)) > 0)      # vertices along the Morton curve
     assert np.all(np.diff(np.lexsort(np.sort(a.tets, 1).T[::-1])) == 1)
     # Pinned: if these change, the generator's output changed -> bump GENERATOR_VERSION.
-    assert G.GENERATOR_VERSION == 1
+    assert G.GENERATOR_VERSION == 2
     assert G.build_grid(8).hash == "9f13e0bc1ed8f4b6fb695ed10508bdacf094223e32c28cf94c083f5f2b15d658"
     assert a.hash == "2d35fe115d1f268ccdddb6df2ab2ef7a0a51db4f4bdd897d3936012df8701c53"
     assert G.build_grid(16, "quartet").hash == (
-        "bea679ed4840f5ec3d497597c9223f28aaf5919a566b9ab7a49e9de3e0326f48")
+        "472e42b84fcfc1d72fe752bbdd8a0e83bca18bb27e2f42cff524055454f85330")
 
 
 def test_hash_sees_content():

@@ -1,7 +1,7 @@
 """The multi-resolution A15 hierarchy the TetUNet runs on, with its kernel tables, cached.
 
 Level l is `pipeline.grid.make_grid(resolutions[l])` (cube boundary; level 0 is the
-dataset's grid) with its same-level neighbour table (self + 15 direction bins,
+dataset's grid, which may be an external grid file, e.g. TetraDiffusion's, passed as `base`) with its same-level neighbour table (self + 15 direction bins,
 `neighbors.neighbor_table`). Between consecutive levels l (finer) and l+1 (coarser):
 
 - ``down[l]`` (N_{l+1}, K) int64: the K children of each coarse vertex, indices into level l
@@ -192,12 +192,14 @@ def level_knn(src: TetGrid, dst: TetGrid, k: int, cache_dir: str | Path | None =
 
 def build_hierarchy(resolutions: Sequence[int], cache_dir: str | Path | None = None,
                     knn: int | Sequence[int] = 8, config: NeighborConfig = NeighborConfig(),
-                    use_cache: bool = True) -> Hierarchy:
+                    use_cache: bool = True, base: TetGrid | None = None) -> Hierarchy:
     """The A15 hierarchy at `resolutions` (fine -> coarse, strictly decreasing multiples of 4).
 
     cache_dir: cache root (default `pipeline.paths.cache_dir()`): grids in ``grids/``, tables
     in ``model/``. knn: K of the children / parents tables, one value or one per transition
-    (len(resolutions) - 1). use_cache: False builds everything and writes nothing.
+    (len(resolutions) - 1). use_cache: False builds everything and writes nothing. base:
+    level 0's grid when it is not the generated one (a loaded grid file of R resolutions[0];
+    its tables are keyed by its hash like any other).
     """
     res = [int(r) for r in resolutions]
     if not res:
@@ -208,7 +210,10 @@ def build_hierarchy(resolutions: Sequence[int], cache_dir: str | Path | None = N
     if len(ks) != len(res) - 1:
         raise ValueError(f"knn needs {len(res) - 1} values (one per transition), got {ks}")
     grid_dir = None if cache_dir is None else Path(cache_dir) / "grids"
-    grids = [make_grid(r, cache_dir=grid_dir, use_cache=use_cache) for r in res]
+    if base is not None and base.resolution != res[0]:
+        raise ValueError(f"base grid is R={base.resolution}, level 0 is R={res[0]}")
+    grids = [base if (l == 0 and base is not None) else
+             make_grid(r, cache_dir=grid_dir, use_cache=use_cache) for l, r in enumerate(res)]
     levels = []
     for g in grids:
         table, stats = level_neighbors(g, cache_dir, config, use_cache)

@@ -168,17 +168,23 @@ class LoadedRun:
         self.data = ck["data"]
         self.step = int(ck["step"])
         self.resolution = int(self.data["resolution"])
+        grid0 = None             # a run on a grid file keeps a copy of it (see train)
+        if self.data.get("grid_file"):
+            from pipeline.grid import grid_from_doc
+
+            grid0 = grid_from_doc({"file": self.data["grid_file"], "hash": self.data["grid_hash"]},
+                                  self.run_dir)
         self.pruning = None
         pr = ck.get("pruning")
         if pr is not None:
             # the same pruning as in training: rebuilt from the saved level-0 core
             mcfg = model_config_from_dict(ck["model_config"])
             self.pruning = make_pruning(mcfg, self.resolution, pr["mode"],
-                                        core0=pr["core0"].numpy().astype(bool))
+                                        core0=pr["core0"].numpy().astype(bool), grid=grid0)
             model = default_model_factory(mcfg, self.resolution, self.pruning)
         elif model_factory is None:
             model = default_model_factory(model_config_from_dict(ck["model_config"]),
-                                          self.resolution)
+                                          self.resolution, grid=grid0)
         else:
             model = model_factory(ck["model_config"], self.resolution)
         model.load_state_dict(ck["model"])
@@ -190,7 +196,7 @@ class LoadedRun:
         model.to(self.device).eval()
         self.model = model
         self.diffusion = Diffusion(DiffusionConfig(**ck["diffusion_config"]))
-        self.grid = make_grid(self.resolution)
+        self.grid = grid0 if grid0 is not None else make_grid(self.resolution)
         if self.grid.hash != self.data["grid_hash"]:
             raise ValueError(f"grid R={self.resolution} of this code differs from the run's")
         self.num_vertices = int(self.data["num_vertices"])

@@ -219,17 +219,17 @@ class BatchSource:
 
 
 # ---------------------------------------------------------------------------- model
-def default_model_factory(model_config, resolution: int, pruning=None) -> torch.nn.Module:
+def default_model_factory(model_config, resolution: int, pruning=None, grid=None) -> torch.nn.Module:
     """TetUNet on the hierarchy of `model_config.resolutions` (level 0 must be the data's),
     or on `pruning.hierarchy` when given (see `make_pruning`)."""
     from pipeline.model.unet import TetUNet
 
     if pruning is not None:
         return TetUNet(model_config, pruning.hierarchy)
-    return TetUNet(model_config, _hierarchy(model_config, resolution))
+    return TetUNet(model_config, _hierarchy(model_config, resolution, grid))
 
 
-def _hierarchy(model_config, resolution: int):
+def _hierarchy(model_config, resolution: int, grid=None):
     from pipeline.model.hierarchy import build_hierarchy
 
     res = list(model_config.resolutions)
@@ -237,17 +237,17 @@ def _hierarchy(model_config, resolution: int):
         raise ValueError(f"model level 0 is R={res[0]} but the dataset is R={resolution}: "
                          f"use a model config whose resolutions start at {resolution} "
                          f"(model_config_for(preset, {resolution}))")
-    return build_hierarchy(res)
+    return build_hierarchy(res, base=grid)
 
 
 def make_pruning(model_config, resolution: int, mode: str | int, sdf: np.ndarray | None = None,
-                 core0: np.ndarray | None = None):
+                 core0: np.ndarray | None = None, grid=None):
     """pipeline.model.prune.Pruning for the training shapes' sdf (S, N) or a level-0 core
     mask (N,) bool (a checkpoint keeps it, so sampling rebuilds the same pruning).
     mode: "exact" (receptive field) or rings (int)."""
     from pipeline.model.prune import prune
 
-    return prune(_hierarchy(model_config, resolution), model_config, sdf=sdf, core0=core0,
+    return prune(_hierarchy(model_config, resolution, grid), model_config, sdf=sdf, core0=core0,
                  rings=None if mode == "exact" else int(mode))
 
 
@@ -494,6 +494,14 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
                   "resolution": resolution, "grid_hash": info["grid_hash"],
                   "num_vertices": int(info["num_vertices"]),
                   "deform_bound": float(info["deform_bound"]), "channels": info["channels"]}
+    grid0 = None                 # level 0: the data's grid file, when not the generated grid
+    if info.get("grid_file"):
+        from pipeline.dataset import dataset_grid
+        from pipeline.grid import copy_grid_file
+
+        grid0 = dataset_grid(folder)
+        copy_grid_file(folder / info["grid_file"], run_dir)   # sampling needs no dataset
+        data_facts["grid_file"] = info["grid_file"]
     mcfg = config_to_dict(model_config)
     diff_cfg = diffusion_config(resolution, config.diffusion)
     diffusion = Diffusion(diff_cfg)
@@ -514,12 +522,16 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
         if model_factory is not None:
             raise ValueError("prune needs the TetUNet (no custom model_factory)")
         pruning = make_pruning(model_config, resolution, config.prune,
-                               sdf=np.asarray(ds.array[..., 0]))
+                               sdf=np.asarray(ds.array[..., 0]), grid=grid0)
         log(f"pruning ({pruning.stats['mode']}): kept {pruning.stats['kept_fraction']:.1%} of "
             f"the vertices over all levels, {len(pruning.index)}/{data_facts['num_vertices']} at level 0")
     torch.manual_seed(config.seed)       # initial weights (and dropout) from the seed
-    model = factory(model_config, resolution) if pruning is None else \
-        default_model_factory(model_config, resolution, pruning)
+    if pruning is not None:
+        model = default_model_factory(model_config, resolution, pruning)
+    elif model_factory is None:
+        model = default_model_factory(model_config, resolution, grid=grid0)
+    else:
+        model = factory(model_config, resolution)
     device = resolve_device(config.device)
     model.to(device).train()
     n_params = int(sum(p.numel() for p in model.parameters()))

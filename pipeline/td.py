@@ -1,0 +1,383 @@
+"""TetraDiffusion (TD) interoperability: its file layout, units, colour space and grids.
+
+TD's conventions, from its public code (boneseva/TetraDiffusion, lib/Tetradata.py and
+preprocessing/):
+
+- files ``<root>/<synset>/<model_id>/mesh_data/sample.pth``; its loader globs
+  ``<root>/<synset>/*/*/sample.pth`` and takes ``model_id = path.split('/')[-3]``;
+- a file is ``torch.save([sdf, deform, color])``: sdf (N,), deform (N, 3), color (N, 3)
+  float32 (numpy arrays in TD's own files; tensors load as well, and are what we write, since
+  ``torch.load``'s default ``weights_only=True`` refuses numpy arrays);
+- ``all.csv`` with columns ``id,synsetId,subSynsetId,modelId,split`` (train / val / test),
+  every model id must be in it;
+- the grid ``tetrahedra/<R>/<R>_tets.npz``: ``vertices`` (N, 3) float64 in [0, 1]^3,
+  ``indices`` (T, 4) int64; the loader centres the vertices by their mean;
+- the mesh is ``v = tet_verts + 2 / (2R) * deform * 2.0`` marched on sign(sdf) (sdf > 0
+  outside, as here: TD's fit sets vertices outside the GT's hull to +1); so a TD
+  displacement is ``2 deform / R`` in its [0, 1] frame and TD deform = our deform / 2 (ours
+  is in units of h = 2/R in [-1, 1]^3);
+- colours are linear RGB (its fit converts textures sRGB -> linear and its mesh export
+  converts back); ours are sRGB.
+
+Our ``make_grid(R, boundary="quartet")`` has exactly the vertex set of TD's files (another
+order); ``--grid FILE`` fits on the file itself, in its order.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import atomic
+from pipeline import manifest as mf
+from pipeline import store
+from pipeline.grid import TetGrid, copy_grid_file, grid_meta, load_grid
+
+log = logging.getLogger(__name__)
+
+SAMPLE_NAME = "sample.pth"
+MESH_DATA = "mesh_data"
+SPLITS_NAME = "all.csv"
+SPLIT_COLUMNS = ("id", "synsetId", "subSynsetId", "modelId", "split")
+SPLITS = ("train", "val", "test")
+#: The synset folder of records whose source tree had none (TD's glob needs one level).
+NO_SYNSET = "00000000"
+#: Config hash of imported records (no fit config made them).
+IMPORT_CONFIG_HASH = "import-td-v1"
+
+
+class TDError(ValueError):
+    """A request TD's conventions cannot satisfy (the CLI exits 2; nothing is written)."""
+
+
+# --------------------------------------------------------------------------- conversions
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """(..., 3) sRGB in [0, 1] -> linear RGB, float32 (IEC 61966-2-1, as TD's util)."""
+    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """(..., 3) linear RGB in [0, 1] -> sRGB, float32 (inverse of `srgb_to_linear`)."""
+    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
+    return np.where(c <= 0.0031308, c * 12.92,
+                    1.055 * np.power(np.maximum(c, 0.0031308), 1 / 2.4) - 0.055
+                    ).clip(0.0, 1.0).astype(np.float32)
+
+
+def to_td(sdf: np.ndarray, deform: np.ndarray, color: np.ndarray,
+          color_linear: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Our record arrays -> TD's: sdf as is, deform / 2, colour sRGB -> linear (or the
+    record's exact linear colour when it was imported from TD). All float32."""
+    lin = srgb_to_linear(color) if color_linear is None else np.asarray(color_linear, np.float32)
+    return (np.asarray(sdf, np.float32), (np.asarray(deform, np.float32) * 0.5).astype(np.float32),
+            lin)
+
+
+def from_td(sdf: np.ndarray, deform: np.ndarray, color: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TD arrays -> ours: sdf as is, deform * 2 (exact), colour linear -> sRGB."""
+    return (np.asarray(sdf, np.float32), (np.asarray(deform, np.float32) * 2.0).astype(np.float32),
+            linear_to_srgb(color))
+
+
+# --------------------------------------------------------------------------- files
+def sample_path(dest: str | Path, synset: str, model_id: str) -> Path:
+    """Where TD's fitting script writes (and its loader's glob finds) a shape's sample."""
+    return Path(dest) / (synset or NO_SYNSET) / model_id / MESH_DATA / SAMPLE_NAME
+
+
+def grid_path(dest: str | Path, resolution: int) -> Path:
+    """TD's grid file of the finest level: ``tetrahedra/<R>/<R>_tets.npz``."""
+    r = int(resolution)
+    return Path(dest) / "tetrahedra" / str(r) / f"{r}_tets.npz"
+
+
+def write_sample(path: str | Path, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray) -> None:
+    """``torch.save([sdf, deform, color])`` of float32 CPU tensors, atomically."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save([torch.from_numpy(np.ascontiguousarray(a, np.float32)) for a in (sdf, deform, color)],
+               buf)
+    atomic.write_bytes(path, buf.getvalue())
+
+
+def _numpy_globals() -> list:
+    """What unpickling a plain numpy array needs (TD's own files hold numpy arrays):
+    allow-listed for torch.load(weights_only=True), nothing else."""
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:                                   # numpy < 2
+        from numpy.core.multiarray import _reconstruct
+    kinds = [type(np.dtype(t)) for t in (np.float16, np.float32, np.float64, np.int32, np.int64)]
+    return [_reconstruct, np.ndarray, np.dtype, *kinds]
+
+
+def read_sample(path: str | Path, num_vertices: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A TD sample.pth -> (sdf (N,), deform (N, 3), color (N, 3)) float32.
+
+    Loaded with ``weights_only=True`` (tensors, numpy arrays and lists only: a pickle that
+    would run code is refused). Raises TDError naming the file for anything else.
+    """
+    import torch
+
+    path = Path(path)
+    try:
+        with torch.serialization.safe_globals(_numpy_globals()):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise TDError(f"{path}: not a TetraDiffusion sample ({type(exc).__name__})") from None
+    if isinstance(obj, dict):
+        obj = [obj.get(k) for k in ("sdf", "deform", "color")]
+    if not isinstance(obj, (list, tuple)) or len(obj) < 3:
+        raise TDError(f"{path}: expected a list [sdf, deform, color], got {type(obj).__name__}")
+    arrays = []
+    for name, a in zip(("sdf", "deform", "color"), obj[:3]):
+        if isinstance(a, torch.Tensor):
+            a = a.detach().cpu().numpy()
+        if not isinstance(a, np.ndarray) or a.dtype.kind != "f":
+            raise TDError(f"{path}: {name} is not a float array")
+        arrays.append(np.ascontiguousarray(a, np.float32))
+    sdf, deform, color = arrays
+    sdf = sdf.reshape(-1)
+    n = len(sdf)
+    if deform.ndim != 2 or deform.shape[1] < 3 or len(deform) != n or color.shape != (n, 3):
+        raise TDError(f"{path}: shapes sdf {sdf.shape}, deform {deform.shape}, color "
+                      f"{color.shape} do not agree")
+    if num_vertices is not None and n != num_vertices:
+        raise TDError(f"{path}: {n} vertices, the grid file has {num_vertices}")
+    deform = np.ascontiguousarray(deform[:, :3])      # TD's masked files append a weight column
+    for name, a in (("sdf", sdf), ("deform", deform), ("color", color)):
+        if not np.isfinite(a).all():
+            raise TDError(f"{path}: {name} has non-finite values")
+    return sdf, deform, color
+
+
+def grid_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A grid file's (vertices (N, 3) float64 in [0, 1]^3, indices (T, 4) int64) in TD's
+    convention: the file's own order and tets, its bounding box mapped onto the unit cube
+    (the identity for TD's files)."""
+    with np.load(path, allow_pickle=False) as z:
+        v = np.asarray(z["vertices"], np.float64)
+        t = np.asarray(z["indices"] if "indices" in z.files else z["tets"], np.int64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    return (v - lo) / (hi - lo), t
+
+
+def lattice_permutation(ours: np.ndarray, resolution: int, td_unit: np.ndarray) -> np.ndarray:
+    """(N,) int64 `perm` with ``ours[perm[i]]`` at TD vertex i, by exact lattice match.
+
+    ours (N, 3) in [-1, 1] (a generated grid), td_unit (N, 3) in [0, 1] (a TD file). Raises
+    TDError when either is off the lattice of spacing 1/R or the vertex sets differ.
+    """
+    r = int(resolution)
+
+    def keys(u: np.ndarray, what: str) -> np.ndarray:
+        x = u * r
+        k = np.rint(x).astype(np.int64)
+        if len(u) and np.abs(x - k).max() > 1e-4:
+            raise TDError(f"{what} vertices are not on the R={r} lattice")
+        return (k[:, 0] * (r + 1) + k[:, 1]) * (r + 1) + k[:, 2]
+
+    a = keys((np.asarray(ours, np.float64) + 1.0) / 2.0, "the dataset grid's")
+    b = keys(np.asarray(td_unit, np.float64), "the TD grid file's")
+    if len(a) != len(b):
+        raise TDError(f"the dataset grid has {len(a)} vertices, the TD grid file {len(b)}")
+    order = np.argsort(a)
+    pos = np.searchsorted(a[order], b).clip(0, len(a) - 1)
+    if len(np.unique(a)) != len(a) or not np.array_equal(a[order][pos], b):
+        raise TDError("the TD grid file's vertices are not the dataset grid's (another lattice "
+                      "or axis convention)")
+    return order[pos]
+
+
+# --------------------------------------------------------------------------- names
+def check_name(name: str, what: str) -> str:
+    """A synset or model id read from a manifest or a source tree: one plain path component
+    (no '/', '\\', '..', NUL), else TDError. Keeps a crafted manifest from writing outside."""
+    if (not isinstance(name, str) or name in ("", ".", "..") or "/" in name or "\\" in name
+            or "\0" in name):
+        raise TDError(f"unsafe {what} {name!r} (must be a single path component)")
+    return name
+
+
+def read_splits_csv(path: str | Path) -> dict[str, str]:
+    """TD's all.csv -> {modelId: split}."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise TDError(f"{path}: unreadable split table ({type(exc).__name__})") from None
+    if rows and not {"modelId", "split"} <= set(rows[0]):
+        raise TDError(f"{path}: a split table needs the columns modelId and split")
+    return {r["modelId"]: r["split"] for r in rows}
+
+
+def write_splits_csv(path: str | Path, rows: list[tuple[str, str, str]]) -> None:
+    """rows (synset, model_id, split) -> TD's all.csv (atomic)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(SPLIT_COLUMNS)
+    for i, (synset, model_id, split) in enumerate(rows):
+        w.writerow([f"{i:06d}", synset, synset, model_id, split])
+    atomic.write_bytes(path, buf.getvalue().encode())
+
+
+# --------------------------------------------------------------------------- import
+@dataclass
+class ImportSummary:
+    """What `import_td` did: counts, the per-shape failures, where it wrote."""
+
+    out: str
+    grid_hash: str
+    num_vertices: int
+    imported: int = 0
+    failed: int = 0
+    scored: int = 0
+    failures: list[dict] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def find_samples(src: str | Path) -> list[tuple[str, str, Path]]:
+    """TD's glob ``<src>/*/*/*/sample.pth`` -> sorted (synset, model_id, path)."""
+    src = Path(src)
+    out = []
+    for p in sorted(src.glob(f"*/*/*/{SAMPLE_NAME}")):
+        out.append((p.parts[-4], p.parts[-3], p))
+    return out
+
+
+def _mesh_of(grid: TetGrid, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray):
+    """The record's mesh as TD extracts it: marched on sign(sdf) at the deformed grid
+    (vertices at the crossing edges' midpoints), colours interpolated alike."""
+    import torch
+
+    from pipeline.marching import marching_tets
+
+    v = torch.from_numpy(grid.vertices + deform * np.float32(grid.spacing))
+    s = torch.from_numpy(np.where(sdf < 0, -1.0, 1.0).astype(np.float32))
+    with torch.no_grad():
+        mv, mf_, mc = marching_tets(v, grid.tets, s, torch.from_numpy(color))
+    return mv.numpy(), mf_.numpy(), mc.numpy()
+
+
+def _source_meshes(meshes: str | Path | None) -> dict[tuple[str, str], Path]:
+    if meshes is None:
+        return {}
+    from pipeline.shapenet import discover
+
+    return {(r.synset or NO_SYNSET, r.model_id): r.path for r in discover(meshes)
+            if r.path is not None}
+
+
+def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
+              meshes: str | Path | None = None, n_samples: int = 100_000) -> ImportSummary:
+    """Read a TD-fitted dataset (``SRC/<synset>/<model_id>/*/sample.pth``, optional
+    ``SRC/all.csv``) into tetrapipe records in OUT, on the grid file TD fitted on.
+
+    Each record: sample.npz (deform * 2, colour -> sRGB, plus the exact linear colour as
+    ``color_linear`` so a re-export is bit-identical), mesh.ply (TD's extraction), meta.json
+    with ``imported`` (format, source file and sha256). With `meshes` (a source tree, e.g.
+    ShapeNet) each record is scored against its source mesh normalised as tetrapipe's
+    ingest does (surface metrics); otherwise its metrics say ``{"status": "imported"}`` and
+    the quality gate is off. One bad file never stops the others (failure.json, reason
+    ``unreadable``). Writes OUT/grid.npz, build.json and the manifest, so status,
+    consolidate, train and export work on OUT. Returns an ImportSummary.
+    """
+    from pipeline.ingest import load_shape
+    from pipeline.surface_metrics import METRICS_VERSION, surface_metrics
+
+    src, out = Path(src), Path(out)
+    if not src.is_dir():
+        raise TDError(f"{src}: not a folder")
+    grid_file = Path(grid_file)
+    try:
+        grid = load_grid(grid_file)
+    except ValueError as exc:
+        raise TDError(str(exc)) from None
+    samples = find_samples(src)
+    if not samples:
+        raise TDError(f"{src}: no <synset>/<model_id>/*/{SAMPLE_NAME} files")
+    splits = read_splits_csv(src / SPLITS_NAME) if (src / SPLITS_NAME).is_file() else {}
+    sources = _source_meshes(meshes)
+    out.mkdir(parents=True, exist_ok=True)
+    copy_grid_file(grid_file, out)
+    gdoc = {**grid_meta(grid), "file": "grid.npz", "origin": str(grid_file.resolve())}
+    summary = ImportSummary(out=str(out), grid_hash=grid.hash, num_vertices=grid.num_vertices)
+    states = []
+    for synset, model_id, path in samples:
+        check_name(synset, "synset")
+        check_name(model_id, "model id")
+        folder = mf.record_folder(out, synset, model_id)
+        split = splits.get(model_id, "train")
+        try:
+            sha = mf.hash_file(path)
+            sdf_td, deform_td, color_td = read_sample(path, grid.num_vertices)
+            sdf, deform, color = from_td(sdf_td, deform_td, color_td)
+            mv, mfaces, mc = _mesh_of(grid, sdf, deform, color)
+            metrics: dict = {"status": "imported"}
+            mesh_src = sources.get((synset, model_id))
+            if mesh_src is not None:
+                shape = load_shape(mesh_src)
+                metrics = surface_metrics(mv, mfaces, shape.vertices, shape.faces, grid.spacing,
+                                          n_samples=n_samples, path=mesh_src)
+                summary.scored += 1
+            hashes = {str(path.resolve()): sha}
+            meta = {"source": str(path.resolve()), "source_files": hashes, "grid": gdoc,
+                    "config": {"preset": "import-td"}, "config_hash": IMPORT_CONFIG_HASH,
+                    "key": store.record_key(hashes, IMPORT_CONFIG_HASH, grid.hash),
+                    "metrics": metrics, "metrics_version": METRICS_VERSION,
+                    "imported": {"format": "td", "source": str(path.resolve()), "sha256": sha,
+                                 "scored_against": None if mesh_src is None else str(mesh_src)},
+                    "warnings": [], "timings": {},
+                    "mesh": {"vertices": int(len(mv)), "faces": int(len(mfaces))}}
+            store.write_record(folder, sdf=sdf, deform=deform, color=color, meta=meta,
+                               mesh=(mv, mfaces, mc), extra={"color_linear": color_td})
+            mf.clear_failure(folder)
+            summary.imported += 1
+        except Exception as exc:  # noqa: BLE001 - one bad file never stops the import
+            reason = getattr(exc, "reason", "unreadable")
+            msg = str(exc) if isinstance(exc, (TDError, ValueError)) else type(exc).__name__
+            mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
+                             message=msg, source=str(path), config_hash=IMPORT_CONFIG_HASH,
+                             grid_hash=grid.hash)
+            summary.failed += 1
+            summary.failures.append({"synset": synset, "model_id": model_id, "reason": reason,
+                                     "message": msg})
+        states.append(mf.classify(out, synset, model_id, str(path.resolve()),
+                                  config_hash=IMPORT_CONFIG_HASH, grid_hash=grid.hash,
+                                  num_vertices=grid.num_vertices, gate=_gate(bool(sources)),
+                                  split=split))
+    gate = _gate(bool(sources))
+    mf.rebuild_manifest(out, states, config_hash=IMPORT_CONFIG_HASH, grid_hash=grid.hash,
+                        num_vertices=grid.num_vertices, gate=gate)
+    mf.write_build_info(out, {
+        "source": str(src.resolve()), "out": str(out.resolve()), "preset": "import-td",
+        "imported": {"format": "td", "meshes": None if meshes is None else str(meshes)},
+        "resolution": grid.resolution, "config": {"preset": "import-td"},
+        "config_hash": IMPORT_CONFIG_HASH, "grid_hash": grid.hash, "grid": gdoc,
+        "num_vertices": grid.num_vertices, "quality": gate.to_dict(), "state": "completed",
+        "finished_at": mf.now_iso(), "summary": {k: v for k, v in summary.to_dict().items()
+                                                 if k != "failures"}})
+    return summary
+
+
+def _gate(scored: bool) -> mf.QualityGate:
+    """Scored imports keep the default thresholds; unscored ones have nothing to gate."""
+    return mf.QualityGate() if scored else mf.QualityGate(minimum={}, maximum={})
+
+
+__all__ = ["IMPORT_CONFIG_HASH", "ImportSummary", "TDError", "check_name", "find_samples",
+           "from_td", "grid_arrays", "grid_path", "import_td", "lattice_permutation",
+           "linear_to_srgb", "read_sample", "read_splits_csv", "sample_path", "srgb_to_linear",
+           "to_td", "write_sample", "write_splits_csv"]
+

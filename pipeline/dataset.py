@@ -219,7 +219,7 @@ class TetDataset:
         self.split = split
         self.keys: list[str] = list(self.info["splits"][split])
         # copy-on-write map: items are writable views for torch, the file is never touched
-        self.array = np.load(folder / f"{split}.npy", mmap_mode="c")
+        self.array = np.load(folder / f"{split}.npy", mmap_mode="c", allow_pickle=False)
         if self.array.shape != (len(self.keys), self.info["num_vertices"], len(CHANNELS)):
             raise ValueError(f"{folder / (split + '.npy')}: shape {self.array.shape} does not "
                              f"match {SPLITS_NAME}")

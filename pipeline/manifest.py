@@ -70,7 +70,7 @@ _HASH_MEMO: dict[tuple, str] = {}
 
 
 def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    """sha256 hex of a file's bytes.
+    """sha256 hex of a regular file's bytes (store.hash_source_file: never blocks).
 
     Memoised per process on (path, inode, size, mtime): a build checks the same sources
     several times (cache key, task, final manifest), and should read them once.
@@ -80,11 +80,8 @@ def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
     hit = _HASH_MEMO.get(memo_key)
     if hit is not None:
         return hit
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    _HASH_MEMO[memo_key] = digest = h.hexdigest()
+    # regular files only: a FIFO or device raises store.NotRegularFile (an OSError) at once
+    _HASH_MEMO[memo_key] = digest = store.hash_source_file(path, chunk)
     return digest
 
 

@@ -194,7 +194,7 @@ def read_extra(folder: str | Path, name: str) -> np.ndarray | None:
 def read_record(folder: str | Path) -> Record:
     folder = Path(folder)
     meta = json.loads((folder / META_NAME).read_text())
-    with np.load(folder / SAMPLE_NAME) as z:
+    with np.load(folder / SAMPLE_NAME, allow_pickle=False) as z:
         return Record(folder, z["sdf"], z["deform"], z["color"], meta)
 
 

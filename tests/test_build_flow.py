@@ -460,7 +460,6 @@ def test_status_consolidate_export_cli(full_build, tmp_path):
     """The CLI verbs on a built folder: status --json (the stable interface), consolidate,
     export --format td; serve only as far as --help (deployments are another issue's)."""
     import numpy as np
-    import torch
 
     src_out, _ = full_build
     out = tmp_path / "out"
@@ -491,12 +490,13 @@ def test_status_consolidate_export_cli(full_build, tmp_path):
     rec = store.read_record(out / keys[0])
     np.testing.assert_array_equal(arr[0, :, 0], rec.sdf)
 
+    # the default cube grid is not TetraDiffusion's: refused, nothing written, and told how
+    # (tests/test_td.py exports a --grid build and reads it with TD's loading steps)
     dest = tmp_path / "td"
     r = subprocess.run(_cli("export", out, dest, "--format", "td", "--include-low-quality"),
                        capture_output=True, text=True, env=env)
-    assert r.returncode == 0, r.stderr
-    sample = torch.load(dest / keys[0] / "sample.pth")
-    np.testing.assert_array_equal(sample["deform"].numpy(), rec.deform)
+    assert r.returncode == 2 and "rebuild with --grid" in r.stderr, r.stderr
+    assert not dest.exists() and "Traceback" not in r.stderr
     assert subprocess.run(_cli("export", out, dest, "--format", "obj"), capture_output=True,
                           env=env).returncode == 2
     r = subprocess.run(_cli("serve", "--help"), capture_output=True, text=True, env=env)

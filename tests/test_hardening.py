@@ -165,8 +165,7 @@ def _calls(text: str):
         yield text.count("\n", 0, m.start()) + 1, m.group(1), text[m.start():i + 1]
 
 
-# owned by other work in progress (issue 11): np.load(..) there still relies on numpy's default
-_PENDING = {"pipeline/store.py", "pipeline/dataset.py"}
+_PENDING: set[str] = set()      # files exempt from the scan (none)
 
 
 def test_every_loader_refuses_pickles():

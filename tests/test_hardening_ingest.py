@@ -483,3 +483,22 @@ def test_refused_gltf_buffer_has_reason_refused(tmp_path, uri):
     tree["buffers"][0]["uri"] = "inside.bin"
     (model / "model.gltf").write_text(json.dumps(tree))
     assert len(load_shape(model / "model.gltf").faces) == 12
+
+
+def test_manifest_hash_file_never_blocks_on_a_fifo(tmp_path):
+    # failure.json hashing goes through manifest.hash_file: a mesh swapped for a FIFO after
+    # discovery must give an OSError at once (source_fingerprint -> None), not block in open()
+    import threading
+
+    from pipeline import manifest as mf
+
+    fifo = tmp_path / "model_normalized.obj"
+    os.mkfifo(fifo)
+    result = {}
+    t = threading.Thread(target=lambda: result.update(fp=mf.source_fingerprint(fifo)), daemon=True)
+    t.start()
+    t.join(5)
+    assert not t.is_alive(), "hashing a FIFO blocked"
+    assert result["fp"] is None
+    with pytest.raises(OSError):
+        mf.hash_file(fifo)

@@ -7,7 +7,7 @@ each split in array order plus the grid and normalisation facts. Records come fr
 manifest's done shapes (re-validated against their checksums); low-quality ones are left
 out unless asked for. Shapes without a split (no split CSV in the build) go to split "all".
 
-`TetDataset(root, split)` reads one split with np.load(mmap_mode="c") (nothing is read until
+`TetDataset(root, split)` reads one split with np.load(mmap_mode="c", allow_pickle=False) (nothing is read until
 an item is, and the raw items share the mapping), applying a fixed normalisation (each
 channel to [-1, 1] by its known bound: sdf is already +-1 after the sign-fixed stage,
 deformation divided by its bound, colour * 2 - 1; TetraDiffusion itself instead scales each

@@ -17,7 +17,7 @@ import os
 import queue
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, TimeoutError as FuturesTimeout
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -28,7 +28,26 @@ SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_N
 
 
 class WorkerDied(RuntimeError):
-    """The worker process running a call died; the call may be retried (transient)."""
+    """The worker process running a call died; the call may be retried (transient).
+
+    exitcode: the dead process's exit status where known (-9: SIGKILL, e.g. the kernel's OOM
+    killer; -6: SIGABRT, e.g. a C++ allocation failure under the memory limit)."""
+
+    def __init__(self, message: str, exitcode: int | None = None):
+        super().__init__(message)
+        self.exitcode = exitcode
+
+    def __reduce__(self):
+        return (type(self), (str(self), self.exitcode))
+
+    @property
+    def out_of_memory(self) -> bool:
+        """The death looks like memory exhaustion (SIGKILL or SIGABRT)."""
+        return self.exitcode in (-9, -6)
+
+
+class WorkerTimeout(TimeoutError):
+    """A call ran past its wall-clock limit; its worker process was killed and replaced."""
 
 
 @dataclass
@@ -39,11 +58,52 @@ class WorkerConfig:
     max_tasks_per_worker: int | None = None   # recycle a process after this many calls
     orphan_check_s: float = 1.0           # a worker exits this soon after its parent dies
     preload: tuple[str, ...] = ()         # modules each worker imports at start-up
+    memory_limit_mb: int | None = None    # address-space limit per worker (None: default_memory_limit_mb(), 0: off)
+
+
+#: RLIMIT_AS of a worker by default: this fraction of physical memory (at least MIN_MEMORY_MB).
+#: Measured VmPeak of a worker after a real fit (README "Running as a service"): 1.4 GB
+#: smoke, 1.6 GB toy, a few GB fast; so the limit only stops runaway allocations.
+MEMORY_FRACTION = 0.75
+MIN_MEMORY_MB = 4096
+
+
+def physical_memory_mb() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20)
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def default_memory_limit_mb() -> int:
+    """MEMORY_FRACTION of physical memory, at least MIN_MEMORY_MB (0: unknown, no limit)."""
+    phys = physical_memory_mb()
+    return max(MIN_MEMORY_MB, int(phys * MEMORY_FRACTION)) if phys else 0
+
+
+def set_memory_limit(limit_mb: int | None) -> None:
+    """Limit this process's address space (RLIMIT_AS) to limit_mb MiB (None/0: leave it).
+
+    RLIMIT_AS counts reserved virtual ranges too; torch and Dr.Jit's LLVM backend reserve
+    less than 1.5 GB beyond what they touch in a one-thread worker (measured VmPeak after a
+    real fit, see MEMORY_FRACTION), so a limit of several GB lets fits run and turns a
+    runaway allocation into MemoryError (or, in C++, an abort) instead of the kernel's OOM
+    killer taking the machine's memory first. Never raised above the hard limit."""
+    if not limit_mb:
+        return
+    import resource
+
+    want = int(limit_mb) * 2**20
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    if hard != resource.RLIM_INFINITY:
+        want = min(want, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (want, hard))
 
 
 def init_worker(single_thread: bool = True, orphan_check_s: float = 1.0,
-                preload: tuple[str, ...] = ()) -> None:
-    """Worker initialiser: one-thread libraries, preloaded modules, exit when the parent is gone.
+                preload: tuple[str, ...] = (), memory_limit_mb: int | None = 0) -> None:
+    """Worker initialiser: one-thread libraries, preloaded modules, exit when the parent is
+    gone, an address-space limit (memory_limit_mb MiB; None or 0: none).
 
     The parent-watch thread matters after kill -9 of a build: a worker would otherwise go on
     fitting (and writing checkpoints) next to the next build's worker.
@@ -69,6 +129,7 @@ def init_worker(single_thread: bool = True, orphan_check_s: float = 1.0,
             os._exit(70)
 
         threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    set_memory_limit(memory_limit_mb)
     for name in preload:
         importlib.import_module(name)
 
@@ -79,6 +140,20 @@ def worker_info() -> dict:
 
     return {"pid": os.getpid(),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def _exitcode(procs) -> int | None:
+    """The exit status of the first dead process among procs (waits briefly for it)."""
+    deadline = time.monotonic() + 2.0
+    for p in procs:
+        try:
+            while p.exitcode is None and time.monotonic() < deadline:
+                p.join(0.05)
+            if p.exitcode is not None:
+                return p.exitcode
+        except (AssertionError, ValueError, AttributeError):
+            continue
+    return None
 
 
 class WorkerPool:
@@ -102,10 +177,16 @@ class WorkerPool:
         self.replaced = 0           # workers replaced after dying
 
     # -------------------------------------------------------------- slots
+    @property
+    def memory_limit_mb(self) -> int:
+        m = self.config.memory_limit_mb
+        return default_memory_limit_mb() if m is None else int(m)
+
     def _new_executor(self) -> ProcessPoolExecutor:
         c = self.config
         return ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=init_worker,
-                                   initargs=(c.single_thread, c.orphan_check_s, tuple(c.preload)))
+                                   initargs=(c.single_thread, c.orphan_check_s, tuple(c.preload),
+                                             self.memory_limit_mb))
 
     def _executor(self, slot: int) -> ProcessPoolExecutor:
         with self._lock:
@@ -136,24 +217,63 @@ class WorkerPool:
             self._executor(slot).submit(os.getpid)
         return self
 
-    def run(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    def run(self, fn: Callable[..., Any], *args: Any, timeout: float | None = None,
+            **kwargs: Any) -> Any:
         """Run fn(*args, **kwargs) in a worker process; blocks until a slot is free.
 
         Raises WorkerDied when the process died during the call (the slot gets a fresh
-        process); exceptions raised by fn itself propagate unchanged.
+        process), WorkerTimeout when the call ran longer than `timeout` s (None or 0: no
+        limit; its process is killed and replaced); exceptions raised by fn itself
+        propagate unchanged.
         """
         slot = self._free.get()
+        name = getattr(fn, "__name__", fn)
         try:
             ex = self._executor(slot)
             try:
                 fut = ex.submit(fn, *args, **kwargs)
-                return fut.result()
+                procs = dict(getattr(ex, "_processes", None) or {})
+                return fut.result(timeout=timeout or None)
             except BrokenProcessPool as exc:
+                procs = {**procs, **(getattr(ex, "_processes", None) or {})}
                 self._replace(slot, ex)
-                raise WorkerDied(f"worker process died while running {getattr(fn, '__name__', fn)}"
-                                 f" ({exc})") from None
+                code = _exitcode(procs.values())
+                raise WorkerDied(f"worker process died while running {name}"
+                                 + (f" (exit status {code})" if code is not None else "")
+                                 + f" ({exc})", exitcode=code) from None
+            except FuturesTimeout:
+                if fut.done():          # finished just now
+                    return fut.result()
+                self._kill(slot, ex)
+                raise WorkerTimeout(f"{name} ran past its {timeout:g} s limit; its worker "
+                                    "process was killed") from None
         finally:
             self._free.put(slot)
+
+    def _kill(self, slot: int, ex: ProcessPoolExecutor) -> None:
+        """SIGKILL the slot's process (a call that must stop now) and replace the slot."""
+        for p in list((getattr(ex, "_processes", None) or {}).values()):
+            try:
+                p.kill()
+            except (OSError, ValueError, AttributeError):
+                pass
+        self._replace(slot, ex)
+
+    def terminate(self) -> None:
+        """Kill every worker process now (a build stopping on SIGTERM: in-flight calls raise
+        WorkerDied at once) and close the pool."""
+        with self._lock:
+            self._closed = True
+            slots, self._slots = self._slots, [None] * len(self._slots)
+        for ex in slots:
+            if ex is None:
+                continue
+            for p in list((getattr(ex, "_processes", None) or {}).values()):
+                try:
+                    p.kill()
+                except (OSError, ValueError, AttributeError):
+                    pass
+            ex.shutdown(wait=False, cancel_futures=True)
 
     def pids(self) -> list[int]:
         """pids of the live worker processes (started lazily, so maybe fewer than N)."""

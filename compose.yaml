@@ -1,9 +1,17 @@
 # tetrapipe as a service: PostgreSQL, the Prefect server on it, the deployments, a worker of
 # the process pool, and (profile "dask") a Dask scheduler with workers for `--runner dask`.
 #
-#   cp docker/.env.example docker/.env        # then set a real POSTGRES_PASSWORD
+#   cp docker/.env.example docker/.env        # then set a real POSTGRES_PASSWORD and
+#                                             # PREFECT_SERVER_API_AUTH_STRING (user:password)
 #   docker compose --env-file docker/.env up -d --build
 #   docker compose --env-file docker/.env --profile dask up -d     # + Dask scale-out
+#
+# Secured by default: the Prefect API (whoever reaches it can run commands on the process
+# pool's workers) needs PREFECT_SERVER_API_AUTH_STRING, which compose refuses to start
+# without, and is published on 127.0.0.1 only; the Dask scheduler (it runs any pickled
+# function a client sends) is not published at all: compose.dask-ports.yaml publishes it on
+# 127.0.0.1 for builds started on the host. Builds take only the dask_address on
+# TETRAPIPE_DASK_ALLOW.
 #
 # Source meshes go in the `source` volume (/data/source), datasets come out in `output`
 # (/data/out); every worker mounts both, so a record is written by the container that fitted
@@ -17,7 +25,10 @@ x-tetrapipe: &tetrapipe
   # no env_file here: the database credentials go to postgres and the server only
   environment:
     PREFECT_API_URL: http://prefect-server:4200/api
+    PREFECT_API_AUTH_STRING: ${PREFECT_SERVER_API_AUTH_STRING:?set PREFECT_SERVER_API_AUTH_STRING (user:password) in docker/.env}
     PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+    # the only Dask scheduler a build-dataset run may use (flows.build.check_dask_address)
+    TETRAPIPE_DASK_ALLOW: dask-scheduler:8786
   volumes:
     - source:/data/source
     - output:/data/out
@@ -48,10 +59,13 @@ services:
       PREFECT_SERVER_DATABASE_PASSWORD: ${POSTGRES_PASSWORD:?copy docker/.env.example to docker/.env}
       PREFECT_SERVER_DATABASE_NAME: ${POSTGRES_DB:?copy docker/.env.example to docker/.env}
       PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+      PREFECT_SERVER_API_AUTH_STRING: ${PREFECT_SERVER_API_AUTH_STRING:?set PREFECT_SERVER_API_AUTH_STRING (user:password) in docker/.env}
       PREFECT_UI_API_URL: http://localhost:${PREFECT_PORT:-4200}/api
     volumes: []
     ports:
-      - "${PREFECT_PORT:-4200}:4200"
+      # this host only (an SSH tunnel or a TLS proxy for remote access); /api/health is
+      # the one route answered without the auth string
+      - "127.0.0.1:${PREFECT_PORT:-4200}:4200"
     depends_on:
       postgres:
         condition: service_healthy
@@ -95,9 +109,8 @@ services:
     entrypoint: ["dask"]
     command: ["scheduler", "--host", "0.0.0.0", "--port", "8786", "--dashboard-address", ":8787"]
     volumes: []
-    ports:
-      - "8786:8786"
-      - "8787:8787"
+    # not published: reachable on the compose network only (compose.dask-ports.yaml
+    # publishes 8786/8787 on 127.0.0.1)
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8787/health', timeout=3)"]
       interval: 5s

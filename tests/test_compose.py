@@ -294,3 +294,74 @@ def test_dask_services_run_as_written(compose, tmp_path):
                 except subprocess.TimeoutExpired:
                     os.killpg(p.pid, 9)
                     p.wait()
+
+
+# ----------------------------------------------------------------------------- security
+def _published(svc: dict) -> list[tuple[str, str, str]]:
+    """(host ip, host port, container port) of each published port, interpolated with the
+    env example (short syntax IP:HOST:CONTAINER / HOST:CONTAINER / CONTAINER, or long)."""
+    out = []
+    for p in svc.get("ports", []):
+        if isinstance(p, dict):
+            out.append((str(p.get("host_ip", "")), str(p.get("published", "")),
+                        str(p.get("target", ""))))
+            continue
+        parts = _interpolate(str(p), _env_example()).split(":")
+        parts = [""] * (3 - len(parts)) + parts
+        out.append(tuple(parts))
+    return out
+
+
+OVERRIDE = ROOT / "compose.dask-ports.yaml"
+
+
+def test_published_ports_bind_loopback_and_dask_is_not_published(compose):
+    s = _services(compose)
+    published = {n: _published(v) for n, v in s.items() if v.get("ports")}
+    assert set(published) == {"prefect-server"}, "only the Prefect API is published by default"
+    assert published["prefect-server"] == [("127.0.0.1", "4200", "4200")]
+    for name, svc in s.items():
+        assert not any(c in ("8786", "8787", "8789") for _, _, c in _published(svc)), name
+    # the override that publishes the Dask scheduler binds it to loopback too
+    extra = yaml.safe_load(OVERRIDE.read_text())["services"]
+    assert set(extra) == {"dask-scheduler"}
+    ports = _published(extra["dask-scheduler"])
+    assert {c for _, _, c in ports} == {"8786", "8787"}
+    for name, svc in list(s.items()) + list(extra.items()):
+        for ip, _, _ in _published(svc):
+            assert ip == "127.0.0.1", f"{name} publishes on {ip or 'every interface'}"
+
+
+def test_api_auth_string_required_and_passed(compose):
+    s = _services(compose)
+    env = _env_example()
+    assert env.get("PREFECT_SERVER_API_AUTH_STRING"), "docker/.env.example must name it"
+    auth = env["PREFECT_SERVER_API_AUTH_STRING"]
+    srv = s["prefect-server"]["environment"]["PREFECT_SERVER_API_AUTH_STRING"]
+    assert _interpolate(srv, env) == auth
+    # compose refuses to start without it (${VAR:?...}), on the server and every client
+    with pytest.raises(AssertionError, match="PREFECT_SERVER_API_AUTH_STRING"):
+        _interpolate(srv, {})
+    for name in ("worker", "register", "dask-worker", "dask-scheduler"):
+        client = s[name]["environment"]["PREFECT_API_AUTH_STRING"]
+        assert _interpolate(client, env) == auth, name
+        with pytest.raises(AssertionError, match="PREFECT_SERVER_API_AUTH_STRING"):
+            _interpolate(client, {})
+    # the setting names are Prefect's own
+    from prefect.settings import PREFECT_API_AUTH_STRING, PREFECT_SERVER_API_AUTH_STRING
+
+    assert PREFECT_API_AUTH_STRING.name == "PREFECT_API_AUTH_STRING"
+    assert PREFECT_SERVER_API_AUTH_STRING.name == "PREFECT_SERVER_API_AUTH_STRING"
+
+
+def test_builds_in_compose_take_only_the_compose_dask_scheduler(compose, monkeypatch):
+    from flows.build import BuildArgumentError, check_dask_address
+
+    s = _services(compose)
+    allow = s["worker"]["environment"]["TETRAPIPE_DASK_ALLOW"]
+    assert s["register"]["environment"]["TETRAPIPE_DASK_ALLOW"] == allow
+    monkeypatch.setenv("TETRAPIPE_DASK_ALLOW", allow)
+    sched = _command(s["dask-worker"])[2]               # the address the Dask workers join
+    check_dask_address(sched, deployed=True)
+    with pytest.raises(BuildArgumentError):
+        check_dask_address("tcp://attacker.example:8786", deployed=True)

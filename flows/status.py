@@ -27,6 +27,8 @@ def build_status(out: str | Path, source: str | Path | None = None) -> dict:
     from flows.tasks import grid_for, make_config
     from pipeline.shapenet import discover
 
+    if info.get("imported"):
+        return _imported_status(out, info)
     src = Path(source) if source is not None else Path(info["source"])
     cfg = make_config(info["preset"], info.get("overrides"))
     grid = grid_from_doc(info["grid"], out) if info.get("grid") else grid_for(cfg.resolution)
@@ -41,6 +43,27 @@ def build_status(out: str | Path, source: str | Path | None = None) -> dict:
                           split=r.split) for r in records]
     doc = mf.summarize(states)
     doc.update(out=str(out), source=str(src), config_hash=cfg.hash(), grid_hash=grid.hash)
+    return doc
+
+
+def _imported_status(out: Path, info: dict) -> dict:
+    """Status of an `import --format td` output: every folder in OUT, classified against
+    the sample.pth it was read from (a changed or removed file shows as stale)."""
+    grid = grid_from_doc(info["grid"], out)
+    gate = mf.QualityGate.from_dict(info.get("quality"))
+    entries = mf.Manifest(out).read()
+    states = []
+    for synset, model_id in mf.scan_output(out):
+        folder = mf.record_folder(out, synset, model_id)
+        meta, failure = mf._meta(folder), mf.read_failure(folder)
+        src = (meta or {}).get("source") or (failure or {}).get("source")
+        split = (entries.get(mf.shape_key(synset, model_id)) or {}).get("split")
+        states.append(mf.classify(out, synset, model_id, src, config_hash=info["config_hash"],
+                                  grid_hash=grid.hash, num_vertices=grid.num_vertices,
+                                  gate=gate, split=split))
+    doc = mf.summarize(states)
+    doc.update(out=str(out), source=info["source"], config_hash=info["config_hash"],
+               grid_hash=grid.hash)
     return doc
 
 

@@ -26,8 +26,10 @@ import hashlib
 import os
 import queue
 import shutil
+import signal
 import socket
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -42,13 +44,25 @@ from prefect.tasks import exponential_backoff
 from flows.artifacts import safe_artifact
 from flows.tasks import grid_for, make_config, needs_rescore_at, process_shape, skip_if_done
 from pipeline import atomic, manifest as mf
+from pipeline.grid import BOUNDARIES, copy_grid_file, grid_meta, resolve_grid
 from pipeline.lock import BuildLock, BuildLocked
-from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
+from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool, WorkerTimeout
 
 FLOW_NAME = "build-dataset"
 RUNNERS = ("thread", "process", "dask")
 PRESETS = ("toy", "smoke", "paper", "fast")
-TRANSIENT = (WorkerDied, OSError, TimeoutError)
+TRANSIENT = (WorkerDied, OSError, TimeoutError, MemoryError)
+#: retried at most once, then recorded as a deterministic failure (reason timeout / too_large)
+RETRY_ONCE = (TimeoutError, MemoryError)
+#: comma-separated host:port list of the Dask schedulers a build may use (the deployment's
+#: environment sets it); a deployment run refuses any other `dask_address`
+DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"
+#: default wall-clock limit of one shape task per preset, s (generous: about 10x the measured
+#: time per shape on one CPU core: smoke seconds, toy about a minute, fast 81-360 s, paper
+#: 6.8 h), scaled by (R / the preset's R)^3 for a larger --resolution
+TASK_TIMEOUTS = {"smoke": 900.0, "toy": 3600.0, "fast": 3 * 3600.0, "paper": 72 * 3600.0}
+#: exit status of a build stopped by SIGTERM (128 + 15)
+EXIT_TERMINATED = 143
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
 WORKER_PRELOAD = ("flows.tasks", "fitting.fit", "fitting.record")
@@ -61,20 +75,144 @@ class BuildArgumentError(ValueError):
     """Bad build parameters (the CLI exits 2)."""
 
 
+class BuildInterrupted(BaseException):
+    """The build was stopped by SIGTERM (the CLI exits EXIT_TERMINATED)."""
+
+
+def default_task_timeout(preset: str, resolution: int | None = None) -> float:
+    """The default wall-clock limit (s) of one shape task of a build (TASK_TIMEOUTS)."""
+    base = TASK_TIMEOUTS.get(preset, max(TASK_TIMEOUTS.values()))
+    if resolution:
+        own = make_config(preset).resolution
+        base *= max(1.0, (int(resolution) / own) ** 3)
+    return float(base)
+
+
+def _dask_key(addr: str) -> tuple[str, str, int] | None:
+    """(scheme, host, port) of a scheduler address: tcp://h:p, tls://h:p or h:p (port
+    8786 by default), None when unparseable."""
+    from urllib.parse import urlsplit
+
+    addr = addr.strip()
+    if not addr:
+        return None
+    if "://" not in addr:
+        addr = "tcp://" + addr
+    try:
+        u = urlsplit(addr)
+        port = u.port or 8786
+    except ValueError:
+        return None
+    if not u.hostname or u.path not in ("", "/"):
+        return None
+    return u.scheme.lower(), u.hostname.lower(), port
+
+
+def dask_allow_list(value: str | None = None) -> list[str]:
+    """The allowed scheduler addresses: value, else env TETRAPIPE_DASK_ALLOW."""
+    value = os.environ.get(DASK_ALLOW_ENV, "") if value is None else value
+    return [a.strip() for a in value.split(",") if a.strip()]
+
+
+def check_dask_address(address: str | None, deployed: bool = False,
+                       allow: str | None = None) -> None:
+    """Refuse (BuildArgumentError) a Dask scheduler address that is not on the allow-list
+    (`allow`, else env TETRAPIPE_DASK_ALLOW): a Dask scheduler runs whatever pickled code it
+    is sent, so a parameter must not point a build at an arbitrary one. Without an
+    allow-list, a deployment run (deployed=True) takes no address at all (a local cluster
+    only); a build started from the command line takes the address its user gives."""
+    if not address:
+        return
+    allowed = dask_allow_list(allow)
+    key = _dask_key(address)
+    if key is None:
+        raise BuildArgumentError(f"dask_address {address!r} is not a scheduler address "
+                                 "(tcp://HOST:PORT)")
+    if not allowed:
+        if deployed:
+            raise BuildArgumentError(
+                f"dask_address {address!r} refused: the deployment allows no Dask scheduler "
+                f"(set {DASK_ALLOW_ENV}=host:port on its workers)")
+        return
+    if key not in {_dask_key(a) for a in allowed}:
+        raise BuildArgumentError(f"dask_address {address!r} is not on the allow-list "
+                                 f"{DASK_ALLOW_ENV}={','.join(allowed)}")
+
+
+def _is_within(path: Path, root: Path) -> bool:
+    return path == root or root in path.parents
+
+
+def check_out_path(source, out, nested_builds: bool = True) -> None:
+    """Refuse (BuildArgumentError) an OUT that overlaps SOURCE or another build's output,
+    after resolving real paths: OUT inside SOURCE (discovery would pick up the build's own
+    mesh.ply files), OUT containing SOURCE, and (nested_builds: checks the filesystem) OUT
+    inside or around another build's output folder (the sweep of leftover temp files at
+    the start of a build would delete the other build's in-flight ones)."""
+    src, o = Path(source).expanduser().resolve(), Path(out).expanduser().resolve()
+    if o == src:
+        raise BuildArgumentError("out must differ from source")
+    if _is_within(o, src):
+        raise BuildArgumentError(f"out {out} is inside source {source} (real path {o}): "
+                                 "discovery would read the build's own records as shapes")
+    if _is_within(src, o):
+        raise BuildArgumentError(f"out {out} contains source {source} (real path {src}): "
+                                 "pick an output folder outside the source tree")
+    if not nested_builds:
+        return
+    from pipeline.lock import LOCK_NAME, read_lock
+
+    def is_build(folder: Path, files=None) -> bool:
+        # build.json, or a build lock in its JSON form (a bare ".lock" is anybody's)
+        has = (lambda n: n in files) if files is not None else (lambda n: (folder / n).is_file())
+        return has(mf.BUILD_INFO_NAME) or (has(LOCK_NAME) and read_lock(folder) is not None)
+
+    for parent in o.parents:
+        if is_build(parent):
+            raise BuildArgumentError(f"out {out} is inside another build's output {parent}: "
+                                     "builds must not nest")
+    if o.is_dir():
+        for folder, _dirs, files in os.walk(o):
+            if folder != str(o) and is_build(Path(folder), set(files)):
+                raise BuildArgumentError(f"out {out} contains another build's output "
+                                         f"{folder}: builds must not nest")
+
+
+def check_out_writable(out) -> None:
+    """Refuse (BuildArgumentError) an OUT the build could not create or write: checked
+    before anything starts (no Prefect server, no lock), so the error is a message."""
+    o = Path(out).expanduser().absolute()
+    probe = o
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise BuildArgumentError(f"out {out}: {probe} is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        what = f"out {out} is not writable" if probe == o else \
+            f"out {out} cannot be created: {probe} is not writable"
+        raise BuildArgumentError(what)
+
+
 # ------------------------------------------------------------------------- arguments
 def validate_build_args(source, out, resolution=None, preset="toy", split_csv=None, split=None,
                         limit=None, workers=1, runner="process", dask_address=None,
-                        quality=None, seed=None) -> tuple[dict, "mf.QualityGate"]:
+                        quality=None, seed=None, *, task_timeout=None, worker_memory_mb=None,
+                        deployed=False, grid=None, boundary="cube") -> tuple[dict, "mf.QualityGate"]:
     """Check a build's parameters; returns (FitConfig overrides, quality gate).
 
-    Raises BuildArgumentError with a message naming the bad parameter.
+    grid: an external grid file; its R becomes the resolution (a different `resolution`
+    is refused). boundary: "cube" (default) or "quartet" (make_grid's Quartet cube, the
+    vertex set of TetraDiffusion's grid files; not with `grid`).
+
+    deployed: the build runs from a deployment (a dask_address must be on the allow-list,
+    check_dask_address). Raises BuildArgumentError with a message naming the bad parameter.
     """
     if not Path(source).is_dir():
         raise BuildArgumentError(f"source {source} is not a folder")
     if Path(out).exists() and not Path(out).is_dir():
         raise BuildArgumentError(f"out {out} exists and is not a folder")
-    if Path(out).resolve() == Path(source).resolve():
-        raise BuildArgumentError("out must differ from source")
+    check_out_path(source, out)
+    check_out_writable(out)
     if preset not in PRESETS:
         raise BuildArgumentError(f"unknown preset {preset!r} ({', '.join(PRESETS)})")
     if resolution is not None and (resolution < 4 or resolution % 4):
@@ -87,6 +225,12 @@ def validate_build_args(source, out, resolution=None, preset="toy", split_csv=No
         raise BuildArgumentError(f"limit must be >= 1, got {limit}")
     if dask_address and runner != "dask":
         raise BuildArgumentError("--dask-address needs --runner dask")
+    check_dask_address(dask_address, deployed=deployed)
+    if task_timeout is not None and not (task_timeout >= 0):
+        raise BuildArgumentError(f"task timeout must be >= 0 s (0: no limit), got {task_timeout}")
+    if worker_memory_mb is not None and not (worker_memory_mb >= 0):
+        raise BuildArgumentError(f"worker memory must be >= 0 MiB (0: no limit), got "
+                                 f"{worker_memory_mb}")
     if split is not None and split_csv is None:
         raise BuildArgumentError("--split needs --split-csv")
     if split_csv is not None and not Path(split_csv).is_file():
@@ -98,6 +242,13 @@ def validate_build_args(source, out, resolution=None, preset="toy", split_csv=No
     overrides = {}
     if resolution is not None:
         overrides["resolution"] = int(resolution)
+    if boundary not in BOUNDARIES:
+        raise BuildArgumentError(f"unknown boundary {boundary!r} ({', '.join(BOUNDARIES)})")
+    if grid is not None:
+        try:
+            overrides["resolution"] = resolve_grid(resolution, grid, boundary=boundary).resolution
+        except ValueError as exc:
+            raise BuildArgumentError(f"grid: {exc}") from None
     if seed is not None:
         overrides["seed"] = int(seed)
     return overrides, gate
@@ -128,6 +279,8 @@ def _emit(event: dict) -> None:
 
 # ------------------------------------------------------------------------- the task
 _POOLS: dict[str, WorkerPool] = {}      # pool id -> a running build's worker pool (process runner)
+#: set while a build of this process is stopping (SIGTERM): nothing is retried
+_INTERRUPTED = threading.Event()
 
 
 def _record_cache_key(context, inputs: dict) -> str | None:
@@ -146,11 +299,22 @@ def _record_cache_key(context, inputs: dict) -> str | None:
                           f"{METRICS_VERSION}".encode()).hexdigest()
 
 
+def _retry_once(exc: BaseException) -> bool:
+    """A cause retried once only: a timeout, MemoryError, or a worker death that looks like
+    memory exhaustion (SIGKILL: the OOM killer; SIGABRT: a C++ allocation failure)."""
+    return isinstance(exc, RETRY_ONCE) or (isinstance(exc, WorkerDied) and exc.out_of_memory)
+
+
 def _retry_transient(task, task_run, state) -> bool:
-    """Retry only transient errors (dead worker, I/O); anything else fails at once."""
+    """Retry only transient errors (dead worker, I/O; a timeout or an out-of-memory death
+    once only); anything else fails at once. Nothing is retried while the build stops."""
+    if _INTERRUPTED.is_set():
+        return False
     try:
         state.result()
-    except TRANSIENT:
+    except TRANSIENT as exc:
+        if _retry_once(exc):
+            return (getattr(task_run, "run_count", 1) or 1) <= 1
         return True
     except BaseException:
         return False
@@ -161,9 +325,11 @@ def _retry_transient(task, task_run, state) -> bool:
       retry_delay_seconds=exponential_backoff(backoff_factor=1),
       retry_condition_fn=_retry_transient, cache_key_fn=_record_cache_key,
       result_serializer="json", persist_result=True)
-def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = None) -> dict:
+def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = None,
+                   timeout: float | None = None) -> dict:
     """One shape: skip when done, else fit it (or re-score a done record with older
-    metrics) where the runner says (see module docstring)."""
+    metrics) where the runner says (see module docstring). timeout: the wall-clock limit
+    of the worker's call, s (process runner: the worker is killed past it; None/0: none)."""
     done = skip_if_done(job, rescore=False)
     if done is not None:
         return done
@@ -171,17 +337,20 @@ def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = Non
         pool = _POOLS.get(pool_id or "")
         if pool is None:
             raise RuntimeError(f"no worker pool {pool_id!r} in this process")
-        return pool.run(process_shape, job)
+        return pool.run(process_shape, job, timeout=timeout or None)
     return process_shape(job)
 
 
 # ------------------------------------------------------------------------- runners
 @contextmanager
 def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: str,
-                 to_fit: int | None = None):
+                 to_fit: int | None = None, memory_limit_mb: int | None = None):
     """The task runner of a build (+ its worker pool for the process runner). to_fit: how
     many shapes are known to need a fit: the pool gets no more processes than that and
-    starts them at once only when there is work (a rerun of a done dataset spawns none)."""
+    starts them at once only when there is work (a rerun of a done dataset spawns none).
+    memory_limit_mb: each worker's address-space limit (None: the default, 0: none). When
+    the build is stopped (an exception, SIGTERM's included) the workers are killed, not
+    waited for: their shapes are simply not done (a rerun resumes them)."""
     if runner == "dask":
         from prefect_dask import DaskTaskRunner
 
@@ -204,12 +373,17 @@ def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: s
             yield tr
             return
         size = workers if to_fit is None else max(1, min(workers, to_fit))
-        pool = WorkerPool(WorkerConfig(workers=size, preload=WORKER_PRELOAD))
+        pool = WorkerPool(WorkerConfig(workers=size, preload=WORKER_PRELOAD,
+                                       memory_limit_mb=memory_limit_mb))
         if to_fit is None or to_fit > 0:
             pool.start()
         _POOLS[pool_id] = pool
         try:
             yield tr
+        except BaseException:
+            _INTERRUPTED.set()          # no retries of the calls the kill breaks
+            pool.terminate()
+            raise
         finally:
             _POOLS.pop(pool_id, None)
             pool.close()
@@ -235,11 +409,32 @@ def _job(rec, out: Path, preset: str, overrides: dict, config_hash: str, grid_ha
 
 
 def _transient_reason(exc: BaseException) -> str:
+    if isinstance(exc, TimeoutError):    # an OSError too: first
+        return "timeout"
+    if isinstance(exc, MemoryError) or (isinstance(exc, WorkerDied) and exc.out_of_memory):
+        return "too_large"
     if isinstance(exc, WorkerDied):
         return "worker_died"
     if isinstance(exc, OSError):
         return "io_error"
     return "error"
+
+
+def _final_failure(exc: BaseException, timeout: float | None,
+                   memory_limit_mb: int | None) -> tuple[str, str, bool, int]:
+    """(reason, message, transient, attempts) of a task whose retries ran out. A timeout
+    and an out-of-memory death were retried once and are recorded as deterministic for
+    these inputs (the next build does not retry them; --retry-failed does)."""
+    reason, msg = _transient_reason(exc), f"{type(exc).__name__}: {exc}"
+    if reason == "timeout":
+        limit = f"{timeout:g} s" if timeout else "its"
+        return (reason, f"ran past the {limit} limit twice (--task-timeout; retried by "
+                        f"--retry-failed): {msg}", False, 2)
+    if reason == "too_large":
+        lim = f"{memory_limit_mb} MiB" if memory_limit_mb else "the machine's"
+        return (reason, f"out of memory twice under {lim} worker memory limit "
+                        f"(--worker-memory; retried by --retry-failed): {msg}", False, 2)
+    return reason, msg, True, 1 + fit_shape_task.retries
 
 
 def _metrics_table(states: list[mf.ShapeState]) -> list[dict]:
@@ -257,8 +452,10 @@ def _metrics_table(states: list[mf.ShapeState]) -> list[dict]:
 
 
 def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) -> str:
-    lines = [f"# Dataset build: {summary['out']}", "",
-             f"- source: `{summary['source']}`", f"- config: preset `{summary['preset']}`, "
+    from flows.artifacts import md_code, md_escape   # names and messages as literal text
+
+    lines = [f"# Dataset build: {md_escape(summary['out'])}", "",
+             f"- source: {md_code(summary['source'])}", f"- config: preset {md_code(summary['preset'])}, "
              f"hash `{summary['config_hash']}`, grid R={summary['resolution']} `{summary['grid_hash'][:12]}`",
              f"- shapes: {summary['shapes']} (done {summary['done']}, of which low quality "
              f"{summary['low_quality']}; failed {summary['failed']}; stale {summary['stale']}; "
@@ -266,11 +463,12 @@ def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) 
              f"- this run: fitted {summary['fitted']}, skipped (already done) {summary['skipped']} "
              f"(of which re-scored, no refit: {summary['rescored']}), "
              f"failed {summary['failed_now']}, in {summary['seconds']:.1f} s",
-             f"- report: `{report}`", ""]
+             f"- report: {md_code(report)}", ""]
     failed = [st for st in states if st.status == "failed"]
     if failed:
         lines += ["| failed shape | reason | message |", "|---|---|---|"]
-        lines += [f"| {st.key} | {st.reason} | {(st.message or '').splitlines()[0][:120] if st.message else ''} |"
+        lines += [f"| {md_escape(st.key)} | {md_escape(st.reason)} | "
+                  f"{md_escape((st.message or '').splitlines()[0][:120] if st.message else '')} |"
                   for st in failed]
     return "\n".join(lines) + "\n"
 
@@ -364,12 +562,18 @@ class _Progress:
 
 def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, workers: int,
               dask_address: str | None, fail_fast: bool, config_hash: str,
-              grid_hash: str, to_fit: int | None = None) -> bool:
+              grid_hash: str, to_fit: int | None = None, timeout: float | None = None,
+              memory_limit_mb: int | None = None) -> bool:
     """Run the fit-shape tasks, at most 2 x workers in flight; returns True when fail_fast
-    stopped the batch. Tasks whose retries ran out are recorded as transient failures."""
+    stopped the batch. Tasks whose retries ran out are recorded as failures (transient, or
+    for a timeout / out-of-memory death deterministic: _final_failure)."""
     pool_id = f"{os.getpid()}-{id(todo)}"
     stop = fail_fast and progress.counts["failed"] > 0
-    with _task_runner(runner, workers, dask_address, pool_id, to_fit) as tr:
+    fit_task = fit_shape_task
+    if timeout and runner != "process":
+        # no worker process to kill here: Prefect's own task timeout (best effort)
+        fit_task = fit_shape_task.with_options(timeout_seconds=timeout)
+    with _task_runner(runner, workers, dask_address, pool_id, to_fit, memory_limit_mb) as tr:
         done_q: queue.Queue = queue.Queue()
         pending, inflight = iter(todo), {}
 
@@ -377,7 +581,8 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
             job = next(pending, None)
             if job is None:
                 return False
-            fut = tr.submit(fit_shape_task, {"job": job, "runner": runner, "pool_id": pool_id})
+            fut = tr.submit(fit_task, {"job": job, "runner": runner, "pool_id": pool_id,
+                                       "timeout": timeout})
             inflight[fut] = job
             fut.add_done_callback(done_q.put)
             return True
@@ -390,13 +595,14 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
             try:
                 o = fut.result()
             except BaseException as exc:       # retries exhausted, or not retryable
-                reason, msg = _transient_reason(exc), f"{type(exc).__name__}: {exc}"
+                if _INTERRUPTED.is_set():
+                    raise BuildInterrupted("build stopped") from None
+                reason, msg, transient, attempts = _final_failure(exc, timeout, memory_limit_mb)
                 mf.write_failure(mf.record_folder(out, job["synset"], job["model_id"]),
                                  synset=job["synset"], model_id=job["model_id"], reason=reason,
                                  message=msg, source=job["path"], config_hash=config_hash,
-                                 grid_hash=grid_hash, transient=True,
-                                 attempts=1 + fit_shape_task.retries)
-                o = _failure_outcome(job, reason, msg, transient=True)
+                                 grid_hash=grid_hash, transient=transient, attempts=attempts)
+                o = _failure_outcome(job, reason, msg, transient=transient)
             progress.add(o)
             stop = stop or (fail_fast and o["status"] == "failed")
             if not stop:
@@ -448,22 +654,43 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                   split: str | None = None, limit: int | None = None, workers: int = 1,
                   runner: str = "process", dask_address: str | None = None,
                   fail_fast: bool = False, retry_failed: bool = False,
-                  quality: list[str] | None = None, seed: int | None = None) -> dict:
+                  quality: list[str] | None = None, seed: int | None = None,
+                  task_timeout: float | None = None,
+                  worker_memory_mb: int | None = None, grid: str | None = None,
+                  boundary: str = "cube") -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
     Parameters carry the CLI options' names. quality: thresholds "metric>=value" /
     "metric<=value" (default fscore_h>=0.9) for the low_quality flag; retry_failed: also
-    retry shapes whose recorded failure was deterministic; seed: the fit's seed.
+    retry shapes whose recorded failure was deterministic; seed: the fit's seed;
+    task_timeout: wall-clock limit of one shape task, s (None: default_task_timeout of the
+    preset, 0: none; past it the worker is killed, retried once, then reason "timeout");
+    worker_memory_mb: each worker's address-space limit, MiB (None: 3/4 of physical
+    memory, 0: none; an out-of-memory death is retried once, then reason "too_large");
+    dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; grid: fit on this grid
+    file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid, its R
+    and vertex order kept (copied to OUT/grid.npz; its hash is part of every record key);
+    boundary: the generated grid's, "cube" or "quartet" (see validate_build_args).
     The summary: {"done", "failed", "stale", "pending", "low_quality" (status counts over
     the discovered shapes), "fitted", "skipped", "rescored" (of the skipped, the done
     records re-scored for newer metrics), "failed_now" (this run), "exit_code"
     (0 all done, 3 otherwise), "stopped_early", "report", "manifest", "flow_run_id", ...}.
     Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
     """
+    from prefect.runtime import deployment as _deployment
+
     log = get_run_logger()
     t0 = time.perf_counter()
+    _INTERRUPTED.clear()
+    deployed = bool(_deployment.id)        # a run of a deployment: dask_address allow-listed
     overrides, gate = validate_build_args(source, out, resolution, preset, split_csv, split,
-                                          limit, workers, runner, dask_address, quality, seed)
+                                          limit, workers, runner, dask_address, quality, seed,
+                                          task_timeout=task_timeout,
+                                          worker_memory_mb=worker_memory_mb, deployed=deployed,
+                                          grid=grid, boundary=boundary)
+    grid_file = grid
+    if task_timeout is None:
+        task_timeout = default_task_timeout(preset, overrides.get("resolution"))
     out_p = Path(out).absolute()
     source = str(Path(source).resolve())    # absolute paths in records survive a cwd change
     out_p.mkdir(parents=True, exist_ok=True)
@@ -475,7 +702,15 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
             log.warning(f"removed {len(swept)} temp file(s) left by an interrupted write, "
                         f"e.g. {swept[0]}")
         cfg = make_config(preset, overrides)
-        grid = grid_for(cfg.resolution)
+        grid_doc = None
+        if grid_file is not None:       # the dataset keeps its own copy of the grid file
+            copied = copy_grid_file(grid_file, out_p)
+            grid = grid_for(cfg.resolution, copied)
+            grid_doc = {**grid_meta(grid), "file": copied.name,
+                        "origin": str(Path(grid_file).resolve())}
+            grid_file = str(copied)
+        else:
+            grid = grid_for(cfg.resolution, boundary=boundary)
         config_hash, grid_hash, nv = cfg.hash(), grid.hash, int(len(grid.vertices))
         records = _discover(source, synsets, split_csv, split, limit)
         info = {"source": source, "out": str(out_p), "synsets": synsets,
@@ -483,10 +718,12 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                 "split": split, "limit": limit, "preset": preset, "overrides": overrides,
                 "resolution": cfg.resolution, "config": cfg.to_dict(), "config_hash": config_hash,
                 "grid_hash": grid_hash, "num_vertices": nv, "quality": gate.to_dict(),
-                "runner": runner, "workers": workers, "started_at": mf.now_iso(),
-                "hostname": socket.gethostname(), "state": "running"}
+                "grid": grid_doc or grid_meta(grid), "runner": runner, "workers": workers, "started_at": mf.now_iso(),
+                "hostname": socket.gethostname(), "state": "running",
+                "task_timeout": task_timeout, "worker_memory_mb": worker_memory_mb}
         mf.write_build_info(out_p, info)
-        jobs = [_job(r, out_p, preset, overrides, config_hash, grid_hash, nv) for r in records]
+        jobs = [{**_job(r, out_p, preset, overrides, config_hash, grid_hash, nv),
+                 "grid_file": grid_file, "boundary": boundary} for r in records]
         log.info(f"{len(jobs)} shapes from {source}: preset {preset}, R={cfg.resolution}, "
                  f"{workers} worker(s), runner {runner}")
         todo, known_failed, to_fit = _partition(jobs, out_p, config_hash, grid_hash, nv,
@@ -494,9 +731,20 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
         progress = _Progress(len(jobs), out_p)
         for o in known_failed:
             progress.add(o)
-        stopped = _run_jobs(todo, progress, out=out_p, runner=runner, workers=workers,
-                            dask_address=dask_address, fail_fast=fail_fast,
-                            config_hash=config_hash, grid_hash=grid_hash, to_fit=to_fit)
+        try:
+            stopped = _run_jobs(todo, progress, out=out_p, runner=runner, workers=workers,
+                                dask_address=dask_address, fail_fast=fail_fast,
+                                config_hash=config_hash, grid_hash=grid_hash, to_fit=to_fit,
+                                timeout=task_timeout, memory_limit_mb=worker_memory_mb)
+        except BaseException:       # SIGTERM (Prefect's TerminationSignal, BuildInterrupted)
+            _INTERRUPTED.set()
+            try:
+                mf.write_build_info(out_p, {**info, "state": "interrupted",
+                                            "finished_at": mf.now_iso()})
+            except BaseException:
+                pass
+            log.warning("build stopped: shapes in flight are not done (a rerun resumes them)")
+            raise
         if stopped:
             log.warning(f"--fail-fast: stopped after the first failure; "
                         f"{len(jobs) - len(progress.outcomes)} shapes not attempted")
@@ -552,14 +800,51 @@ class _ProgressBar:
             self.progress = None
 
 
+@contextmanager
+def _stop_on_sigterm(grace_s: float = 25.0) -> Iterator[None]:
+    """While the build runs, SIGTERM stops it: BuildInterrupted unwinds the flow (worker
+    processes killed, records as they are, the lock released); should that take more than
+    grace_s, the workers are killed and the process exits EXIT_TERMINATED anyway."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    armed = threading.Event()
+
+    def last_resort() -> None:
+        time.sleep(grace_s)
+        for pool in list(_POOLS.values()):
+            try:
+                pool.terminate()
+            except BaseException:
+                pass
+        print(f"error: build stopped by SIGTERM (forced after {grace_s:g} s)", file=sys.stderr,
+              flush=True)
+        os._exit(EXIT_TERMINATED)     # the kernel releases the flock on OUT/.lock
+
+    def handler(signum, frame):
+        _INTERRUPTED.set()
+        if not armed.is_set():
+            armed.set()
+            threading.Thread(target=last_resort, name="sigterm-deadline", daemon=True).start()
+        raise BuildInterrupted(f"stopped by signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, split_csv=None,
                   split=None, limit=None, workers=1, runner="process", dask_address=None,
                   fail_fast=False, retry_failed=False, quality=None, seed=None,
-                  progress=True, as_json=False, echo=print, err=None) -> int:
+                  progress=True, as_json=False, echo=print, err=None, task_timeout=None,
+                  worker_memory_mb=None, grid=None, boundary="cube") -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
 
     Returns the exit status: 0 all shapes done, 3 some failed (the rest done), 2 bad
-    arguments or OUT locked by another build.
+    arguments or OUT locked by another build, EXIT_TERMINATED (143) stopped by SIGTERM
+    (shapes in flight are not done; a rerun resumes them).
     """
     import json as _json
 
@@ -571,11 +856,15 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   synsets=_split_list(synsets), split_csv=str(split_csv) if split_csv else None,
                   split=split, limit=limit, workers=workers, runner=runner,
                   dask_address=dask_address, fail_fast=fail_fast, retry_failed=retry_failed,
-                  quality=list(quality) if quality else None, seed=seed)
+                  quality=list(quality) if quality else None, seed=seed,
+                  task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
+                  grid=str(Path(grid).absolute()) if grid else None, boundary=boundary)
     try:
         validate_build_args(params["source"], params["out"], resolution, preset,
                             params["split_csv"], split, limit, workers, runner, dask_address,
-                            params["quality"], seed)
+                            params["quality"], seed, task_timeout=task_timeout,
+                            worker_memory_mb=worker_memory_mb, grid=params["grid"],
+                            boundary=boundary)
         if Path(out).is_dir():          # refuse early, before Prefect starts
             BuildLock(out).acquire().release()
     except (BuildArgumentError, BuildLocked) as exc:
@@ -583,11 +872,16 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
         return 2
     bar = _ProgressBar(progress)
     try:
-        with progress_listener(bar):
+        with _stop_on_sigterm(), progress_listener(bar):
             summary = build_dataset(**params)
     except (BuildArgumentError, BuildLocked) as exc:
         err(f"error: {exc}")
         return 2
+    except BuildInterrupted:
+        bar.close()
+        err(f"error: build of {out} stopped by SIGTERM: finished shapes are kept, shapes in "
+            "flight are not done (rerun the same command to resume them)")
+        return EXIT_TERMINATED
     finally:
         bar.close()
     if as_json:

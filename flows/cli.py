@@ -44,9 +44,24 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
              limit: Optional[int] = typer.Option(None, help="at most N shapes"),
              as_json: bool = typer.Option(False, "--json", help="JSON lines on stdout")):
     """List the shapes a build would process."""
+    import csv
+
     from pipeline.shapenet import discover as _discover
 
-    recs = _discover(root, synsets=synsets, split_csv=split_csv, split=split, limit=limit)
+    if not root.is_dir():
+        _err(f"error: {root}: not a folder" if root.exists() else f"error: {root}: no such folder")
+        raise typer.Exit(2)
+    if split_csv is not None and not split_csv.is_file():
+        _err(f"error: split CSV {split_csv}: not found or not a file")
+        raise typer.Exit(2)
+    try:
+        recs = _discover(root, synsets=synsets, split_csv=split_csv, split=split, limit=limit)
+    except (OSError, ValueError, csv.Error) as exc:   # a bad split CSV, an unreadable tree
+        msg = str(exc)
+        if isinstance(exc, OSError):
+            msg = f"{exc.filename or root}: {exc.strerror or exc}"
+        _err(f"error: {msg}")
+        raise typer.Exit(2)
     for r in recs:
         if as_json:
             typer.echo(json.dumps({"synset": r.synset, "synset_name": r.synset_name,
@@ -100,14 +115,16 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
         seed: int = typer.Option(0, help="random seed"),
         workdir: Optional[Path] = typer.Option(None, help="checkpoints + target views (default OUTDIR/.work)"),
         device: str = typer.Option("cpu", help="torch device of the fit: cpu | cuda | auto (Mitsuba's variant follows it)"),
+        grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz: vertices + indices) instead of the generated A15 grid; R is the file's"),
+        boundary: str = typer.Option("cube", help="generated grid's boundary: cube | quartet"),
         as_json: bool = typer.Option(False, "--json", help="print meta.json on stdout")):
-    """Fit one mesh onto the A15 grid (two-stage, Mitsuba renderer) and write its record."""
+    """Fit one mesh onto the A15 grid (or --grid FILE; two-stage, Mitsuba renderer) and write its record."""
     from fitting.config import FitConfig
     from fitting.fit import fit_shape
     from fitting.record import write_fit_record
     from pipeline.devices import resolve_device
     from pipeline.errors import ShapeError
-    from pipeline.grid import make_grid
+    from pipeline.grid import resolve_grid
     from pipeline.ingest import load_shape
 
     try:
@@ -116,13 +133,13 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
     except ValueError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
-    if resolution is not None:
-        cfg.resolution = resolution
     try:
-        g = make_grid(cfg.resolution)
+        g = resolve_grid(resolution if grid_file is not None else (resolution or cfg.resolution),
+                         grid_file, boundary=boundary)
     except ValueError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
+    cfg.resolution = g.resolution
     try:
         shape = load_shape(mesh)
         t0 = time.perf_counter()
@@ -184,16 +201,21 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
           retry_failed: bool = typer.Option(False, "--retry-failed", help="retry shapes that failed before with the same inputs"),
           quality: Optional[list[str]] = typer.Option(None, "--quality", help="low_quality thresholds, e.g. 'fscore_h>=0.9' (repeatable)"),
           seed: Optional[int] = typer.Option(None, help="fit seed (default: the preset's)"),
+          task_timeout: Optional[float] = typer.Option(None, "--task-timeout", help="wall-clock limit of one shape, s (default: by preset, smoke 900 ... paper 259200; 0: none); past it the worker is killed, retried once, then reason timeout"),
+          worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="address-space limit of each worker process, MiB (default: 3/4 of physical memory; 0: none); out of memory twice: reason too_large"),
+          grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid; R and vertex order are the file's (needed to export for TetraDiffusion)"),
+          boundary: str = typer.Option("cube", help="generated grid's boundary: cube (covers [-1,1]^3) | quartet (Quartet's cube: TetraDiffusion's vertex set, see export --td-grid)"),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
           as_json: bool = typer.Option(False, "--json", help="print the build summary as JSON on stdout")):
-    """Build (or resume) a dataset: the Prefect flow build-dataset. Exit 0 all done, 3 some failed, 2 bad arguments."""
+    """Build (or resume) a dataset: the Prefect flow build-dataset. Exit 0 all done, 3 some failed, 2 bad arguments, 143 stopped by SIGTERM."""
     from flows.build import run_build_cli
 
     code = run_build_cli(source=source, out=out, resolution=resolution, preset=preset, synsets=synsets,
                          split_csv=split_csv, split=split, limit=limit, workers=workers, runner=runner,
                          dask_address=dask_address, fail_fast=fail_fast, retry_failed=retry_failed,
                          quality=quality, seed=seed, progress=progress, as_json=as_json,
-                         echo=typer.echo, err=_err)
+                         echo=typer.echo, err=_err, task_timeout=task_timeout,
+                         worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary)
     raise typer.Exit(code)
 
 
@@ -241,13 +263,14 @@ def _rescore_all(out: Path, force: bool) -> dict:
     the others; the manifest's low_quality flags follow the new metrics."""
     from fitting.rescore import (RescoreError, metrics_version, needs_rescore, read_meta,
                                  rescore_record)
-    from flows.tasks import grid_for
     from pipeline import manifest as mf, store
+    from pipeline.grid import grid_from_doc
 
     info = mf.read_build_info(out) or {}
     gate = mf.QualityGate.from_dict(info.get("quality"))
     manifest = mf.Manifest(out)
     entries = manifest.read()
+    grids: dict = {}
     doc: dict = {"out": str(out), "force": force, "rescored": [], "current": [], "failed": []}
     for synset, model_id in mf.scan_output(out):
         folder = mf.record_folder(out, synset, model_id)
@@ -259,11 +282,12 @@ def _rescore_all(out: Path, force: bool) -> dict:
             if not force and not needs_rescore(meta):
                 doc["current"].append(key)
                 continue
-            try:
-                resolution = int(meta["grid"]["resolution"])
-            except (KeyError, TypeError, ValueError):
-                raise RescoreError(f"{folder}: meta.json has no grid.resolution") from None
-            new = rescore_record(folder, grid=grid_for(resolution), force=force)
+            gdoc = meta.get("grid") or {}
+            if "resolution" not in gdoc:
+                raise RescoreError(f"{folder}: meta.json has no grid.resolution")
+            if gdoc.get("hash") not in grids:
+                grids[gdoc.get("hash")] = grid_from_doc(gdoc, out)
+            new = rescore_record(folder, grid=grids[gdoc.get("hash")], force=force)
         except Exception as exc:        # this record only: report it and go on
             msg = str(exc) if str(folder) in str(exc) else f"{folder}: {exc}"
             _err(f"error: {type(exc).__name__}: {msg}")
@@ -309,20 +333,57 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
 @app.command()
 def export(out: Path = typer.Argument(..., help="dataset output folder"),
            dest: Path = typer.Argument(..., help="export folder"),
-           fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion <synset>/<model_id>/sample.pth"),
+           fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion's layout (<synset>/<model_id>/mesh_data/sample.pth, all.csv, tetrahedra/<R>/<R>_tets.npz)"),
+           td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match)"),
            include_low_quality: bool = typer.Option(False, "--include-low-quality")):
-    """Export the done records in another project's layout."""
+    """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's)."""
     from pipeline.dataset import export_td
 
     if fmt != "td":
         _err(f"error: unknown format {fmt!r} (td)")
         raise typer.Exit(2)
+    if td_grid is not None and not td_grid.is_file():
+        _err(f"error: --td-grid {td_grid}: no such file")
+        raise typer.Exit(2)
     try:
-        paths = export_td(out, dest, include_low_quality=include_low_quality)
+        paths = export_td(out, dest, include_low_quality=include_low_quality, td_grid=td_grid)
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
-    _err(f"{len(paths)} samples written under {dest}")
+    _err(f"{len(paths)} samples written under {dest} (TetraDiffusion layout)")
+
+
+@app.command(name="import")
+def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<synset>/<model_id>/*/sample.pth, optional all.csv)"),
+            out: Path = typer.Argument(..., help="dataset output folder to write tetrapipe records into"),
+            fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion's layout"),
+            grid_file: Path = typer.Option(..., "--grid", help="the grid file TD fitted on (e.g. tetrahedra/128/128_tets.npz)"),
+            meshes: Optional[Path] = typer.Option(None, "--meshes", help="source mesh tree (e.g. ShapeNet) to score each record against"),
+            as_json: bool = typer.Option(False, "--json", help="print the import summary as JSON on stdout")):
+    """Read a TD-fitted dataset into tetrapipe records (status / consolidate / train / sample / export work on OUT). Exit 0 all imported, 3 some failed, 2 bad arguments."""
+    from pipeline.td import TDError, import_td
+
+    if fmt != "td":
+        _err(f"error: unknown format {fmt!r} (td)")
+        raise typer.Exit(2)
+    if not grid_file.is_file():
+        _err(f"error: --grid {grid_file}: no such file")
+        raise typer.Exit(2)
+    if meshes is not None and not meshes.is_dir():
+        _err(f"error: --meshes {meshes}: not a folder")
+        raise typer.Exit(2)
+    try:
+        summary = import_td(src, out, grid_file, meshes=meshes)
+    except TDError as exc:
+        _err(f"error: {exc}")
+        raise typer.Exit(2)
+    doc = summary.to_dict()
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2))
+    for f in summary.failures:
+        _err(f"failed {f['synset']}/{f['model_id']}: {f['reason']}: {f['message']}")
+    _err(f"imported {summary.imported}, failed {summary.failed}, scored {summary.scored} -> {out}")
+    raise typer.Exit(0 if summary.failed == 0 else 3)
 
 
 @app.command()
@@ -348,7 +409,7 @@ def serve(source: Path = typer.Argument(..., help="source tree"),
                   limit=limit, workers=workers, runner=runner, dask_address=dask_address)
     try:
         validate_build_args(params["source"], params["out"], resolution, preset, params["split_csv"],
-                            split, limit, workers, runner, dask_address)
+                            split, limit, workers, runner, dask_address, deployed=True)
     except BuildArgumentError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -386,6 +447,10 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
            workers: Optional[int] = typer.Option(None, help="build-dataset default worker processes"),
            runner: Optional[str] = typer.Option(None, help="build-dataset default runner: process | thread | dask"),
            dask_address: Optional[str] = typer.Option(None, "--dask-address"),
+           grid_file: Optional[Path] = typer.Option(None, "--grid", help="build-dataset default grid file (a path the workers see); its R is the resolution"),
+           dask_allow: Optional[str] = typer.Option(None, "--dask-allow", help="Dask schedulers build-dataset runs may use, comma-separated host:port (set as TETRAPIPE_DASK_ALLOW on the runs; default: the workers' environment; unset there, every dask_address is refused)"),
+           task_timeout: Optional[float] = typer.Option(None, "--task-timeout", help="build-dataset default wall-clock limit of one shape, s (0: none)"),
+           worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="build-dataset default worker address-space limit, MiB (0: none)"),
            param: Optional[list[str]] = typer.Option(None, "--param", help="other flows' defaults: FLOW.KEY=VALUE (repeatable), e.g. train.preset=toy"),
            heartbeat: int = typer.Option(30, help="flow-run heartbeat interval, s (>= 30)"),
            crash_after: int = typer.Option(90, "--crash-after", help="mark a run Crashed after this long without a heartbeat, s"),
@@ -399,10 +464,11 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
 
     build = dict(source=source, out=out, preset=preset, resolution=resolution,
                  synsets=_split_list(synsets), split_csv=split_csv, split=split, limit=limit,
-                 workers=workers, runner=runner, dask_address=dask_address)
+                 workers=workers, runner=runner, dask_address=dask_address, grid=grid_file,
+                 task_timeout=task_timeout, worker_memory_mb=worker_memory)
     try:
         res = register_deployments(pool, cron, build_parameters=build, parameters=_flow_params(param),
-                                   name=name, heartbeat_s=heartbeat,
+                                   name=name, heartbeat_s=heartbeat, dask_allow=dask_allow,
                                    crash_after_s=crash_after if crash_automation else None, note=_err)
     except (DeployError, ValueError) as exc:
         _err(f"error: {exc}")

@@ -39,6 +39,7 @@ DEFAULT_TAG = "tetrapipe"           # on every deployment (and so on their runs)
 HEARTBEAT_S = 30                    # Prefect's minimum flow-run heartbeat interval
 CRASH_AFTER_S = 90                  # three missed heartbeats
 HEARTBEAT_ENV = "PREFECT_FLOWS_HEARTBEAT_FREQUENCY"
+DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"   # = flows.build.DASK_ALLOW_ENV
 AUTOMATION_NAME = "tetrapipe: mark lost runs crashed"
 LOST_RUN_MESSAGE = "no heartbeat for {s} s: the worker or its flow-run process is gone"
 
@@ -95,19 +96,22 @@ class DeployResult:
 # ----------------------------------------------------------------------------- parameters
 _BUILD_KEYS = ("source", "out", "resolution", "preset", "synsets", "split_csv", "split",
                "limit", "workers", "runner", "dask_address", "fail_fast", "retry_failed",
-               "quality", "seed")
-_PATH_KEYS = ("source", "out", "split_csv")
+               "quality", "seed", "grid", "task_timeout", "worker_memory_mb")
+_PATH_KEYS = ("source", "out", "split_csv", "grid")
 
 
-def build_defaults(cron: str | None = None, **params: Any) -> dict:
+def build_defaults(cron: str | None = None, dask_allow: str | None = None, **params: Any) -> dict:
     """Validated build-dataset parameter defaults (None values dropped).
 
     Paths are made absolute (a worker runs the flow in a temporary folder, so a relative
     path would mean nothing there) but need not exist here: the workers must see them, the
     deploying machine need not. A cron schedule needs source and out (nobody passes them to
-    a scheduled run). Raises DeployError naming the bad parameter.
+    a scheduled run). out must not lie inside source nor contain it (real paths). A
+    dask_address must be on the allow-list (dask_allow, else env TETRAPIPE_DASK_ALLOW).
+    Raises DeployError naming the bad parameter.
     """
-    from flows.build import PRESETS, RUNNERS
+    from flows.build import (PRESETS, RUNNERS, BuildArgumentError, check_dask_address,
+                             check_out_path)
 
     unknown = set(params) - set(_BUILD_KEYS)
     if unknown:
@@ -123,6 +127,13 @@ def build_defaults(cron: str | None = None, **params: Any) -> dict:
     r = p.get("resolution")
     if r is not None and (r < 4 or r % 4):
         raise DeployError(f"resolution must be a positive multiple of 4, got {r}")
+    if "grid" in p and Path(p["grid"]).is_file():    # checked here when this machine sees it
+        from pipeline.grid import resolve_grid
+
+        try:
+            resolve_grid(r, p["grid"])
+        except ValueError as exc:
+            raise DeployError(f"grid: {exc}") from None
     for k in ("workers", "limit"):
         if k in p and p[k] < 1:
             raise DeployError(f"{k} must be >= 1, got {p[k]}")
@@ -130,8 +141,18 @@ def build_defaults(cron: str | None = None, **params: Any) -> dict:
         raise DeployError("dask_address needs runner dask")
     if "split" in p and "split_csv" not in p:
         raise DeployError("split needs split_csv")
-    if "source" in p and "out" in p and p["source"] == p["out"]:
-        raise DeployError("out must differ from source")
+    if "source" in p and "out" in p:
+        try:
+            check_out_path(p["source"], p["out"], nested_builds=False)
+        except BuildArgumentError as exc:
+            raise DeployError(str(exc)) from None
+    for k in ("task_timeout", "worker_memory_mb"):
+        if k in p and not p[k] >= 0:
+            raise DeployError(f"{k} must be >= 0 (0: no limit), got {p[k]}")
+    try:
+        check_dask_address(p.get("dask_address"), deployed=True, allow=dask_allow)
+    except BuildArgumentError as exc:
+        raise DeployError(str(exc)) from None
     if cron is not None:
         missing = [k for k in ("source", "out") if k not in p]
         if missing:
@@ -271,7 +292,8 @@ def register_deployments(pool: str, cron: str | None = None, *,
                          name: str = DEFAULT_NAME, tags: Sequence[str] = (DEFAULT_TAG,),
                          heartbeat_s: int = HEARTBEAT_S, crash_after_s: int | None = CRASH_AFTER_S,
                          flows: Sequence[FlowSpec] = FLOWS,
-                         note: Callable[[str], None] | None = None) -> DeployResult:
+                         note: Callable[[str], None] | None = None,
+                         dask_allow: str | None = None) -> DeployResult:
     """Register the tetrapipe deployments on the server in PREFECT_API_URL (idempotent: a
     second call updates them in place, schedules and defaults included).
 
@@ -280,7 +302,10 @@ def register_deployments(pool: str, cron: str | None = None, *,
     build-dataset parameter defaults (see build_defaults); parameters: flow name -> defaults
     for the other flows; heartbeat_s: the runs' heartbeat interval (>= 30);
     crash_after_s: the lost-run automation's window (None: no automation); flows: what to
-    deploy (default FLOWS); note: called with each human-readable note (default: logged).
+    deploy (default FLOWS); note: called with each human-readable note (default: logged);
+    dask_allow: comma-separated host:port of the Dask schedulers build-dataset runs may use
+    (set as TETRAPIPE_DASK_ALLOW in the deployments' environment; None: the workers' own
+    environment decides, where an unset list refuses every dask_address).
     Returns a DeployResult. Raises DeployError for bad options.
     """
     from prefect.deployments.runner import EntrypointType
@@ -292,7 +317,7 @@ def register_deployments(pool: str, cron: str | None = None, *,
         raise DeployError(f"crash_after_s ({crash_after_s}) must exceed heartbeat_s ({heartbeat_s})")
     if crash_after_s is not None and not tags:
         raise DeployError("the lost-run automation selects runs by tag: give a tag")
-    build = build_defaults(cron, **(build_parameters or {}))
+    build = build_defaults(cron, dask_allow=dask_allow, **(build_parameters or {}))
     extra = dict(parameters or {})
     if "build-dataset" in extra:
         raise DeployError("build-dataset defaults go in build_parameters")
@@ -322,7 +347,8 @@ def register_deployments(pool: str, cron: str | None = None, *,
             parameters=build if is_build else dict(extra.get(spec.flow_name, {})),
             tags=list(tags), description=(fl.description or "").strip().splitlines()[0]
             if fl.description else None,
-            job_variables={"env": {HEARTBEAT_ENV: str(int(heartbeat_s))}})
+            job_variables={"env": {HEARTBEAT_ENV: str(int(heartbeat_s)),
+                                   **({DASK_ALLOW_ENV: dask_allow} if dask_allow else {})}})
         result.deployments[f"{spec.flow_name}/{name}"] = dep.apply(work_pool_name=pool)
     if crash_after_s is not None and result.deployments:
         result.automation_id = ensure_crash_automation(tags[0], crash_after_s, heartbeat_s)

@@ -42,12 +42,16 @@ def make_config(preset: str, overrides: dict | None = None):
     return FitConfig.preset(preset, **(overrides or {}))
 
 
-def grid_for(resolution: int):
-    g = _GRIDS.get(resolution)
+def grid_for(resolution: int, grid_file: str | Path | None = None, boundary: str = "cube"):
+    """The build's grid, cached per process: the generated A15 grid of R (cube or Quartet
+    boundary), or (a build with --grid) the dataset's copy of the grid file."""
+    key = (resolution, None if grid_file is None else str(grid_file), boundary)
+    g = _GRIDS.get(key)
     if g is None:
-        from pipeline.grid import make_grid
+        from pipeline.grid import load_grid, make_grid
 
-        g = _GRIDS[resolution] = make_grid(resolution)
+        g = _GRIDS[key] = (make_grid(resolution, boundary=boundary) if grid_file is None
+                           else load_grid(grid_file))
     return g
 
 
@@ -108,7 +112,8 @@ def _rescore(job: dict, folder: Path, key: str, meta: dict) -> dict:
     t0 = time.perf_counter()
     old = metrics_version(meta)
     try:
-        grid = grid_for(int(meta["grid"]["resolution"]))
+        grid = grid_for(int(meta["grid"]["resolution"]), job.get("grid_file"),
+                        job.get("boundary") or "cube")
         new = rescore_record(folder, shape=_load(job), grid=grid)
     except Exception as exc:      # the record is still done: keep it, say why, go on
         return _outcome(job, "skipped", record_key=key, sample_sha256=meta.get("sample_sha256"),
@@ -140,7 +145,7 @@ def process_shape(job: dict) -> dict:
     if cfg.hash() != job["config_hash"]:
         raise RuntimeError(f"config hash {cfg.hash()} differs from the build's "
                            f"{job['config_hash']}: worker and flow run different code")
-    grid = grid_for(cfg.resolution)
+    grid = grid_for(cfg.resolution, job.get("grid_file"), job.get("boundary") or "cube")
     if grid.hash != job["grid_hash"]:
         raise RuntimeError(f"grid hash {grid.hash} differs from the build's {job['grid_hash']}")
 
@@ -171,8 +176,10 @@ def process_shape(job: dict) -> dict:
         meta = write_fit_record(folder, shape, grid, cfg, result)
     except ShapeError as exc:
         return fail(exc.reason, str(exc))
-    except OSError:
-        raise                     # transient: the caller retries
+    except (OSError, MemoryError):
+        # transient: the caller retries (MemoryError, under the worker's address-space limit,
+        # once only: then the build records it as too_large)
+        raise
     except Exception as exc:      # a library bug on one shape must not stop the batch
         return fail("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
     mf.clear_failure(folder)

@@ -26,6 +26,7 @@ REASONS = (
     # recorded by batch builds (not raised as ShapeError):
     "worker_died",    # transient: the worker process died, retries ran out
     "io_error",       # transient: an OSError, retries ran out
+    "timeout",        # the shape task ran past its wall-clock limit twice (worker killed)
     "error",          # an unexpected exception in library code (a bug: see the message)
 )
 

@@ -8,6 +8,11 @@ Presets:
 - `paper`: 5000 + 5000 iterations, 512^2 views, the paper's loss weights (for GPU users).
 - `toy`: R=32, 128^2 views, about a minute per shape on one CPU core.
 - `smoke`: seconds; for tests.
+- `oracle`: no rendered optimisation at all: the GT's winding-number sign at the grid
+  vertices (sign-fixed, as stage 2 leaves it), the deformation projected onto the GT and the
+  colours by least squares (the fast preset's pre-solve), scored like any record (surface
+  metrics, and held-out views rendered once for the image metrics). Seconds per shape at
+  R=32: a quick first dataset, and the scale benchmark's preset.
 """
 from __future__ import annotations
 
@@ -21,7 +26,7 @@ from fitting.losses import LossWeights
 from fitting.render import RenderConfig
 
 
-PRESETS = ("fast", "paper", "toy", "smoke")
+PRESETS = ("fast", "paper", "toy", "smoke", "oracle")
 
 
 @dataclass
@@ -101,9 +106,19 @@ class FitConfig:
         return cls(**base)
 
     @classmethod
+    def oracle(cls, **kw) -> "FitConfig":
+        # zero iterations: stage 2's entry (sign fix + pre-solve) on the winding-number SDF
+        base = dict(resolution=32, iters_stage1=0, iters_stage2=0, views=0, heldout_views=4,
+                    presolve=True, color_samples=100_000,
+                    metric_samples=50_000)
+        base.update(kw)
+        return cls(**base)
+
+    @classmethod
     def preset(cls, name: str, **kw) -> "FitConfig":
         try:
-            make = {"fast": cls.fast, "paper": cls.paper, "toy": cls.toy, "smoke": cls.smoke}[name]
+            make = {"fast": cls.fast, "paper": cls.paper, "toy": cls.toy, "smoke": cls.smoke,
+                    "oracle": cls.oracle}[name]
         except KeyError:
             raise ValueError(f"unknown preset {name!r} ({', '.join(PRESETS)})") from None
         return make(**kw)

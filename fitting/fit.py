@@ -293,11 +293,14 @@ class ShapeFitter:
         setup_mitsuba(cfg.render)
         t0 = time.perf_counter()
         self.renderer = Renderer(cfg.render)
-        cams = sample_cameras(cfg.views, self.camera_config, seed=cfg.seed)
-        self.targets: TargetViews = load_or_render_targets(
-            self.shape, cams, cfg.render, self.workdir, renderer=self.renderer,
-            source_hash=self.source_hash)
-        if self.dev.type != "cpu":     # the cached views live where the renders do
+        if cfg.iterations == 0:      # no rendered optimisation (the oracle preset): no targets
+            self.targets = None
+        else:
+            cams = sample_cameras(cfg.views, self.camera_config, seed=cfg.seed)
+            self.targets: TargetViews = load_or_render_targets(
+                self.shape, cams, cfg.render, self.workdir, renderer=self.renderer,
+                source_hash=self.source_hash)
+        if self.targets is not None and self.dev.type != "cpu":   # views live where renders do
             self.targets = TargetViews(self.targets.views.to(self.dev), self.targets.cameras,
                                        [d.to(self.dev) for d in self.targets.dirs])
         self.timings["targets_s"] = time.perf_counter() - t0

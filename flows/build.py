@@ -50,7 +50,7 @@ from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool, WorkerTimeout
 
 FLOW_NAME = "build-dataset"
 RUNNERS = ("thread", "process", "dask")
-PRESETS = ("toy", "smoke", "paper", "fast")
+PRESETS = ("toy", "smoke", "paper", "fast", "oracle")   # fitting.config.PRESETS (a test keeps them equal)
 TRANSIENT = (WorkerDied, OSError, TimeoutError, MemoryError)
 #: retried at most once, then recorded as a deterministic failure (reason timeout / too_large)
 RETRY_ONCE = (TimeoutError, MemoryError)
@@ -60,7 +60,8 @@ DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"
 #: default wall-clock limit of one shape task per preset, s (generous: about 10x the measured
 #: time per shape on one CPU core: smoke seconds, toy about a minute, fast 81-360 s, paper
 #: 6.8 h), scaled by (R / the preset's R)^3 for a larger --resolution
-TASK_TIMEOUTS = {"smoke": 900.0, "toy": 3600.0, "fast": 3 * 3600.0, "paper": 72 * 3600.0}
+TASK_TIMEOUTS = {"oracle": 600.0, "smoke": 900.0, "toy": 3600.0, "fast": 3 * 3600.0,
+                 "paper": 72 * 3600.0}
 #: exit status of a build stopped by SIGTERM (128 + 15)
 EXIT_TERMINATED = 143
 REPORT_NAME = "report.html"
@@ -570,8 +571,10 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
     pool_id = f"{os.getpid()}-{id(todo)}"
     stop = fail_fast and progress.counts["failed"] > 0
     fit_task = fit_shape_task
-    if timeout and runner != "process":
-        # no worker process to kill here: Prefect's own task timeout (best effort)
+    if timeout and runner == "thread":
+        # no worker process to kill here: Prefect's own task timeout (best effort). Not for
+        # dask: a task copy made by with_options does not pickle; a Dask worker enforces no
+        # limit (its own --lifetime / memory limits apply)
         fit_task = fit_shape_task.with_options(timeout_seconds=timeout)
     with _task_runner(runner, workers, dask_address, pool_id, to_fit, memory_limit_mb) as tr:
         done_q: queue.Queue = queue.Queue()
@@ -657,7 +660,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                   quality: list[str] | None = None, seed: int | None = None,
                   task_timeout: float | None = None,
                   worker_memory_mb: int | None = None, grid: str | None = None,
-                  boundary: str = "cube") -> dict:
+                  boundary: str = "cube", verify: bool = False) -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
     Parameters carry the CLI options' names. quality: thresholds "metric>=value" /
@@ -670,7 +673,10 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; grid: fit on this grid
     file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid, its R
     and vertex order kept (copied to OUT/grid.npz; its hash is part of every record key);
-    boundary: the generated grid's, "cube" or "quartet" (see validate_build_args).
+    boundary: the generated grid's, "cube" or "quartet" (see validate_build_args); verify:
+    re-hash every source file and re-validate every record in full, ignoring the stat cache
+    (OUT/.statcache.json, pipeline.statcache; by default a file whose size, mtime, ctime
+    and inode are unchanged is not read again).
     The summary: {"done", "failed", "stale", "pending", "low_quality" (status counts over
     the discovered shapes), "fitted", "skipped", "rescored" (of the skipped, the done
     records re-scored for newer metrics), "failed_now" (this run), "exit_code"
@@ -694,7 +700,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     out_p = Path(out).absolute()
     source = str(Path(source).resolve())    # absolute paths in records survive a cwd change
     out_p.mkdir(parents=True, exist_ok=True)
-    with BuildLock(out_p, command=f"{FLOW_NAME} {source} {out_p}") as lock:
+    with BuildLock(out_p, command=f"{FLOW_NAME} {source} {out_p}") as lock, \
+            mf.stat_cache(out_p, verify=verify) as scache:
         if lock.took_over is not None:
             log.warning(f"took over a stale lock ({lock.took_over.describe()})")
         swept = atomic.sweep_temps(out_p)     # leftovers of a killed writer; none is active now
@@ -749,6 +756,9 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
             log.warning(f"--fail-fast: stopped after the first failure; "
                         f"{len(jobs) - len(progress.outcomes)} shapes not attempted")
         summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0)
+        scache.prune_missing()
+        log.info(f"source and record checks: {scache.hits} from the stat cache, "
+                 f"{scache.misses} hashed" + (" (--verify)" if verify else ""))
         log.info(f"done {summary['done']}/{len(jobs)} (low quality {summary['low_quality']}), "
                  f"failed {summary['failed']}; fitted {summary['fitted']}, skipped "
                  f"{summary['skipped']} (re-scored {summary['rescored']}) in "
@@ -839,7 +849,7 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   split=None, limit=None, workers=1, runner="process", dask_address=None,
                   fail_fast=False, retry_failed=False, quality=None, seed=None,
                   progress=True, as_json=False, echo=print, err=None, task_timeout=None,
-                  worker_memory_mb=None, grid=None, boundary="cube") -> int:
+                  worker_memory_mb=None, grid=None, boundary="cube", verify=False) -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
 
     Returns the exit status: 0 all shapes done, 3 some failed (the rest done), 2 bad
@@ -858,7 +868,8 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   dask_address=dask_address, fail_fast=fail_fast, retry_failed=retry_failed,
                   quality=list(quality) if quality else None, seed=seed,
                   task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
-                  grid=str(Path(grid).absolute()) if grid else None, boundary=boundary)
+                  grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
+                  verify=verify)
     try:
         validate_build_args(params["source"], params["out"], resolution, preset,
                             params["split_csv"], split, limit, workers, runner, dask_address,

@@ -205,6 +205,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
           worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="address-space limit of each worker process, MiB (default: 3/4 of physical memory; 0: none); out of memory twice: reason too_large"),
           grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid; R and vertex order are the file's (needed to export for TetraDiffusion)"),
           boundary: str = typer.Option("cube", help="generated grid's boundary: cube (covers [-1,1]^3) | quartet (Quartet's cube: TetraDiffusion's vertex set, see export --td-grid)"),
+          verify: bool = typer.Option(False, "--verify", help="re-hash every source file and re-validate every record (ignore the stat cache)"),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
           as_json: bool = typer.Option(False, "--json", help="print the build summary as JSON on stdout")):
     """Build (or resume) a dataset: the Prefect flow build-dataset. Exit 0 all done, 3 some failed, 2 bad arguments, 143 stopped by SIGTERM."""
@@ -215,7 +216,8 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
                          dask_address=dask_address, fail_fast=fail_fast, retry_failed=retry_failed,
                          quality=quality, seed=seed, progress=progress, as_json=as_json,
                          echo=typer.echo, err=_err, task_timeout=task_timeout,
-                         worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary)
+                         worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary,
+                         verify=verify)
     raise typer.Exit(code)
 
 

@@ -19,8 +19,15 @@ class StatusError(ValueError):
 
 def build_status(out: str | Path, source: str | Path | None = None) -> dict:
     """The status document {"done", "failed", "stale", "pending", "low_quality", "shapes": [...]}
-    (pipeline.manifest.summarize) plus "out", "source", "config_hash", "grid_hash"."""
-    out = Path(out)
+    (pipeline.manifest.summarize) plus "out", "source", "config_hash", "grid_hash".
+
+    Source files and records are checked through OUT's stat cache (pipeline.statcache): only
+    files whose stat changed are read."""
+    with mf.stat_cache(out):
+        return _build_status(Path(out), source)
+
+
+def _build_status(out: Path, source: str | Path | None) -> dict:
     info = mf.read_build_info(out)
     if info is None:
         raise StatusError(f"{out} has no {mf.BUILD_INFO_NAME}: no build ran there")

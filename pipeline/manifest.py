@@ -28,6 +28,7 @@ is not noticed (no file the record read changed); delete the record to refit it.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import fcntl
 import hashlib
@@ -38,6 +39,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from pipeline import atomic, store
+from pipeline.statcache import CACHE_NAME, StatCache
 
 STATUSES = ("done", "failed", "stale", "pending")
 FAILURE_NAME = "failure.json"
@@ -67,14 +69,37 @@ def now_iso() -> str:
 
 # ---------------------------------------------------------------------------- hashing
 _HASH_MEMO: dict[tuple, str] = {}
+_ACTIVE_CACHE: StatCache | None = None
+
+
+@contextlib.contextmanager
+def stat_cache(out: str | Path, verify: bool = False) -> Iterator[StatCache]:
+    """Use OUT/.statcache.json (pipeline.statcache) for every source hash and record check in
+    this process while the block runs; saved at the end. verify: ignore it (re-hash and
+    re-validate everything) and write it anew."""
+    global _ACTIVE_CACHE
+    prev = _ACTIVE_CACHE
+    cache = StatCache(Path(out) / CACHE_NAME, verify=verify)
+    _ACTIVE_CACHE = cache
+    try:
+        yield cache
+    finally:
+        _ACTIVE_CACHE = prev
+        try:
+            cache.save()
+        except OSError:
+            pass            # a cache that cannot be written only costs a re-hash next time
 
 
 def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
     """sha256 hex of a regular file's bytes (store.hash_source_file: never blocks).
 
-    Memoised per process on (path, inode, size, mtime): a build checks the same sources
-    several times (cache key, task, final manifest), and should read them once.
+    With a stat cache active (`stat_cache`), from it: re-hashed only when the file's stat
+    changed. Else memoised per process on (path, inode, size, mtime): a build checks the
+    same sources several times (cache key, task, final manifest), and should read them once.
     """
+    if _ACTIVE_CACHE is not None:
+        return _ACTIVE_CACHE.digest(path)
     st = os.stat(path)
     memo_key = (os.fspath(path), st.st_ino, st.st_size, st.st_mtime_ns)
     hit = _HASH_MEMO.get(memo_key)
@@ -154,7 +179,8 @@ def is_done(folder: str | Path, source: str | Path | None, config_hash: str, gri
     if hit is not None and current_key(folder, source, config_hash, grid_hash) == hit:
         return hit
     key = current_key(folder, source, config_hash, grid_hash)
-    if key is None or store.validate_record(folder, key=key, num_vertices=num_vertices):
+    if key is None or store.validate_record(folder, key=key, num_vertices=num_vertices,
+                                            cache=_ACTIVE_CACHE):
         return None
     _DONE_MEMO[memo] = key
     return key
@@ -301,7 +327,8 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
         st.record_key = meta.get("key")
         key = current_key(folder, source, config_hash, grid_hash)
         problems = (["stale: a source file it was made from is gone"] if key is None else
-                    store.validate_record(folder, key=key, num_vertices=num_vertices))
+                    store.validate_record(folder, key=key, num_vertices=num_vertices,
+                                          cache=_ACTIVE_CACHE))
         if not problems:
             st.status = "done"
             st.quality_issues = (gate or QualityGate()).issues(st.metrics)

@@ -199,11 +199,27 @@ def read_record(folder: str | Path) -> Record:
 
 
 def validate_record(folder: str | Path, key: str | None = None,
-                    num_vertices: int | None = None) -> list[str]:
-    """Problems with the record in `folder` (empty = complete, valid and, if given, same key)."""
+                    num_vertices: int | None = None, cache=None) -> list[str]:
+    """Problems with the record in `folder` (empty = complete, valid and, if given, same key).
+
+    cache: a pipeline.statcache.StatCache. A record whose sample.npz the cache knows, by its
+    unchanged stat, to match meta.json's checksum was validated in full before: only its
+    meta.json is read (key, vertex count). A full validation that passes is remembered."""
     folder = Path(folder)
     if not (folder / META_NAME).exists():
         return ["no meta.json"]
+    if cache is not None:
+        try:
+            meta = json.loads((folder / META_NAME).read_text())
+        except (OSError, ValueError) as exc:
+            return [f"unreadable record: {exc}"]
+        if cache.verified(folder / SAMPLE_NAME, meta.get("sample_sha256")):
+            problems = []
+            if num_vertices is not None and meta.get("num_vertices") != num_vertices:
+                problems.append(f"{meta.get('num_vertices')} vertices, grid has {num_vertices}")
+            if key is not None and meta.get("key") != key:
+                problems.append("stale: key differs (source, config, grid or format changed)")
+            return problems
     try:
         rec = read_record(folder)
     except Exception as exc:
@@ -212,6 +228,8 @@ def validate_record(folder: str | Path, key: str | None = None,
     digest = hashlib.sha256((folder / SAMPLE_NAME).read_bytes()).hexdigest()
     if rec.meta.get("sample_sha256") != digest:
         problems.append("sample.npz does not match meta.json's checksum")
+    elif cache is not None and not problems:
+        cache.remember(folder / SAMPLE_NAME, digest)
     if key is not None and rec.meta.get("key") != key:
         problems.append("stale: key differs (source, config, grid or format changed)")
     return problems

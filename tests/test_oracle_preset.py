@@ -40,3 +40,9 @@ def test_oracle_preset_is_a_sign_fixed_presolved_record(chair, tmp_path):
 def test_oracle_preset_hash_is_its_own():
     hashes = {p: FitConfig.preset(p).hash() for p in PRESETS}
     assert len(set(hashes.values())) == len(PRESETS)
+
+
+def test_build_knows_every_fit_preset():
+    from flows import build
+
+    assert set(build.PRESETS) == set(PRESETS) and set(build.TASK_TIMEOUTS) == set(PRESETS)

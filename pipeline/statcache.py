@@ -1,0 +1,128 @@
+"""A persistent stat cache of file digests: re-hash a file only when its stat changes.
+
+Like git's index: each entry keeps a file's (size, mtime_ns, ctime_ns, inode) next to its
+sha256; while `os.stat` gives the same four values the digest is trusted, so a rerun over
+50,000 done shapes costs one stat per file instead of reading ShapeNet (and every
+sample.npz) again. Any change of content changes mtime/ctime (a `touch` too), which re-hashes
+that file only; a changed digest then changes the record key, so exactly that shape is
+recomputed.
+
+"Racily clean" entries (a file modified within `RACY_NS` of being hashed, where a second
+write in the same timestamp tick could go unseen) are not trusted and are hashed again.
+
+The cache is one JSON file (OUT/.statcache.json), read at the start of a build or status and
+written atomically at the end, by the flow process only; worker processes hash what they fit
+themselves. A missing, unreadable or foreign-version file is an empty cache (it only costs a
+re-hash). `verify=True` ignores every entry (a full re-hash) and rewrites them.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from pipeline import atomic
+from pipeline.store import hash_source_file
+
+CACHE_NAME = ".statcache.json"
+VERSION = 1
+#: entries whose mtime is this close to (or after) the moment they were hashed are re-hashed
+RACY_NS = 2_000_000_000
+
+
+def _stat(st: os.stat_result) -> list[int]:
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+
+class StatCache:
+    """path -> sha256, trusted while the file's stat is unchanged (module docstring).
+
+    path: the cache file (None: in memory only). Counters `hits` / `misses` say how many
+    digests came from the cache / were computed.
+    """
+
+    def __init__(self, path: str | Path | None = None, verify: bool = False):
+        self.path = Path(path) if path is not None else None
+        self.verify = verify
+        self.entries: dict[str, list] = {}
+        self.hits = self.misses = 0
+        self._dirty = False
+        if self.path is not None and not verify:
+            try:
+                doc = json.loads(self.path.read_text())
+                if doc.get("version") == VERSION and isinstance(doc.get("files"), dict):
+                    self.entries = doc["files"]
+            except (OSError, ValueError):
+                pass
+
+    def _lookup(self, key: str, st: os.stat_result) -> str | None:
+        e = self.entries.get(key)
+        if e is None or e[:4] != _stat(st) or st.st_mtime_ns >= e[5] - RACY_NS:
+            return None
+        return e[4]
+
+    def _store(self, key: str, st: os.stat_result, digest: str, hashed_at: int) -> None:
+        self.entries[key] = [*_stat(st), digest, hashed_at]
+        self._dirty = True
+
+    def digest(self, path: str | Path) -> str:
+        """sha256 hex of a regular file (store.hash_source_file), from the cache when its stat
+        is unchanged. Raises OSError (store.NotRegularFile for a FIFO / device) like it."""
+        key = os.path.abspath(path)
+        st = os.stat(key)
+        hit = self._lookup(key, st)
+        if hit is not None:
+            self.hits += 1
+            return hit
+        self.misses += 1
+        t = time.time_ns()
+        digest = hash_source_file(key)
+        st2 = os.stat(key)
+        if _stat(st2) == _stat(st):          # unchanged while it was read: cacheable
+            self._store(key, st, digest, t)
+        return digest
+
+    def verified(self, path: str | Path, digest: str | None) -> bool:
+        """True when `path` is known, by its unchanged stat, to have content `digest` (a
+        record's sample.npz against its meta.json checksum): no need to read it again."""
+        if not digest:
+            return False
+        try:
+            st = os.stat(path)
+        except OSError:
+            return False
+        hit = self._lookup(os.path.abspath(path), st)
+        return hit is not None and hit == digest
+
+    def remember(self, path: str | Path, digest: str) -> None:
+        """Record that `path` (just read in full and checked) has content `digest`."""
+        try:
+            st = os.stat(path)
+        except OSError:
+            return
+        self._store(os.path.abspath(path), st, digest, time.time_ns())
+
+    def prune(self, keep: set[str]) -> int:
+        """Drop entries whose path is not in `keep` (absolute paths): no unbounded growth."""
+        gone = [k for k in self.entries if k not in keep]
+        for k in gone:
+            del self.entries[k]
+        self._dirty = self._dirty or bool(gone)
+        return len(gone)
+
+    def prune_missing(self) -> int:
+        """Drop entries of files that no longer exist (a moved or deleted tree); returns how
+        many. One stat per entry."""
+        return self.prune({k for k in self.entries if os.path.exists(k)})
+
+    def save(self) -> None:
+        """Write the cache atomically (when it changed and has a file)."""
+        if self.path is None or not self._dirty:
+            return
+        atomic.write_bytes(self.path, json.dumps({"version": VERSION, "files": self.entries},
+                                                 separators=(",", ":")).encode())
+        self._dirty = False
+
+
+__all__ = ["CACHE_NAME", "StatCache"]

@@ -1,0 +1,160 @@
+"""pipeline.statcache and its use by the done-check (issue 12: cheap reruns)."""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import manifest as mf
+from pipeline import statcache as sc
+from pipeline import store
+
+
+def _old(path, seconds=10):
+    """Back-date a file so its cache entry is not 'racily clean'."""
+    t = time.time() - seconds
+    os.utime(path, (t, t))
+
+
+def test_digest_is_cached_until_the_stat_changes(tmp_path, monkeypatch):
+    f = tmp_path / "a.obj"
+    f.write_bytes(b"v 0 0 0\n")
+    _old(f)
+    reads = []
+    real = sc.hash_source_file
+    monkeypatch.setattr(sc, "hash_source_file", lambda p: reads.append(p) or real(p))
+    c = sc.StatCache(tmp_path / "cache.json")
+    d = c.digest(f)
+    assert c.digest(f) == d and len(reads) == 1 and (c.hits, c.misses) == (1, 1)
+    c.save()
+    c2 = sc.StatCache(tmp_path / "cache.json")           # persisted: a new process trusts it
+    assert c2.digest(f) == d and len(reads) == 1
+    os.utime(f)                                          # touch: stat changed -> re-read
+    assert c2.digest(f) == d and len(reads) == 2
+    f.write_bytes(b"v 1 0 0\n")                           # new content -> new digest
+    _old(f, 5)
+    assert c2.digest(f) != d and len(reads) == 3
+    assert sc.StatCache(tmp_path / "cache.json", verify=True).entries == {}
+
+
+def test_racily_clean_entries_are_not_trusted(tmp_path):
+    f = tmp_path / "b"
+    f.write_bytes(b"x")                                   # written just now
+    c = sc.StatCache()
+    c.digest(f)
+    c.digest(f)
+    assert c.hits == 0 and c.misses == 2                 # same-tick rewrite could go unseen
+
+
+def test_unreadable_cache_is_an_empty_one(tmp_path):
+    (tmp_path / "cache.json").write_text("{not json")
+    assert sc.StatCache(tmp_path / "cache.json").entries == {}
+    (tmp_path / "cache.json").write_text('{"version": 999, "files": {"x": []}}')
+    assert sc.StatCache(tmp_path / "cache.json").entries == {}
+
+
+def test_prune_missing(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for p in (a, b):
+        p.write_bytes(b"1")
+        _old(p)
+    c = sc.StatCache(tmp_path / "c.json")
+    c.digest(a), c.digest(b)
+    b.unlink()
+    assert c.prune_missing() == 1 and list(c.entries) == [str(a)]
+
+
+def _record(folder, nv=10):
+    sdf = np.where(np.arange(nv) % 2, 1.0, -1.0).astype(np.float32)
+    z = np.zeros((nv, 3), np.float32)
+    store.write_record(folder, sdf=sdf, deform=z, color=z, meta={"key": "k"})
+    _old(folder / store.SAMPLE_NAME)
+
+
+def test_record_validation_trusts_an_unchanged_sample(tmp_path, monkeypatch):
+    folder = tmp_path / "rec"
+    _record(folder)
+    c = sc.StatCache()
+    assert store.validate_record(folder, key="k", num_vertices=10, cache=c) == []
+    reads = []
+    real = store.read_record
+    monkeypatch.setattr(store, "read_record", lambda f: reads.append(f) or real(f))
+    assert store.validate_record(folder, key="k", num_vertices=10, cache=c) == []
+    assert reads == []                                   # trusted: sample.npz not read
+    assert store.validate_record(folder, key="other", cache=c)   # the key is still checked
+    assert store.validate_record(folder, num_vertices=11, cache=c)
+    # a corrupted sample (its stat changes) is read and caught again
+    p = folder / store.SAMPLE_NAME
+    data = bytearray(p.read_bytes())
+    data[-30] ^= 0xFF
+    p.write_bytes(bytes(data))
+    assert store.validate_record(folder, key="k", num_vertices=10, cache=c)
+    assert reads
+
+
+def test_stat_cache_context_feeds_hash_file(tmp_path):
+    f = tmp_path / "m.obj"
+    f.write_bytes(b"v 0 0 0\n")
+    _old(f)
+    with mf.stat_cache(tmp_path / "out") as c:
+        d = mf.hash_file(f)
+        assert mf.hash_file(f) == d and c.hits == 1
+    assert (tmp_path / "out" / sc.CACHE_NAME).is_file()
+    with mf.stat_cache(tmp_path / "out") as c:
+        assert mf.hash_file(f) == d and (c.hits, c.misses) == (1, 0)
+    with mf.stat_cache(tmp_path / "out", verify=True) as c:
+        assert mf.hash_file(f) == d and (c.hits, c.misses) == (0, 1)
+    assert mf._ACTIVE_CACHE is None
+
+
+def _backdate(*roots):
+    for root in roots:
+        for p in root.rglob("*"):
+            if p.is_file():
+                _old(p, 30)
+
+
+def test_build_rerun_reads_only_what_changed(procedural_tree, tmp_path, prefect_harness, monkeypatch):
+    """A no-op rerun hashes nothing (stat only); a touched texture is re-hashed alone and the
+    shape stays done; a changed byte in one mesh refits exactly that shape; --verify re-reads
+    everything."""
+    import shutil
+
+    from flows.build import build_dataset
+
+    src = tmp_path / "src"
+    shutil.copytree(procedural_tree, src)
+    out = tmp_path / "out"
+    kw = dict(source=str(src), out=str(out), preset="smoke", limit=2, workers=1, runner="thread")
+    assert build_dataset(**kw)["fitted"] == 2
+    _backdate(src, out)                    # no entry is "racily clean" from here on
+    reads = []
+    real = sc.hash_source_file
+    monkeypatch.setattr(sc, "hash_source_file", lambda p, *a: reads.append(str(p)) or real(p, *a))
+    s = build_dataset(**kw)                # after the back-dating: every stat changed once
+    assert s["fitted"] == 0 and s["skipped"] == 2 and reads
+    reads.clear()
+    s = build_dataset(**kw)
+    assert s["fitted"] == 0 and s["done"] == 2 and reads == []          # stat only
+    done = sorted(p.parent for p in out.glob("*/*/meta.json"))
+    meta = json.loads((done[0] / store.META_NAME).read_text())
+    texture = next(f for f in meta["source_files"] if f.endswith(".png"))
+    os.utime(texture, (time.time() - 20, time.time() - 20))
+    s = build_dataset(**kw)
+    assert s["fitted"] == 0 and s["done"] == 2
+    assert set(reads) == {texture}                      # only the touched file
+    reads.clear()
+    mesh = next(f for f in meta["source_files"] if f.endswith(".obj"))
+    with open(mesh, "ab") as fh:
+        fh.write(b"\n# one more byte\n")
+    _old(Path(mesh), 20)
+    s = build_dataset(**kw)
+    assert s["fitted"] == 1 and s["done"] == 2
+    reads.clear()
+    s = build_dataset(**kw, verify=True)
+    assert s["fitted"] == 0 and len(set(reads)) >= 4    # sources and samples re-read

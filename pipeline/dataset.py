@@ -1,28 +1,58 @@
 """From per-shape records to training data: consolidated arrays, a torch Dataset, TD export.
 
-`consolidate(out)` writes, for each split, OUT/consolidated/<split>.npy: (S, N, 7) float32,
-memory-mappable, channels `CHANNELS` = sdf, deform x/y/z (units of the grid spacing h, as in
-the records), r, g, b (in [0, 1]); and OUT/consolidated/splits.json with the shape keys of
-each split in array order plus the grid and normalisation facts. Records come from the
-manifest's done shapes (re-validated against their checksums); low-quality ones are left
-out unless asked for. Shapes without a split (no split CSV in the build) go to split "all".
+`consolidate(out)` streams the manifest's done records (re-validated against their
+checksums; low-quality ones left out unless asked for; shapes without a split, i.e. no split
+CSV in the build, go to split "all") into sharded, memory-mappable .npy files:
 
-`TetDataset(root, split)` reads one split with np.load(mmap_mode="c", allow_pickle=False) (nothing is read until
-an item is, and the raw items share the mapping), applying a fixed normalisation (each
-channel to [-1, 1] by its known bound: sdf is already +-1 after the sign-fixed stage,
-deformation divided by its bound, colour * 2 - 1; TetraDiffusion itself instead scales each
-channel by the training set's min and max, and masks colour to -0.01 off the surface) and
-non-surface masking (vertices on no sign-crossing grid edge get sdf +-1 and deformation 0)
-as options.
+    OUT/consolidated/splits.json
+    OUT/consolidated/<split>/<synset>/shard_<j:05d>_<content key[:16]>.npy   (n_j, N, 7)
+
+one shard per `shard_size` records of one synset of one split (synset "" is the folder
+"_"), channels `CHANNELS` = sdf, deform x/y/z (units of the grid spacing h, as in the
+records), r, g, b (in [0, 1]), dtype float32 (default) or float16. Record order inside a
+split is sorted by (synset, model_id); shard j of a synset holds that synset's records
+j*shard_size .. (j+1)*shard_size - 1 in that order. A shard's content key is the sha256 of
+(shard format, dtype, vertex count, channels, its records' keys and their meta.json
+`sample_sha256` in order); it is part of the file name, so a rerun keeps every shard whose
+key is unchanged (the file is not touched: same inode and mtime) and writes only the
+others, and the previous splits.json stays valid until the new one replaces it. Adding a
+shape to a synset rewrites that synset's shards from the one the new record sorts into to
+its last one (only the last when its model_id sorts last); other synsets and splits are not
+touched. Shards no longer listed are removed after splits.json is written. Peak memory is a
+few records: each record is read, converted and appended to its shard file one at a time.
+
+splits.json: "splits" {split: [keys in array order]}, "shards" {split: [{"file" (relative
+to consolidated/), "synset", "count", "keys", "content_key"}, ...] in array order},
+"layout": "sharded", "shard_format", "dtype", "shard_size", plus "channels",
+"num_vertices", "grid_hash", "grid_file", "grid_source", "resolution", "deform_units",
+"deform_bound", "include_low_quality", "excluded_low_quality", "created_at". A splits.json
+without "shards" is the earlier single-file layout (OUT/consolidated/<split>.npy, (S, N, 7)
+float32), which TetDataset still reads.
+
+`TetDataset(root, split)` reads one split lazily: item i is located by a cumulative-count
+table (shard, row), and each shard is opened with np.load(mmap_mode="c",
+allow_pickle=False) on first use and kept (nothing is read until an item is; the raw items
+share the mapping). It applies a fixed normalisation (each channel to [-1, 1] by its known
+bound: sdf is already +-1 after the sign-fixed stage, deformation divided by its bound,
+colour * 2 - 1; TetraDiffusion itself instead scales each channel by the training set's min
+and max, and masks colour to -0.01 off the surface) and non-surface masking (vertices on no
+sign-crossing grid edge get sdf +-1 and deformation 0) as options. `blocks()` and
+`channel(c)` stream the whole split shard by shard for reductions (pruning, preloading)
+without holding it.
 
 `export_td(out, dest)` writes the layout TetraDiffusion's loader reads (see its docstring
 and `pipeline.td`).
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import json
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -37,6 +67,14 @@ CONSOLIDATED_DIR = "consolidated"
 SPLITS_NAME = "splits.json"
 NO_SPLIT = "all"
 TD_SAMPLE_NAME = td.SAMPLE_NAME
+#: Version of the shard files' content (bumped when what a shard holds changes).
+SHARD_FORMAT = 1
+DEFAULT_SHARD_SIZE = 256
+DTYPES = ("float32", "float16")
+NO_SYNSET_DIR = "_"
+_SHARD_FILE = re.compile(r"shard_\d{5}_[0-9a-f]{16}\.npy")
+#: `TetDataset.array` assembles a sharded split in memory only up to this size.
+ARRAY_MAX_BYTES = 2 << 30
 
 
 @dataclass(frozen=True)
@@ -91,13 +129,98 @@ def _stack(rec: store.Record) -> np.ndarray:
     return np.concatenate([rec.sdf[:, None], rec.deform, rec.color], axis=1).astype(np.float32)
 
 
+def _component(name: str, what: str) -> str:
+    """A split or synset name used as a folder name: one plain path component."""
+    if (not isinstance(name, str) or name in (".", "..") or "/" in name or "\\" in name
+            or "\0" in name):
+        raise ValueError(f"unsafe {what} name {name!r} (must be a single path component)")
+    return name
+
+
+def _npy_header(shape: tuple, dtype: str) -> bytes:
+    """The .npy (version 1.0) header of a C-order array of `shape` and `dtype`."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False,
+              "shape": tuple(int(d) for d in shape)})
+    return buf.getvalue()
+
+
+def _content_key(records: list[tuple[str, str]], dtype: str, n: int) -> str:
+    doc = {"shard_format": SHARD_FORMAT, "dtype": dtype, "num_vertices": int(n),
+           "channels": list(CHANNELS), "records": [list(r) for r in records]}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def _plan_shards(split: str, members: list[Selected], metas: dict, shard_size: int,
+                 dtype: str, n: int) -> list[dict]:
+    """The shards of one split: per synset (sorted), consecutive runs of `shard_size`
+    records in (synset, model_id) order."""
+    by_synset: dict[str, list[Selected]] = {}
+    for s in sorted(members, key=lambda s: (s.synset, s.model_id)):
+        by_synset.setdefault(s.synset, []).append(s)
+    shards = []
+    for synset, recs in by_synset.items():
+        folder = f"{_component(split, 'split')}/{_component(synset, 'synset') or NO_SYNSET_DIR}"
+        for j in range(0, len(recs), shard_size):
+            part = recs[j:j + shard_size]
+            ck = _content_key([(s.key, metas[s.key]["sample_sha256"]) for s in part], dtype, n)
+            shards.append({"file": f"{folder}/shard_{j // shard_size:05d}_{ck[:16]}.npy",
+                           "synset": synset, "count": len(part), "keys": [s.key for s in part],
+                           "content_key": ck, "_members": part})
+    return shards
+
+
+def _write_shard(path: Path, members: list[Selected], n: int, dtype: str) -> None:
+    """Stream the records of `members` into the .npy shard `path` (atomic), one at a time."""
+    with atomic.atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(_npy_header((len(members), n, len(CHANNELS)), dtype))
+        for s in members:
+            x = _stack(store.read_record(s.folder))
+            if x.shape != (n, len(CHANNELS)):
+                raise ValueError(f"{s.folder}: {x.shape[0]} vertices, the dataset {n}")
+            if dtype != "float32":
+                x = x.astype(dtype)
+                if not np.isfinite(x).all():
+                    raise ValueError(f"{s.folder}: values out of {dtype} range")
+            fh.write(memoryview(np.ascontiguousarray(x)).cast("B"))
+        fh.flush()
+
+
+def _shard_intact(path: Path, shard: dict, old: dict | None, n: int, dtype: str) -> bool:
+    """Whether the shard file of an earlier consolidation can be kept as it is: listed there
+    with the same content key, and of the size its header and shape give."""
+    if old is None or old.get("content_key") != shard["content_key"]:
+        return False
+    try:
+        size = path.stat().st_size
+    except OSError:
+        return False
+    header = _npy_header((shard["count"], n, len(CHANNELS)), dtype)
+    return size == len(header) + shard["count"] * n * len(CHANNELS) * np.dtype(dtype).itemsize
+
+
 def consolidate(out: str | Path, include_low_quality: bool = False,
-                gate: mf.QualityGate | None = None) -> dict:
-    """Write OUT/consolidated/<split>.npy (S, N, 7) float32 + splits.json; returns splits.json.
+                gate: mf.QualityGate | None = None, *, shard_size: int = DEFAULT_SHARD_SIZE,
+                dtype: str = "float32") -> dict:
+    """Write the sharded OUT/consolidated/ (module docstring) + splits.json; returns splits.json.
+
+    shard_size: records per shard file (per split and synset). dtype: "float32" (exact) or
+    "float16" (half the size; values rounded to the nearest float16, 10 mantissa bits: a
+    relative error of at most 2^-11, i.e. sdf in [-1, 1] within 2^-12 near 1, deform in
+    [-2, 2] h within 2^-10 h near 2 (the float16 step at 2 is 2^-9), colour within 2^-12
+    near 1 (step 2^-11)). TetDataset returns float32 either way.
 
     Every record must be on the same grid (same vertex count and grid hash), else ValueError.
-    Split files of an earlier consolidation that this one does not produce are removed.
+    Shards whose content key is unchanged since the last consolidation are left as they
+    are; shard files, split folders and single-file <split>.npy arrays that this one does
+    not list are removed.
     """
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+    if int(shard_size) < 1:
+        raise ValueError(f"shard_size must be >= 1, got {shard_size}")
+    shard_size = int(shard_size)
     out = Path(out)
     chosen, low = select_records(out, include_low_quality, gate)
     if not chosen:
@@ -112,34 +235,60 @@ def consolidate(out: str | Path, include_low_quality: bool = False,
     info = mf.read_build_info(out) or {}
     bound = float((first.get("config") or info.get("config") or {}).get("deform_bound2", 2.0))
     folder = out / CONSOLIDATED_DIR
-    splits: dict[str, list[str]] = {}
+    by_split: dict[str, list[Selected]] = {}
     for s in chosen:
-        splits.setdefault(s.split, []).append(s.key)
-    for split, keys in splits.items():
-        by_key = {s.key: s for s in chosen if s.split == split}
-        with atomic.atomic_path(folder / f"{split}.npy") as tmp:
-            arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
-                                            shape=(len(keys), n, len(CHANNELS)))
-            for i, key in enumerate(keys):
-                arr[i] = _stack(store.read_record(by_key[key].folder))
-            arr.flush()
-            del arr
-    for old in folder.glob("*.npy"):
-        if old.stem not in splits:
-            old.unlink()
+        by_split.setdefault(s.split, []).append(s)
+    try:
+        previous = json.loads((folder / SPLITS_NAME).read_text())
+    except (OSError, ValueError):
+        previous = {}
+    old_shards = {sh.get("file"): sh for shs in (previous.get("shards") or {}).values()
+                  for sh in shs if isinstance(sh, dict)}
+    shards: dict[str, list[dict]] = {}
+    written = kept = 0
+    for split in sorted(by_split):
+        shards[split] = _plan_shards(split, by_split[split], metas, shard_size, dtype, n)
+        for sh in shards[split]:
+            path = folder / sh["file"]
+            if _shard_intact(path, sh, old_shards.get(sh["file"]), n, dtype):
+                kept += 1
+                continue
+            _write_shard(path, sh.pop("_members"), n, dtype)
+            written += 1
+        for sh in shards[split]:
+            sh.pop("_members", None)
     grid_file = None
     if ((info.get("grid") or {}).get("file") and (info["grid"].get("hash") == grid_hash)
             and (out / info["grid"]["file"]).is_file()):
         copy_grid_file(out / info["grid"]["file"], folder)    # consolidated/ stands alone
         grid_file = GRID_FILE_NAME
-    doc = {"splits": splits, "channels": list(CHANNELS), "num_vertices": int(n),
+    splits = {split: [k for sh in shs for k in sh["keys"]] for split, shs in shards.items()}
+    doc = {"layout": "sharded", "shard_format": SHARD_FORMAT, "dtype": dtype,
+           "shard_size": shard_size, "splits": splits, "shards": shards,
+           "channels": list(CHANNELS), "num_vertices": int(n),
            "grid_hash": grid_hash, "grid_file": grid_file,
            "grid_source": (first.get("grid") or {}).get("source"),
            "resolution": (first.get("grid") or {}).get("resolution"),
            "deform_units": "h", "deform_bound": bound, "include_low_quality": include_low_quality,
            "excluded_low_quality": low, "created_at": mf.now_iso()}
     atomic.write_json(folder / SPLITS_NAME, doc)
-    return doc
+    _remove_unlisted(folder, {sh["file"] for shs in shards.values() for sh in shs})
+    return {**doc, "shards_written": written, "shards_kept": kept}
+
+
+def _remove_unlisted(folder: Path, listed: set[str]) -> None:
+    """Remove from consolidated/ the single-file split arrays and the shard files not in
+    `listed`, then the folders left empty (nothing else is touched)."""
+    for old in folder.glob("*.npy"):
+        old.unlink()
+    for d in sorted((p for p in folder.iterdir() if p.is_dir()), reverse=True):
+        for root, dirs, files in os.walk(d, topdown=False):
+            rel = Path(root).relative_to(folder).as_posix()
+            for name in files:
+                if _SHARD_FILE.fullmatch(name) and f"{rel}/{name}" not in listed:
+                    (Path(root) / name).unlink()
+            if not os.listdir(root):
+                os.rmdir(root)
 
 
 def dataset_grid(root: str | Path):
@@ -206,23 +355,41 @@ class TetDataset:
 
     root: OUT or OUT/consolidated. normalize: each channel to [-1, 1] by its fixed bound
     (module docstring); mask_non_surface: sdf +-1 and deform 0 away from the surface (needs
-    the grid's edges: `dataset_grid(root)`, or pass `edges`). With neither
-    option an item is a view of the memory map (no copy).
+    the grid's edges: `dataset_grid(root)`, or pass `edges`). With neither option and a
+    float32 dataset an item is a view of the memory map (no copy); a float16 one is
+    converted to float32.
+
+    Reads the sharded layout (shards opened on first use and kept open) and the earlier
+    single-file <split>.npy. `blocks()` / `channel(c)` stream the split shard by shard.
     """
 
     def __init__(self, root: str | Path, split: str, normalize: bool = True,
                  mask_non_surface: bool = True, edges: np.ndarray | None = None):
         folder = _consolidated(root)
+        self.folder = folder
         self.info = json.loads((folder / SPLITS_NAME).read_text())
         if split not in self.info["splits"]:
             raise KeyError(f"no split {split!r} in {folder} ({', '.join(self.info['splits'])})")
         self.split = split
         self.keys: list[str] = list(self.info["splits"][split])
-        # copy-on-write map: items are writable views for torch, the file is never touched
-        self.array = np.load(folder / f"{split}.npy", mmap_mode="c", allow_pickle=False)
-        if self.array.shape != (len(self.keys), self.info["num_vertices"], len(CHANNELS)):
-            raise ValueError(f"{folder / (split + '.npy')}: shape {self.array.shape} does not "
-                             f"match {SPLITS_NAME}")
+        self.num_vertices = int(self.info["num_vertices"])
+        if "shards" in self.info:
+            shards = self.info["shards"][split]
+            self.dtype = np.dtype(self.info.get("dtype", "float32"))
+            if [k for sh in shards for k in sh["keys"]] != self.keys:
+                raise ValueError(f"{folder / SPLITS_NAME}: the shards of {split!r} do not list "
+                                 f"its keys in order")
+            self._files = [folder / sh["file"] for sh in shards]
+            counts = [int(sh["count"]) for sh in shards]
+        else:                                  # the earlier layout: one <split>.npy
+            self.dtype = np.dtype(np.float32)
+            self._files = [folder / f"{split}.npy"]
+            counts = [len(self.keys)]
+        # starts[j] = index of shard j's first item; starts[-1] = len
+        self._starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        self._maps: list[np.ndarray | None] = [None] * len(self._files)
+        if "shards" not in self.info:
+            self._shard(0)                     # as before: the file is checked up front
         self.normalize = normalize
         self.deform_bound = float(self.info["deform_bound"])
         self.edges = None
@@ -234,14 +401,85 @@ class TetDataset:
     def __len__(self) -> int:
         return len(self.keys)
 
+    @property
+    def num_shards(self) -> int:
+        return len(self._files)
+
+    def _open(self, j: int) -> np.ndarray:
+        # copy-on-write map: items are writable views for torch, the file is never touched
+        a = np.load(self._files[j], mmap_mode="c", allow_pickle=False)
+        want = (int(self._starts[j + 1] - self._starts[j]), self.num_vertices, len(CHANNELS))
+        if a.shape != want or a.dtype != self.dtype:
+            raise ValueError(f"{self._files[j]}: {a.shape} {a.dtype} does not match "
+                             f"{SPLITS_NAME} ({want} {self.dtype})")
+        return a
+
+    def _shard(self, j: int) -> np.ndarray:
+        a = self._maps[j]
+        if a is None:
+            a = self._maps[j] = self._open(j)
+        return a
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """(shard, row) of item i (negative i counts from the end)."""
+        n = len(self)
+        i = int(i)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"index {i} out of range for {n} items")
+        j = int(np.searchsorted(self._starts, i, side="right")) - 1
+        return j, i - int(self._starts[j])
+
     def raw(self, i: int) -> np.ndarray:
-        """(N, 7) view of item i in the memory map (raw channels)."""
-        return self.array[i]
+        """(N, 7) view of item i in its shard's memory map (raw channels, stored dtype)."""
+        j, r = self.locate(i)
+        return self._shard(j)[r]
+
+    def blocks(self, max_rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """(first index, (b, N, 7) float32 raw channels) for the whole split in order, shard
+        by shard (at most `max_rows` rows at a time). Each shard is mapped only while it is
+        read, so memory stays at one block."""
+        for j in range(len(self._files)):
+            a = self._maps[j] if self._maps[j] is not None else self._open(j)
+            step = len(a) if max_rows is None else max(1, int(max_rows))
+            for lo in range(0, len(a), step):
+                yield int(self._starts[j]) + lo, np.asarray(a[lo:lo + step], np.float32)
+            del a
+
+    def channel(self, c: int | str, max_rows: int | None = None) -> Iterator[np.ndarray]:
+        """(b, N) float32 blocks of raw channel c (index or a CHANNELS name) for the whole
+        split in order (see `blocks`): e.g. the training sdf for pruning, `channel(0)`."""
+        c = CHANNELS.index(c) if isinstance(c, str) else int(c)
+        for j in range(len(self._files)):
+            a = self._maps[j] if self._maps[j] is not None else self._open(j)
+            step = len(a) if max_rows is None else max(1, int(max_rows))
+            for lo in range(0, len(a), step):
+                yield np.asarray(a[lo:lo + step, :, c], np.float32)
+            del a
+
+    @property
+    def array(self) -> np.ndarray:
+        """(S, N, 7) raw channels of the whole split: the memory map itself when the split is
+        one float32 file, else a float32 copy assembled from the shards (refused above
+        ARRAY_MAX_BYTES: stream with `blocks` / `channel` instead)."""
+        if len(self._files) == 1 and self.dtype == np.float32:
+            return self._shard(0)
+        size = len(self) * self.num_vertices * len(CHANNELS) * 4
+        if size > ARRAY_MAX_BYTES:
+            raise MemoryError(f"split {self.split!r} is {size / 2**30:.1f} GiB in float32: "
+                              f"read it with TetDataset.blocks() or .channel()")
+        x = np.empty((len(self), self.num_vertices, len(CHANNELS)), np.float32)
+        for lo, b in self.blocks():
+            x[lo:lo + len(b)] = b
+        return x
 
     def __getitem__(self, i: int):
         import torch
 
         x = self.raw(i)
+        if x.dtype != np.float32:
+            x = x.astype(np.float32)
         if not self.normalize and self.edges is None:
             return torch.from_numpy(x)
         if self.normalize:

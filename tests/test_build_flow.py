@@ -486,9 +486,11 @@ def test_status_consolidate_export_cli(full_build, tmp_path):
     splits = json.loads((out / "consolidated" / "splits.json").read_text())
     keys = [k for ks in splits["splits"].values() for k in ks]
     assert sorted(keys) == sorted(_done_keys(out))
-    arr = np.load(out / "consolidated" / f"{next(iter(splits['splits']))}.npy", mmap_mode="r")
-    rec = store.read_record(out / keys[0])
-    np.testing.assert_array_equal(arr[0, :, 0], rec.sdf)
+    from pipeline.dataset import TetDataset
+
+    first = TetDataset(out, next(iter(splits["splits"])), normalize=False, mask_non_surface=False)
+    rec = store.read_record(out / first.keys[0])
+    np.testing.assert_array_equal(first.raw(0)[:, 0], rec.sdf)
 
     # the default cube grid is not TetraDiffusion's: refused, nothing written, and told how
     # (tests/test_td.py exports a --grid build and reads it with TD's loading steps)

@@ -51,12 +51,34 @@ from pipeline.model.config import ModelConfig
 from pipeline.model.hierarchy import Hierarchy
 
 
-def surface_vertices(sdf: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def surface_vertices(sdf, edges: np.ndarray) -> np.ndarray:
     """(N,) bool: vertices on a sign-crossing edge (sdf < 0 inside) in any shape of sdf (S, N)
-    or (N,), as `pipeline.dataset.surface_mask` decides per shape."""
-    sdf = np.asarray(sdf)
-    m = surface_mask(sdf, np.asarray(edges, np.int64))
-    return m if m.ndim == 1 else m.any(axis=0)
+    or (N,), as `pipeline.dataset.surface_mask` decides per shape. sdf may also be an
+    iterable of such arrays (blocks of shapes, e.g. `TetDataset.channel(0)`): the same
+    union, computed block by block."""
+    return _surface_union(sdf, edges)[0]
+
+
+def _is_array(x) -> bool:
+    """An array (numpy, or anything with __array__ such as a tensor), not a stream of blocks."""
+    return isinstance(x, np.ndarray) or hasattr(x, "__array__")
+
+
+def _surface_union(sdf, edges: np.ndarray) -> tuple[np.ndarray, int]:
+    """(surface_vertices, number of shapes) of an sdf array or an iterable of blocks."""
+    edges = np.asarray(edges, np.int64)
+    if _is_array(sdf):
+        sdf = np.asarray(sdf)
+        m = surface_mask(sdf, edges)
+        return (m if m.ndim == 1 else m.any(axis=0)), int(1 if sdf.ndim == 1 else sdf.shape[0])
+    union, shapes = None, 0
+    for block in sdf:
+        m, k = _surface_union(np.asarray(block), edges)
+        union = m if union is None else union | m
+        shapes += k
+    if union is None:
+        raise ValueError("no training shapes in the sdf blocks")
+    return union, shapes
 
 
 def push_down(hierarchy: Hierarchy, core0: np.ndarray) -> list[np.ndarray]:
@@ -170,10 +192,12 @@ def dilate(mask: np.ndarray, edges: np.ndarray, rings: int) -> np.ndarray:
     return m
 
 
-def prune(hierarchy: Hierarchy, config: ModelConfig, sdf: np.ndarray | None = None,
+def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
           core0: np.ndarray | None = None, rings: int | None = None) -> Pruning:
     """Prune `hierarchy` for the TetUNet of `config` given the training shapes' sdf (S, N_0)
-    (raw or normalised: only the sign matters) or directly a level-0 core mask (N_0,) bool.
+    (raw or normalised: only the sign matters; or an iterable of (B, N_0) blocks of it, for
+    a dataset too large to hold, e.g. `TetDataset.channel(0)`: the same result) or directly
+    a level-0 core mask (N_0,) bool.
 
     rings: None (default) keeps the exact receptive field of the core (the pruned
     network's output at the core is the unpruned one's); an int keeps the core dilated by
@@ -181,13 +205,17 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf: np.ndarray | None = No
     if hierarchy.pruned:
         raise ValueError("hierarchy is already pruned")
     lv0 = hierarchy.levels[0]
+    shapes = None
     if core0 is None:
         if sdf is None:
             raise ValueError("pass the training sdf (S, N) or a core mask")
-        sdf = np.asarray(sdf)
-        if sdf.shape[-1] != lv0.num_vertices:
-            raise ValueError(f"sdf has {sdf.shape[-1]} vertices, level 0 has {lv0.num_vertices}")
-        core0 = surface_vertices(sdf, lv0.grid.edges)
+        if _is_array(sdf):
+            sdf = np.asarray(sdf)
+            if sdf.shape[-1] != lv0.num_vertices:
+                raise ValueError(f"sdf has {sdf.shape[-1]} vertices, level 0 has {lv0.num_vertices}")
+        else:
+            sdf = _checked_blocks(sdf, lv0.num_vertices)
+        core0, shapes = _surface_union(sdf, lv0.grid.edges)
     core0 = np.asarray(core0, bool)
     if core0.shape != (lv0.num_vertices,) or not core0.any():
         raise ValueError("the level-0 core is empty: no training shape has a surface on this grid")
@@ -223,8 +251,10 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf: np.ndarray | None = No
                         for lv, k, c in zip(hierarchy.levels, kept, core)]}
     stats["kept_fraction"] = float(sum(int(k.sum()) for k in kept) / sum(len(k) for k in kept))
     stats["mode"] = "receptive-field" if rings is None else f"{int(rings)} rings"
-    if sdf is not None:
-        stats["shapes"] = int(1 if sdf.ndim == 1 else sdf.shape[0])
+    if shapes is None and sdf is not None and _is_array(sdf):
+        shapes = int(1 if np.ndim(sdf) == 1 else np.shape(sdf)[0])
+    if shapes is not None:
+        stats["shapes"] = shapes
     pruned = Hierarchy(levels=levels, down=down, up=up,
                        stats={**hierarchy.stats, "pruning": stats})
     pruned.validate()
@@ -232,6 +262,14 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf: np.ndarray | None = No
     comp, fill_edges, ncomp = _dropped_regions(lv0.grid.edges, kept[0], new_ids[0])
     return Pruning(hierarchy=pruned, reference=reference, kept=kept, core=core, stats=stats,
                    exact=rings is None, _fill_component=comp, _fill_edges=fill_edges, _num_components=ncomp)
+
+
+def _checked_blocks(blocks, n: int):
+    for b in blocks:
+        b = np.asarray(b)
+        if b.shape[-1] != n:
+            raise ValueError(f"sdf has {b.shape[-1]} vertices, level 0 has {n}")
+        yield b
 
 
 def _dropped_regions(edges: np.ndarray, kept: np.ndarray, new_id: np.ndarray):
@@ -268,11 +306,10 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     cfg = ModelConfig.preset(args.preset)
     ds = TetDataset(args.dataset, args.split, normalize=False, mask_non_surface=False)
-    sdf = np.asarray(ds.array[..., 0])
     h = build_hierarchy(cfg.resolutions, knn=cfg.knn)
     for rings in [None, *args.rings]:
-        p = prune(h, cfg, sdf, rings=rings)
-        print(f"{p.stats['mode']}, {len(sdf)} shapes:")
+        p = prune(h, cfg, ds.channel(0, max_rows=16), rings=rings)    # streamed
+        print(f"{p.stats['mode']}, {len(ds)} shapes:")
         for s in p.stats["levels"]:
             print(f"  R={s['resolution']}: core {s['core']:,}, kept {s['kept']:,} of "
                   f"{s['vertices']:,} ({100 * s['kept_fraction']:.1f}%)")

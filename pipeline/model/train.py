@@ -180,6 +180,10 @@ def load_training_set(root: str | Path, split: str | None = None):
 class BatchSource:
     """Batches of normalised items, (B, N, 7) float32 (or (B, N_kept, 7) with `keep`).
 
+    A split of at most `preload_max_bytes` (in float32) is read once, through the
+    dataset's shards (`TetDataset.blocks`), and kept normalised in memory; a larger one is
+    read item by item (`dataset[i]`, a lookup in a memory-mapped shard) for each batch.
+
     Shape indices of step s are a pure function of (seed, s): consecutive epochs are
     independent permutations of the split, the batches walk through them in order.
     """
@@ -194,7 +198,10 @@ class BatchSource:
         n = int(dataset.info["num_vertices"])
         self.items = None
         if self.size * n * 7 * 4 <= preload_max_bytes:
-            x = normalize(np.asarray(dataset.array), dataset.deform_bound, dataset.edges)
+            # read through the dataset's shards block by block into one normalised array
+            x = np.empty((self.size, n, 7), np.float32)
+            for lo, block in dataset.blocks(max_rows=64):
+                x[lo:lo + len(block)] = normalize(block, dataset.deform_bound, dataset.edges)
             self.items = self._select(torch.from_numpy(x))
 
     def _select(self, x: torch.Tensor) -> torch.Tensor:
@@ -240,10 +247,10 @@ def _hierarchy(model_config, resolution: int, grid=None):
     return build_hierarchy(res, base=grid)
 
 
-def make_pruning(model_config, resolution: int, mode: str | int, sdf: np.ndarray | None = None,
+def make_pruning(model_config, resolution: int, mode: str | int, sdf=None,
                  core0: np.ndarray | None = None, grid=None):
-    """pipeline.model.prune.Pruning for the training shapes' sdf (S, N) or a level-0 core
-    mask (N,) bool (a checkpoint keeps it, so sampling rebuilds the same pruning).
+    """pipeline.model.prune.Pruning for the training shapes' sdf (S, N) (or an iterable of
+    (B, N) blocks of it, `TetDataset.channel(0)`) or a level-0 core mask (N,) bool (a checkpoint keeps it, so sampling rebuilds the same pruning).
     mode: "exact" (receptive field) or rings (int)."""
     from pipeline.model.prune import prune
 
@@ -522,7 +529,7 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
         if model_factory is not None:
             raise ValueError("prune needs the TetUNet (no custom model_factory)")
         pruning = make_pruning(model_config, resolution, config.prune,
-                               sdf=np.asarray(ds.array[..., 0]), grid=grid0)
+                               sdf=ds.channel(0, max_rows=16), grid=grid0)   # streamed
         log(f"pruning ({pruning.stats['mode']}): kept {pruning.stats['kept_fraction']:.1%} of "
             f"the vertices over all levels, {len(pruning.index)}/{data_facts['num_vertices']} at level 0")
     torch.manual_seed(config.seed)       # initial weights (and dropout) from the seed

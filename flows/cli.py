@@ -317,17 +317,25 @@ def _num(v) -> str:
 @app.command()
 def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
                 include_low_quality: bool = typer.Option(False, "--include-low-quality",
-                                                         help="keep records flagged low_quality")):
-    """Per-split memory-mappable arrays OUT/consolidated/<split>.npy (S,N,7) + splits.json."""
+                                                         help="keep records flagged low_quality"),
+                dtype: str = typer.Option("float32", "--dtype",
+                                          help="float32 (exact) or float16 (half the size, "
+                                               "relative error <= 2^-11)"),
+                shard_size: int = typer.Option(256, "--shard-size", min=1,
+                                               help="records per shard file")):
+    """Sharded memory-mappable arrays OUT/consolidated/<split>/<synset>/shard_*.npy (n,N,7) + splits.json; unchanged shards are kept."""
     from pipeline.dataset import CONSOLIDATED_DIR, consolidate as _consolidate
 
     try:
-        doc = _consolidate(out, include_low_quality=include_low_quality)
+        doc = _consolidate(out, include_low_quality=include_low_quality, dtype=dtype,
+                           shard_size=shard_size)
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
     for split, keys in sorted(doc["splits"].items()):
-        typer.echo(f"{out / CONSOLIDATED_DIR / (split + '.npy')}\t{len(keys)} shapes")
+        typer.echo(f"{out / CONSOLIDATED_DIR / split}\t{len(keys)} shapes\t"
+                   f"{len(doc['shards'][split])} shards")
+    typer.echo(f"{doc['shards_written']} shards written, {doc['shards_kept']} unchanged ({doc['dtype']})")
     if doc["excluded_low_quality"]:
         _err(f"{len(doc['excluded_low_quality'])} low-quality records left out (--include-low-quality keeps them)")
 

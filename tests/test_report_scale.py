@@ -338,3 +338,42 @@ def test_page_renders_in_headless_chromium(page, tmp_path):
     colors = img.getcolors(maxcolors=1 << 20)
     top = max(colors)[0] / (img.width * img.height)
     assert len(colors) > 50 and top < 0.95, (len(colors), top)          # not blank
+
+
+@pytest.mark.slow
+def test_build_finish_publishes_report_link_and_synset_table(tmp_path, prefect_harness):
+    """flows.build._finish (against a real Prefect API): the link artifact `build-report`
+    points at OUT/report.html, and the markdown summary carries the per-synset table."""
+    from prefect import flow
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
+
+    from flows import build
+    from pipeline.shapenet import ShapeRecord
+
+    src, out = tmp_path / "src", tmp_path / "out"
+    out.mkdir()
+    records = [ShapeRecord(synset=s, synset_name=s, model_id=m, path=src / s / m / "model.obj",
+                           split=None, root=src)
+               for s, m in (("03001627", "a"), ("03001627", "b"), ("s|x", "c"))]
+    info = {"config_hash": "c" * 16, "grid_hash": "g" * 16, "num_vertices": 100,
+            "source": str(src), "preset": "toy", "resolution": 16}
+
+    @flow
+    def finish_only():
+        progress = build._Progress(len(records), out)
+        return build._finish(out, records, info, mf.QualityGate(), progress, False, 1.0)
+
+    summary = finish_only()
+    with get_client(sync_client=True) as client:
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(
+            flow_run_id=ArtifactFilterFlowRunId(any_=[summary["flow_run_id"]])))
+    by_key = {a.key: a for a in arts}
+    link = by_key["build-report"]
+    assert link.data == f"[report.html]({(out / 'report.html').resolve().as_uri()})"
+    assert (out / "report.html").is_file()
+    md = by_key["build-summary"].data
+    table = md.split("## Per synset", 1)[1].strip().splitlines()
+    assert table[0].startswith("| synset | shapes | done |")
+    assert table[2].startswith("| 03001627 | 2 | 0 | 0 | 0 | 0 | 2 |")
+    assert table[3].startswith("| s\\|x | 1 | 0 | 0 | 0 | 0 | 1 |")

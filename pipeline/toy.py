@@ -32,11 +32,12 @@ from PIL import Image
 from pipeline.atomic import write_bytes, write_text
 
 __all__ = [
-    "ATLAS_SIZE", "BAD_CASES", "BAD_SYNSET", "MIN_THICKNESS", "NORMALISED_EXTENT",
-    "SAMPLE_MESHES", "SAMPLE_SYNSET", "SPLIT_COLUMNS", "SYNSETS", "TILES", "TOY_SHAPES",
-    "Material", "Tile", "ToyPart", "ToyShape", "assign_splits", "box_uv", "format_mtl",
-    "format_obj", "make_split_csv", "make_toy_tree", "sample_mesh_dir", "texture_atlas",
-    "toy_parts",
+    "ATLAS_SIZE", "BAD_CASES", "BAD_SYNSET", "CATEGORY_SPLIT", "COLOUR_RANGES",
+    "MIN_THICKNESS", "NORMALISED_EXTENT", "SAMPLE_MESHES", "SAMPLE_SYNSET", "SPLIT_COLUMNS",
+    "SYNSETS", "TILES", "TOY_SHAPES", "WOOD_HSV", "CategoryMember", "Material", "Tile",
+    "ToyPart", "ToyShape", "assign_splits", "box_uv", "category_member", "category_splits",
+    "format_mtl", "format_obj", "make_category", "make_split_csv", "make_toy_tree",
+    "sample_mesh_dir", "texture_atlas", "toy_parts",
 ]
 
 #: WordNet synset ids of the paper's four categories.
@@ -415,15 +416,19 @@ def toy_parts(category: str, *, seed: int = 0, index: int = 0) -> list[ToyPart]:
 # ---------------------------------------------------------------------------------------------
 # Texture atlas and UVs
 
-def texture_atlas(size: int = ATLAS_SIZE) -> np.ndarray:
-    """The 2x2 pattern atlas written as texture0.png: (size, size, 3) uint8, row 0 = top."""
+def texture_atlas(size: int = ATLAS_SIZE, tiles: dict[str, Tile] | None = None) -> np.ndarray:
+    """The 2x2 pattern atlas written as texture0.png: (size, size, 3) uint8, row 0 = top.
+
+    `tiles` (default `TILES`): the quadrants to paint, e.g. a category member's recoloured
+    copy of `TILES` (same patterns and positions, other colours).
+    """
     half = size // 2
     img = np.zeros((size, size, 3), np.uint8)
     # cell coordinates of a tile's texels: a = along u (columns), b = along v (rows, upward)
     a = (np.arange(half) + 0.5) / half
     b = a[::-1]
     A, B = np.meshgrid(a, b, indexing="xy")      # (half, half), B grows towards image top
-    for tile in TILES.values():
+    for tile in (TILES if tiles is None else tiles).values():
         cols = np.asarray(tile.colours, np.float64)
         if tile.pattern == "stripes":
             tex = cols[(np.floor(A * tile.periods).astype(int) % 2)]
@@ -658,3 +663,516 @@ def make_split_csv(root: str | Path, path: str | Path, seed: int = 0) -> Path:
     w.writerows((i, s, s, m, sp) for i, (s, m, sp) in enumerate(rows, 1))
     write_text(path, buf.getvalue())
     return Path(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Procedural categories: many members with real, continuous variation
+#
+# `category_member(category, seed=, index=)` draws one member of a category from its own rng
+# stream (seeded by seed, category, index and a tag, so the classic `toy_parts` shapes above
+# are untouched); `make_category` writes `count` of them plus a split CSV. Each member has its
+# own proportions, part counts, thicknesses and colours (its own recoloured texture atlas and
+# material colours). Lengths below are in a design frame close to the normalised one; the
+# member is then centred and scaled to a largest extent of 1.9 exactly as `toy_parts` does.
+# Every drawn thickness is >= 0.11, and the designs keep the largest extent <= ~2.2 (the scale
+# to the normalised frame >= 0.86), so every solid part stays >= MIN_THICKNESS (0.094) thick.
+# Every part overlaps another part by a solid volume, so the union is one connected solid.
+
+#: Colour variation of every member, per atlas tile (all four, so the whole atlas changes) and
+#: per untextured material: hue rotated by a shift in [-0.5, 0.5) turns (the full circle),
+#: saturation and value multiplied by factors in these ranges (HSV).
+COLOUR_RANGES = {"hue_shift": (-0.5, 0.5), "saturation_scale": (0.55, 1.0),
+                 "value_scale": (0.55, 1.0)}
+#: The chair's wood (legs, stretchers, pedestal, arms) is drawn in absolute HSV instead,
+#: within wood tones: hue in turns (0.02 red-brown .. 0.12 yellow-tan).
+WOOD_HSV = {"hue": (0.02, 0.12), "saturation": (0.3, 0.85), "value": (0.15, 0.7)}
+#: Member fractions of the split CSV written by `make_category` (train, val, test): at
+#: N = 400 that is 280 / 40 / 80 (the generalisation bench needs >= 256 train, >= 64 test).
+CATEGORY_SPLIT = (0.7, 0.1, 0.2)
+_CATEGORY_TAG = zlib.crc32(b"category")
+
+
+@dataclass(frozen=True)
+class CategoryMember:
+    """One drawn member of a procedural category.
+
+    `params`: every drawn (and derived) parameter by name; `shape`: the parts present in this
+    member and its own material colours; `tiles`: its recoloured atlas (`texture_atlas(tiles=)`);
+    `parts`: the parts in the normalised frame, in `shape.parts` order.
+    """
+    category: str
+    seed: int
+    index: int
+    params: dict
+    shape: ToyShape
+    tiles: dict[str, Tile]
+    parts: list[ToyPart]
+
+    @property
+    def model_id(self) -> str:
+        return self.shape.model_id(self.index)
+
+    @property
+    def components(self) -> int:
+        """Number of closed primitives (and open sheets) over all parts."""
+        return int(sum(len(p.mesh.split(only_watertight=False)) for p in self.parts))
+
+
+class _Draw:
+    """Named draws from one rng; every value is recorded in `params`."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng, self.params = rng, {}
+
+    def u(self, name: str, lo: float, hi: float) -> float:
+        self.params[name] = v = float(self.rng.uniform(lo, hi))
+        return v
+
+    def pick(self, name: str, options, p=None):
+        v = options[int(self.rng.choice(len(options), p=p))]
+        self.params[name] = v
+        return v
+
+
+def _rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) RGB in [0, 1] -> (N, 3) HSV, hue in turns [0, 1)."""
+    mx, mn = rgb.max(1), rgb.min(1)
+    c = mx - mn
+    safe = np.where(c > 0, c, 1.0)
+    r, g, b = rgb.T
+    h = np.where(mx == r, ((g - b) / safe) % 6, np.where(mx == g, (b - r) / safe + 2,
+                                                           (r - g) / safe + 4))
+    h = np.where(c > 0, h / 6.0, 0.0)
+    s = np.where(mx > 0, c / np.where(mx > 0, mx, 1.0), 0.0)
+    return np.stack([h % 1.0, s, mx], 1)
+
+
+def _hsv_to_rgb(hsv: np.ndarray) -> np.ndarray:
+    h, s, v = hsv.T
+    k = (np.array([5.0, 3.0, 1.0])[None] + (h * 6.0)[:, None]) % 6
+    return v[:, None] - (v * s)[:, None] * np.clip(np.minimum(k, 4 - k), 0, 1)
+
+
+def _recolour(rgb, hue_shift: float, sat: float, val: float) -> np.ndarray:
+    """Colours (N, 3) in [0, 1]: hue rotated by `hue_shift` turns, S and V scaled."""
+    hsv = _rgb_to_hsv(np.asarray(rgb, np.float64).reshape(-1, 3))
+    hsv[:, 0] = (hsv[:, 0] + hue_shift) % 1.0
+    hsv[:, 1] = np.clip(hsv[:, 1] * sat, 0, 1)
+    hsv[:, 2] = np.clip(hsv[:, 2] * val, 0, 1)
+    return _hsv_to_rgb(hsv)
+
+
+def _member_colours(draw: _Draw, shape: ToyShape) -> tuple[dict[str, Tile], tuple[Material, ...]]:
+    """A member's atlas tiles and materials: each recoloured by its own drawn HSV transform."""
+    rng_keys = ("hue_shift", "saturation_scale", "value_scale")
+    tiles = {}
+    for name, tile in TILES.items():
+        h, s, v = (draw.u(f"{name}_{k}", *COLOUR_RANGES[k]) for k in rng_keys)
+        cols = np.rint(_recolour(np.asarray(tile.colours) / 255.0, h, s, v) * 255).astype(int)
+        tiles[name] = Tile(tile.pattern, tile.uv_lo, tuple(tuple(int(x) for x in c)
+                                                           for c in cols), tile.periods)
+    mats = []
+    for m in shape.materials:
+        if m.tile is not None:
+            mats.append(m)
+        elif shape.category == "chair" and m.name == "wood":
+            hsv = np.array([[draw.u(f"wood_{k}", *WOOD_HSV[k]) for k in WOOD_HSV]])
+            mats.append(Material(m.name, tuple(float(x) for x in _hsv_to_rgb(hsv)[0]), None))
+        else:
+            h, s, v = (draw.u(f"{m.name}_{k}", *COLOUR_RANGES[k]) for k in rng_keys)
+            mats.append(Material(m.name, tuple(float(x) for x in _recolour(m.kd, h, s, v)[0])))
+    return tiles, tuple(mats)
+
+
+def _shear_bottom(m: trimesh.Trimesh, y_mid: float, offset) -> trimesh.Trimesh:
+    """Move the vertices below y_mid by `offset` (a splayed leg; faces stay planar)."""
+    v = m.vertices.copy()
+    v[v[:, 1] < y_mid] += np.asarray(offset, float)
+    return trimesh.Trimesh(v, m.faces, process=False)
+
+
+def _chair_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
+    """Chair parameters (design frame: floor y = 0, total height 1.9, front -Z):
+
+    seat_width [0.75, 1.3], seat_depth [0.7, 1.15], seat_height (seat top) [0.72, 1.1],
+    seat_thickness [0.12, 0.22]; back_tilt_deg [0, 20] (top towards +Z, the rear),
+    back_thickness [0.11, 0.18], back_width_frac (of the seat width) [0.75, 1.0],
+    back_height derived (the back's top reaches 1.9); back_style solid | vertical_slats |
+    horizontal_slats (p 0.4 / 0.35 / 0.25) with back_slats_drawn 1..5 slats, of which
+    back_slats fit (gaps >= 0.1; 0 for a solid back), back_post_width [0.11, 0.15],
+    back_rail_height [0.12, 0.22], back_slat_width [0.11, 0.15];
+    leg_style 3 | 4 | 5 | pedestal (p 0.15 / 0.55 / 0.1 / 0.2), leg_thickness [0.11, 0.18],
+    leg_inset [0, 0.08], leg_splay_deg [0, 6] (feet outwards); stretchers 0 | 2 | 4
+    (p 0.35 / 0.35 / 0.3, four-legged only), stretcher_height_frac [0.2, 0.5] of the leg,
+    stretcher_thickness [0.11, 0.14]; pedestal: pedestal_radius [0.07, 0.11], pedestal_feet
+    4 | 5, pedestal_foot_length [0.35, 0.6], pedestal_foot_height [0.11, 0.14];
+    armrests True | False (p 0.35 / 0.65), arm_height (above the seat top) [0.18, 0.34],
+    arm_thickness [0.11, 0.14], arm_width [0.11, 0.15], arm_front_inset [-0.02, 0.15].
+    """
+    u, pick = draw.u, draw.pick
+    H = 1.9
+    w, d = u("seat_width", 0.75, 1.3), u("seat_depth", 0.7, 1.15)
+    top, st = u("seat_height", 0.72, 1.1), u("seat_thickness", 0.12, 0.22)
+    tilt = np.radians(u("back_tilt_deg", 0.0, 20.0))
+    bt, bw = u("back_thickness", 0.11, 0.18), w * u("back_width_frac", 0.75, 1.0)
+    style = pick("back_style", ("solid", "vertical_slats", "horizontal_slats"), [0.4, 0.35, 0.25])
+    n_slats = pick("back_slats_drawn", (1, 2, 3, 4, 5))
+    pw, rh = u("back_post_width", 0.11, 0.15), u("back_rail_height", 0.12, 0.22)
+    sw = u("back_slat_width", 0.11, 0.15)
+    legs_kind = pick("leg_style", ("3", "4", "5", "pedestal"), [0.15, 0.55, 0.1, 0.2])
+    lt, inset = u("leg_thickness", 0.11, 0.18), u("leg_inset", 0.0, 0.08)
+    splay = np.radians(u("leg_splay_deg", 0.0, 6.0))
+    n_str = pick("stretchers", (0, 2, 4), [0.35, 0.35, 0.3])
+    hs, sth = u("stretcher_height_frac", 0.2, 0.5), u("stretcher_thickness", 0.11, 0.14)
+    rc, nf = u("pedestal_radius", 0.07, 0.11), pick("pedestal_feet", (4, 5))
+    fl, fh = u("pedestal_foot_length", 0.35, 0.6), u("pedestal_foot_height", 0.11, 0.14)
+    arms = pick("armrests", (True, False), [0.35, 0.65])
+    ah, at = u("arm_height", 0.18, 0.34), u("arm_thickness", 0.11, 0.14)
+    aw, af = u("arm_width", 0.11, 0.15), u("arm_front_inset", -0.02, 0.15)
+
+    seat = _box([-w / 2, top - st, -d / 2], [w / 2, top, d / 2])
+    # Back, built upright then tilted about the seat top at the back's mid-plane; it starts
+    # 0.7 st down inside the seat so it stays embedded at any tilt.
+    bh = (H - top - bt / 2 * np.sin(tilt)) / np.cos(tilt)
+    draw.params["back_height"] = float(bh)
+    y0, y1, z0, z1 = top - 0.7 * st, top + bh, d / 2 - bt, d / 2
+    interior = bw - 2 * pw
+    if style == "vertical_slats":
+        fit = int(np.floor((interior - 0.1) / (sw + 0.1)))
+    elif style == "horizontal_slats":
+        fit = int(np.floor((bh - rh - 0.1) / (sw + 0.1)))
+    else:
+        fit = 0
+    n = min(n_slats, max(fit, 0))
+    draw.params["back_slats"] = n
+    if n == 0:
+        back_parts = [_box([-bw / 2, y0, z0], [bw / 2, y1, z1])]
+    else:
+        back_parts = [_box([-bw / 2, y0, z0], [-bw / 2 + pw, y1, z1]),      # side posts
+                      _box([bw / 2 - pw, y0, z0], [bw / 2, y1, z1]),
+                      _box([-bw / 2, y1 - rh, z0], [bw / 2, y1, z1])]       # top rail
+        if style == "vertical_slats":
+            xs = -interior / 2 + interior * np.arange(1, n + 1) / (n + 1)
+            back_parts += [_box([x - sw / 2, y0, z0], [x + sw / 2, y1 - rh + 0.03, z1])
+                           for x in xs]
+        else:
+            span = y1 - rh - top
+            ys = top + span * np.arange(1, n + 1) / (n + 1)
+            back_parts += [_box([-bw / 2 + pw - 0.03, y - sw / 2, z0],
+                                [bw / 2 - pw + 0.03, y + sw / 2, z1]) for y in ys]
+    back = _cat(back_parts)
+    back.apply_transform(trimesh.transformations.rotation_matrix(tilt, [1, 0, 0],
+                                                                 [0, top, d / 2 - bt / 2]))
+    out = {"seat": seat, "back": back}
+
+    ytop = top - st / 2                          # legs reach half-way into the seat
+    rx, rz = w / 2 - inset - lt / 2, d / 2 - inset - lt / 2
+    if legs_kind == "pedestal":
+        feet = []
+        for k in range(nf):
+            f = _box([-fh / 2, 0.0, -fh / 2], [fh / 2, fh, fl])   # along +Z, turned
+            feet.append(f.apply_transform(trimesh.transformations.rotation_matrix(
+                2 * np.pi * k / nf, [0, 1, 0])))
+        column = _cylinder([0, 0.05, 0], [0, ytop, 0], rc)
+        hub = _cylinder([0, 0.0, 0], [0, fh + 0.06, 0], 1.4 * rc)
+        out["legs"] = _cat([column, hub] + feet)
+        draw.params["legs"] = 1
+        draw.params["stretchers"] = 0
+    else:
+        nl = int(legs_kind)
+        if nl == 4:
+            c = np.array([[sx * rx, sz * rz] for sx in (-1, 1) for sz in (-1, 1)])
+        else:
+            th = np.pi / 2 + 2 * np.pi * np.arange(nl) / nl   # one leg at the back centre
+            c = np.stack([rx * np.cos(th), rz * np.sin(th)], 1)
+            c[np.abs(c) < 1e-12] = 0.0
+        dirs = c / np.linalg.norm(c, axis=1, keepdims=True)
+        off = ytop * np.tan(splay) * dirs                     # foot displacement (x, z)
+        out["legs"] = _cat([_shear_bottom(_box([x - lt / 2, 0.0, z - lt / 2],
+                                               [x + lt / 2, ytop, z + lt / 2]),
+                                          ytop / 2, [ox, 0.0, oz])
+                            for (x, z), (ox, oz) in zip(c, off)])
+        draw.params["legs"] = nl
+        if nl != 4:
+            draw.params["stretchers"] = 0            # only four-legged chairs have them
+        elif n_str:
+            ys = hs * ytop
+            X = rx + abs(off[0, 0]) * (1 - ys / ytop)        # leg centres at ys
+            Z = rz + abs(off[0, 1]) * (1 - ys / ytop)
+            h2 = sth / 2
+            bars = [_box([sx * X - h2, ys - h2, -Z], [sx * X + h2, ys + h2, Z])
+                    for sx in (-1, 1)]
+            if n_str == 4:
+                bars += [_box([-X, ys - h2, sz * Z - h2], [X, ys + h2, sz * Z + h2])
+                         for sz in (-1, 1)]
+            out["stretchers"] = _cat(bars)
+    if arms:
+        ya = top + ah
+        zf = -d / 2 + af
+        zr = d / 2 - bt / 2 + (ya - at / 2 - top) * np.tan(tilt)   # into the back's mid-plane
+        pieces = []
+        for sx in (-1, 1):
+            x0, x1 = sorted((sx * (w / 2 - aw), sx * w / 2))
+            pieces += [_box([x0, ya - at, zf], [x1, ya, zr]),                  # rest
+                       _box([x0, top - st / 2, zf], [x1, ya - 0.02, zf + aw]),  # front post
+                       _box([x0, top - st / 2, d / 2 - bt - aw], [x1, ya - 0.02, d / 2 - bt])]
+        out["arms"] = _cat(pieces)
+    return out
+
+
+def _airplane_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
+    """Airplane parameters (fuselage length 1.9 along Z, nose at -Z):
+
+    fuselage_radius [0.1, 0.16], wing_half_span [0.6, 0.92], wing_chord [0.3, 0.55],
+    wing_sweep (tip chord shift rearwards) [0.0, 0.4], wing_taper (tip / root chord)
+    [0.35, 0.8], wing_z [-0.15, 0.1], wing_height (of the fuselage radius: low .. high wing)
+    [-0.6, 0.6], wing_thickness [0.11, 0.14], engines_per_wing 0 | 1 | 2 (p 0.2 / 0.55 /
+    0.25), engine_radius [0.06, 0.09], engine_length [0.26, 0.42], stabiliser_half_span
+    [0.25, 0.42], stabiliser_chord [0.2, 0.3], fin_height [0.28, 0.48], fin_chord [0.28, 0.42].
+    """
+    u = draw.u
+    rf, span = u("fuselage_radius", 0.1, 0.16), u("wing_half_span", 0.6, 0.92)
+    chord, sweep = u("wing_chord", 0.3, 0.55), u("wing_sweep", 0.0, 0.4)
+    taper, wz = u("wing_taper", 0.35, 0.8), u("wing_z", -0.15, 0.1)
+    wy, t = rf * u("wing_height", -0.6, 0.6), u("wing_thickness", 0.11, 0.14)
+    ne = draw.pick("engines_per_wing", (0, 1, 2), [0.2, 0.55, 0.25])
+    er, el = u("engine_radius", 0.06, 0.09), u("engine_length", 0.26, 0.42)
+    ss, sc = u("stabiliser_half_span", 0.25, 0.42), u("stabiliser_chord", 0.2, 0.3)
+    fh, fc = u("fin_height", 0.28, 0.48), u("fin_chord", 0.28, 0.42)
+    half = 0.95
+    out = {"fuselage": _capsule([0, 0, -half + rf], [0, 0, half - rf], rf)}
+    out["wings"] = _cat([
+        _hexahedron([0, wy - t / 2, wz - chord / 2], [span, wy + t / 2, wz + chord / 2],
+                    span_axis=0, tip_shift=sweep, tip_scale=taper),
+        _hexahedron([-span, wy - t / 2, wz - chord / 2], [0, wy + t / 2, wz + chord / 2],
+                    span_axis=0, tip_shift=sweep, tip_scale=taper)])
+    if ne:
+        ey = wy - t / 2 - er + 0.03              # hung under the wing, overlapping it
+        fr = (0.42,) if ne == 1 else (0.32, 0.64)
+        eng = []
+        for f in fr:
+            x, zc = f * span, wz + sweep * f       # the chord centre at that span station
+            for sx in (-1, 1):
+                eng.append(_cylinder([sx * x, ey, zc - 0.1 - el / 2],
+                                     [sx * x, ey, zc - 0.1 + el / 2], er))
+        out["engines"] = _cat(eng)
+    sz = half - 0.2
+    out["stabilisers"] = _cat([
+        _hexahedron([0, 0.0, sz - sc / 2], [ss, t, sz + sc / 2], span_axis=0,
+                    tip_shift=0.1, tip_scale=0.55),
+        _hexahedron([-ss, 0.0, sz - sc / 2], [0, t, sz + sc / 2], span_axis=0,
+                    tip_shift=0.1, tip_scale=0.55)])
+    out["fin"] = _hexahedron([-t / 2, 0.05, half - 0.1 - fc], [t / 2, 0.05 + fh, half - 0.1],
+                             span_axis=1, tip_shift=0.1, tip_scale=0.5)
+    return out
+
+
+def _car_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
+    """Car parameters (body length 1.9 along Z, front at -Z):
+
+    body_width [0.7, 0.95], body_height [0.32, 0.44], ground_clearance [0.08, 0.16],
+    wheel_radius [0.14, 0.21], wheel_width [0.12, 0.16], axles 2 | 3 (p 0.8 / 0.2),
+    wheelbase_frac (of the half length) [0.5, 0.68], cabin_length_frac (of the length)
+    [0.38, 0.6], cabin_offset [-0.15, 0.2], cabin_height [0.2, 0.34], cabin_taper_x
+    [0.8, 0.95], cabin_taper_z [0.45, 0.8], seat_rows 1 | 2 (enclosed seats, >= 0.08 clear
+    of the body walls), windshield_bulge [0.02, 0.06].
+    """
+    u = draw.u
+    length, width = 1.9, u("body_width", 0.7, 0.95)
+    bh, y0 = u("body_height", 0.32, 0.44), u("ground_clearance", 0.08, 0.16)
+    wr, ww = u("wheel_radius", 0.14, 0.21), u("wheel_width", 0.12, 0.16)
+    axles = draw.pick("axles", (2, 3), [0.8, 0.2])
+    wbf, clf = u("wheelbase_frac", 0.5, 0.68), u("cabin_length_frac", 0.38, 0.6)
+    cz, ch = u("cabin_offset", -0.15, 0.2), u("cabin_height", 0.2, 0.34)
+    tx, tz = u("cabin_taper_x", 0.8, 0.95), u("cabin_taper_z", 0.45, 0.8)
+    rows = draw.pick("seat_rows", (1, 2))
+    bulge = u("windshield_bulge", 0.02, 0.06)
+    half, y1, cl = length / 2, y0 + bh, clf * length
+    body = _box([-width / 2, y0, -half], [width / 2, y1, half])
+    cx = 0.45 * width
+    cabin = _hexahedron([-cx, y1 - 0.02, cz - cl / 2], [cx, y1 + ch, cz + cl / 2],
+                        top_scale=(tx, tz))
+    c = cabin.vertices
+    front = c[:, 2] < cz
+    fb, ft = c[front & (c[:, 1] < y1)], c[front & (c[:, 1] > y1)]
+    zb, zt, xt = fb[:, 2].min(), ft[:, 2].min(), ft[:, 0].max()
+    yb, yt = y1 + 0.01, y1 + ch - 0.02
+    slope = np.array([0.0, yt - yb, zt - zb])
+    out_n = np.cross([1.0, 0.0, 0.0], slope)
+    out_n = -out_n / np.linalg.norm(out_n) if out_n[2] > 0 else out_n / np.linalg.norm(out_n)
+    w = 0.92 * xt
+    windshield = _sheet(np.array([-w, yb, zb]) + 0.03 * out_n, [2 * w, 0, 0], slope,
+                        bulge=bulge, nu=8, nv=3)
+    if np.dot(windshield.face_normals.mean(0), out_n) < 0:
+        windshield.invert()
+    wz = wbf * half
+    zs = (-wz, wz) if axles == 2 else (-wz, wz - 2 * wr - 0.06, wz)
+    wheels = _cat([_cylinder([sx * (width / 2 + 0.05 - ww), wr, z],
+                             [sx * (width / 2 + 0.05), wr, z], wr)
+                   for sx in (-1, 1) for z in zs])
+    seats = []
+    xi = width / 2 - 0.11                        # seats keep >= 0.11 to the side walls
+    ya, yc, yr = y0 + 0.09, y0 + 0.21, y1 - 0.08
+    benches = [(-xi, -0.04, cz - 0.2), (0.04, xi, cz - 0.2)]
+    if rows == 2:
+        benches.append((-xi, xi, half - 0.12 - 0.40))
+    for x0, x1, z0 in benches:
+        seats.append(_box([x0, ya, z0], [x1, yc, z0 + 0.28]))                  # cushion
+        seats.append(_box([x0, ya + 0.04, z0 + 0.26], [x1, yr, z0 + 0.40]))    # backrest
+    return {"body": body, "cabin": cabin, "windshield": windshield, "wheels": wheels,
+            "seats": _cat(seats)}
+
+
+def _motorbike_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
+    """Motorbike parameters (wheels along Z, front at -Z):
+
+    half_wheelbase [0.5, 0.7], wheel_radius [0.28, 0.38], tyre_radius (tube) [0.08, 0.11],
+    tube_radius (frame, fork, bar) [0.06, 0.075], head_height (above the classic's, plus
+    the wheel-radius change) [-0.08, 0.1], handlebar_half_width [0.22, 0.38],
+    handlebar_rise [0.1, 0.24], tank_length (semi-axis) [0.2, 0.32], tank_height
+    (semi-axis) [0.09, 0.14], saddle_length [0.3, 0.5], saddle_height [0.11, 0.16],
+    engine_height [0.26, 0.38], engine_width [0.24, 0.34], exhausts 1 | 2,
+    headlight_radius [0.07, 0.11].
+    """
+    u = draw.u
+    wb, r = u("half_wheelbase", 0.5, 0.7), u("wheel_radius", 0.28, 0.38)
+    tr, fr = u("tyre_radius", 0.08, 0.11), u("tube_radius", 0.06, 0.075)
+    dh = u("head_height", -0.08, 0.1)
+    bw, rise = u("handlebar_half_width", 0.22, 0.38), u("handlebar_rise", 0.1, 0.24)
+    tl, th = u("tank_length", 0.2, 0.32), u("tank_height", 0.09, 0.14)
+    sl, sh = u("saddle_length", 0.3, 0.5), u("saddle_height", 0.11, 0.16)
+    eh, ew = u("engine_height", 0.26, 0.38), u("engine_width", 0.24, 0.34)
+    nx = draw.pick("exhausts", (1, 2))
+    lr = u("headlight_radius", 0.07, 0.11)
+    dy = r - 0.34                                # everything above the axles moves with r
+    fa, ra = np.array([0, r, -wb]), np.array([0, r, wb])
+    head = np.array([0, 0.86 + dy + dh, -wb + 0.2])
+    hub = 0.06                                   # rim half width
+    fx = tr + fr + 0.01                          # fork legs clear of the tyre
+    tyres = _cat([_torus_x(a, r - tr, tr) for a in (fa, ra)])
+    rims = _cat([_cylinder(a - [hub, 0, 0], a + [hub, 0, 0], r - tr - 0.01) for a in (fa, ra)]
+                + [_cylinder(fa - [fx + fr, 0, 0], fa + [fx + fr, 0, 0], fr)])   # front axle
+    frame = _cat([
+        _capsule(ra, [0, 0.46 + dy, 0.15], fr),                   # swing arm
+        _capsule(head, [0, 0.36 + dy, -0.05], fr),                # down tube
+        _capsule(head, [0, 0.74 + dy, 0.3], fr),                  # top tube
+        _capsule(ra, [0, 0.72 + dy, 0.34], fr),                   # seat stay
+    ])
+    fork = _cat([_capsule(fa + [sx * fx, 0, 0], head + [sx * fx, 0.1, 0.03], fr)
+                 for sx in (-1, 1)]
+                + [_capsule(head + [-fx, 0.05, 0.015], head + [fx, 0.05, 0.015], fr)])  # clamp
+    bar_y, bar_z = head[1] + rise, head[2] + 0.02
+    handlebar = _cat([_capsule([-bw, bar_y, bar_z], [bw, bar_y, bar_z], fr)]
+                     + [_capsule(head + [sx * fx, 0.08, 0.03], [sx * fx, bar_y, bar_z], fr)
+                        for sx in (-1, 1)])                     # risers
+    tank = _ellipsoid([0, 0.8 + dy + 0.3 * th, -0.1], [0.15, th, tl])
+    engine = _box([-ew / 2, 0.3 + dy, -0.16], [ew / 2, 0.3 + dy + eh, 0.2])
+    saddle = _box([-0.13, 0.76 + dy, 0.14], [0.13, 0.76 + dy + sh, 0.14 + sl])
+    xs = (1,) if nx == 1 else (-1, 1)
+    exhaust = _cat([_capsule([sx * (ew / 2 + 0.03), 0.32 + dy, -0.02],
+                             [sx * (ew / 2 + 0.03), 0.44 + dy, wb + 0.1], fr) for sx in xs])
+    headlight = _ellipsoid(head + [0, 0.02, -0.04 - 0.7 * lr], [lr, lr, 0.07],
+                           subdivisions=2)
+    return {"tyres": tyres, "rims": rims, "frame": frame, "fork": fork,
+            "handlebar": handlebar, "tank": tank, "engine": engine, "saddle": saddle,
+            "exhaust": exhaust, "headlight": headlight}
+
+
+_MEMBER_BUILDERS = {"airplane": _airplane_member, "car": _car_member, "chair": _chair_member,
+                    "motorbike": _motorbike_member}
+#: Part groups only some members have (a chair's arms): part -> material.
+_OPTIONAL_PARTS = {"chair": {"arms": "wood"}}
+
+
+def category_member(category: str, *, seed: int = 0, index: int = 0) -> CategoryMember:
+    """Member `index` of procedural category `category` (deterministic in seed and index).
+
+    Geometry parameters are named and ranged in the docstrings of `_chair_member`,
+    `_airplane_member`, `_car_member` and `_motorbike_member`; every member also recolours
+    each of the four atlas tiles (`<tile>_hue_shift` [-0.5, 0.5) turns, `<tile>_saturation_
+    scale` and `<tile>_value_scale` [0.55, 1.0], see `COLOUR_RANGES`) and each untextured
+    material (`<material>_hue_shift` etc.; the chair's wood is drawn in absolute wood-tone
+    HSV, `wood_hue` / `wood_saturation` / `wood_value`, see `WOOD_HSV`). Drawn values are in
+    `.params`. Parts absent from a member (a chair without stretchers or arms, an airplane
+    without engines) are left out of `.shape.parts` and of its OBJ groups. The member is
+    centred and scaled to a largest extent of `NORMALISED_EXTENT`, like `toy_parts`.
+    """
+    if category not in _MEMBER_BUILDERS:
+        raise KeyError(f"unknown toy category {category!r}; known: {sorted(_MEMBER_BUILDERS)}")
+    base = _BY_CATEGORY[category]
+    draw = _Draw(np.random.default_rng([seed, zlib.crc32(category.encode()), index,
+                                        _CATEGORY_TAG]))
+    meshes = _MEMBER_BUILDERS[category](draw)
+    tiles, materials = _member_colours(draw, base)
+    order = {**base.parts, **_OPTIONAL_PARTS.get(category, {})}
+    present = {k: v for k, v in order.items() if k in meshes}
+    draw.params["parts"] = len(present)
+    allv = np.concatenate([meshes[k].vertices for k in present])
+    lo, hi = allv.min(0), allv.max(0)
+    centre, scale = (lo + hi) / 2, NORMALISED_EXTENT / float((hi - lo).max())
+    draw.params["scale"] = scale
+    parts = [ToyPart(k, mat, trimesh.Trimesh((meshes[k].vertices - centre) * scale,
+                                             meshes[k].faces, process=False))
+             for k, mat in present.items()]
+    used = set(present.values())
+    shape = ToyShape(category, base.synset, present,
+                     tuple(m for m in materials if m.name in used),
+                     open_parts=tuple(p for p in base.open_parts if p in present),
+                     inner_parts=tuple(p for p in base.inner_parts if p in present),
+                     outer_part=base.outer_part, description=f"{category} category member")
+    return CategoryMember(category, seed, index, draw.params, shape, tiles, parts)
+
+
+def _write_member(root: Path, member: CategoryMember) -> Path:
+    shape, tiles = member.shape, member.tiles
+    mats = {m.name: m for m in shape.materials}
+    uvs = [box_uv(np.asarray(p.mesh.vertices), np.asarray(p.mesh.faces),
+                  tiles[mats[p.material].tile] if mats[p.material].tile else None)
+           for p in member.parts]
+    allv = np.concatenate([p.mesh.vertices for p in member.parts])
+    diag = float(np.linalg.norm(allv.max(0) - allv.min(0)))
+    model = root / shape.synset / member.model_id
+    obj = model / "models" / "model_normalized.obj"
+    header = (f"tetrapipe toy category member {member.model_id} ({shape.synset}), "
+              f"seed {member.seed}")
+    _write_if_changed(obj, format_obj(member.parts, uvs, 1.0 / diag, header=header).encode())
+    _write_if_changed(obj.with_suffix(".mtl"), format_mtl(shape.materials).encode())
+    _write_if_changed(model / "images" / "texture0.png", _png_bytes(texture_atlas(tiles=tiles)))
+    return obj
+
+
+def make_category(root: str | Path, category: str, count: int, seed: int = 0) -> list[Path]:
+    """Write `count` members of a procedural category and their split CSV; returns mesh paths.
+
+    Layout as `make_toy_tree`: `root/<synset>/toy_<category>_<i>/models/model_normalized.obj`
+    (+ .mtl, + images/texture0.png, the member's own atlas) for i in range(count), found by
+    `pipeline.shapenet.discover`; `root/split.csv` (columns `SPLIT_COLUMNS`) lists exactly
+    these members, split train/val/test by `assign_splits` with `CATEGORY_SPLIT` (0.7 / 0.1 /
+    0.2: N = 400 gives 280 / 40 / 80) from a rng seeded by (seed, synset), in the rows'
+    sorted model-id order, as `make_split_csv` would for this tree alone. Deterministic in
+    (category, count, seed): a rerun rewrites nothing (atomic writes, identical files
+    skipped). Members from an earlier, larger count are left in place but not listed.
+    """
+    if category not in _MEMBER_BUILDERS:
+        raise KeyError(f"unknown toy category {category!r}; known: {sorted(_MEMBER_BUILDERS)}")
+    if int(count) < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    root = Path(root)
+    paths = [_write_member(root, category_member(category, seed=seed, index=i))
+             for i in range(int(count))]
+    synset = SYNSETS[category]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(SPLIT_COLUMNS)
+    w.writerows((i, synset, synset, m, sp)
+                for i, (m, sp) in enumerate(category_splits(category, count, seed).items(), 1))
+    _write_if_changed(root / "split.csv", buf.getvalue().encode())
+    return paths
+
+
+def category_splits(category: str, count: int, seed: int = 0) -> dict[str, str]:
+    """{model id: split} of `make_category(root, category, count, seed)`'s split CSV, in its
+    row order (sorted model ids); `CATEGORY_SPLIT` fractions (N = 400: 280 / 40 / 80)."""
+    models = sorted(f"toy_{category}_{i}" for i in range(int(count)))
+    rng = np.random.default_rng([seed, zlib.crc32(SYNSETS[category].encode())])
+    return dict(zip(models, assign_splits(len(models), rng, CATEGORY_SPLIT)))

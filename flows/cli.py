@@ -27,13 +27,42 @@ def _fail(exc) -> None:
 def toy(out: Path = typer.Argument(..., help="folder to write the toy ShapeNet-v2 tree into"),
         samples: bool = typer.Option(True, help="also copy pymeshlab's sample meshes"),
         bad: bool = typer.Option(False, help="add malformed entries (for failure handling)"),
-        seed: int = typer.Option(0, help="generator seed")):
-    """Write the bundled toy dataset (procedural ShapeNet-like shapes + pymeshlab samples)."""
-    from pipeline.toy import make_toy_tree
+        seed: int = typer.Option(0, help="generator seed"),
+        category: Optional[str] = typer.Option(None, help="write COUNT varied members of this "
+                                               "category (airplane | car | chair | motorbike) "
+                                               "and OUT/split.csv instead of the toy tree"),
+        count: Optional[int] = typer.Option(None, help="members to write with --category")):
+    """Write the bundled toy dataset (procedural ShapeNet-like shapes + pymeshlab samples).
 
-    paths = make_toy_tree(out, samples=samples, bad=bad, seed=seed)
+    With --category C --count N: N members of procedural category C, each with its own
+    proportions, part counts, thicknesses and colours, plus OUT/split.csv (train/val/test
+    70/10/20 %); prints the mesh paths and the CSV path, a summary on stderr."""
+    from pipeline.toy import SYNSETS, category_splits, make_category, make_toy_tree
+
+    if category is None:
+        if count is not None:
+            _err("error: --count needs --category")
+            raise typer.Exit(2)
+        paths = make_toy_tree(out, samples=samples, bad=bad, seed=seed)
+        for p in paths:
+            typer.echo(str(p))
+        return
+    if category not in SYNSETS:
+        _err(f"error: unknown category {category!r}; known: {', '.join(sorted(SYNSETS))}")
+        raise typer.Exit(2)
+    if count is None or count < 1:
+        _err(f"error: --count must be an integer >= 1 with --category (got {count})")
+        raise typer.Exit(2)
+    if bad:
+        _err("error: --bad applies to the classic toy tree only, not to --category")
+        raise typer.Exit(2)
+    paths = make_category(out, category, count, seed=seed)
     for p in paths:
         typer.echo(str(p))
+    typer.echo(str(Path(out) / "split.csv"))
+    splits = list(category_splits(category, count, seed).values())
+    _err(f"wrote {count} {category} members ({SYNSETS[category]}) and {Path(out) / 'split.csv'}: "
+         + ", ".join(f"{s} {splits.count(s)}" for s in ("train", "val", "test")))
 
 
 @app.command()

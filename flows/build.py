@@ -36,8 +36,9 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import (create_markdown_artifact, create_progress_artifact,
-                               create_table_artifact, update_progress_artifact)
+from prefect.artifacts import (create_link_artifact, create_markdown_artifact,
+                               create_progress_artifact, create_table_artifact,
+                               update_progress_artifact)
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
@@ -78,6 +79,17 @@ class BuildArgumentError(ValueError):
 
 class BuildInterrupted(BaseException):
     """The build was stopped by SIGTERM (the CLI exits EXIT_TERMINATED)."""
+
+
+def _deployment_run() -> bool:
+    """True inside a flow run of a deployment (PREFECT__RUNTIME__DEPLOYMENT__ID mocks it,
+    as for prefect.runtime.deployment)."""
+    if os.environ.get("PREFECT__RUNTIME__DEPLOYMENT__ID"):
+        return True
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    return bool(ctx is not None and ctx.flow_run is not None and ctx.flow_run.deployment_id)
 
 
 def default_task_timeout(preset: str, resolution: int | None = None) -> float:
@@ -284,6 +296,12 @@ _POOLS: dict[str, WorkerPool] = {}      # pool id -> a running build's worker po
 _INTERRUPTED = threading.Event()
 
 
+def _set_interrupted(on: bool = True) -> None:
+    """Set or clear _INTERRUPTED. The flow calls this instead of naming the Event: Prefect
+    pickles the flow function by value for the dask runner, and an Event does not pickle."""
+    _INTERRUPTED.set() if on else _INTERRUPTED.clear()
+
+
 def _record_cache_key(context, inputs: dict) -> str | None:
     """Prefect cache key: a hash of the record key when the record is done and its metrics
     are current, else None (a record to re-score must reach the task body)."""
@@ -465,6 +483,9 @@ def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) 
              f"(of which re-scored, no refit: {summary['rescored']}), "
              f"failed {summary['failed_now']}, in {summary['seconds']:.1f} s",
              f"- report: {md_code(report)}", ""]
+    from flows.report import synset_table_markdown
+
+    lines += ["## Per synset", "", synset_table_markdown(states), ""]
     failed = [st for st in states if st.status == "failed"]
     if failed:
         lines += ["| failed shape | reason | message |", "|---|---|---|"]
@@ -644,6 +665,8 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                    description=f"per-shape metrics of {out}")
     safe_artifact(create_markdown_artifact, _summary_markdown(summary, states, out / REPORT_NAME),
                    key="build-summary", description=f"build summary of {out}")
+    safe_artifact(create_link_artifact, link=(out / REPORT_NAME).resolve().as_uri(),
+                  link_text=REPORT_NAME, key="build-report", description=f"dataset report of {out}")
     mf.write_build_info(out, {**info, "state": "finished", "finished_at": mf.now_iso(),
                               "summary": summary})
     _emit({"event": "end", "total": len(records), "completed": len(progress.outcomes),
@@ -683,12 +706,11 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     (0 all done, 3 otherwise), "stopped_early", "report", "manifest", "flow_run_id", ...}.
     Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
     """
-    from prefect.runtime import deployment as _deployment
 
     log = get_run_logger()
     t0 = time.perf_counter()
-    _INTERRUPTED.clear()
-    deployed = bool(_deployment.id)        # a run of a deployment: dask_address allow-listed
+    _set_interrupted(False)
+    deployed = _deployment_run()           # a run of a deployment: dask_address allow-listed
     overrides, gate = validate_build_args(source, out, resolution, preset, split_csv, split,
                                           limit, workers, runner, dask_address, quality, seed,
                                           task_timeout=task_timeout,
@@ -744,7 +766,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                                 config_hash=config_hash, grid_hash=grid_hash, to_fit=to_fit,
                                 timeout=task_timeout, memory_limit_mb=worker_memory_mb)
         except BaseException:       # SIGTERM (Prefect's TerminationSignal, BuildInterrupted)
-            _INTERRUPTED.set()
+            _set_interrupted()
             try:
                 mf.write_build_info(out_p, {**info, "state": "interrupted",
                                             "finished_at": mf.now_iso()})

@@ -409,11 +409,12 @@ def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: s
 
 
 # ------------------------------------------------------------------------- the flow
-def _discover(source, synsets, split_csv, split, limit):
+def _discover(source, synsets, split_csv, split, limit, follow_symlinks=False):
     from pipeline.shapenet import discover
 
     try:
-        return discover(source, synsets=synsets, split_csv=split_csv, split=split, limit=limit)
+        return discover(source, synsets=synsets, split_csv=split_csv, split=split, limit=limit,
+                        follow_symlinks=follow_symlinks)
     except (OSError, ValueError) as exc:
         raise BuildArgumentError(f"cannot discover shapes in {source}: {exc}") from None
 
@@ -546,10 +547,15 @@ def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv
 
 
 class _Progress:
-    """Counts outcomes; feeds the progress artifact, the listeners and the flow log."""
+    """Counts outcomes; feeds the progress artifact, the listeners and the flow log.
+
+    Holds counts only, no list of outcomes (the records on disk are the results), so the
+    flow's memory stays flat in the number of shapes; the progress artifact is updated at
+    most once per percent or every 10 s, not once per shape (50,000 API calls)."""
 
     def __init__(self, total: int, out: Path):
-        self.total, self.outcomes = total, []
+        self.total, self.completed = total, 0
+        self._shown, self._shown_at = -1.0, 0.0
         self.counts = {"fitted": 0, "skipped": 0, "failed": 0, "rescored": 0}
         self.artifact = safe_artifact(create_progress_artifact, progress=0.0,
                                        key="build-progress",
@@ -560,7 +566,7 @@ class _Progress:
         log = get_run_logger()
         self.counts[o["status"]] = self.counts.get(o["status"], 0) + 1
         self.counts["rescored"] += bool(o.get("rescored"))
-        self.outcomes.append(o)
+        self.completed += 1
         name = f"{o['synset']}/{o['model_id']}"
         if o["status"] == "failed":
             first = (o.get("message") or "").splitlines()[0] if o.get("message") else ""
@@ -575,10 +581,13 @@ class _Progress:
         elif o.get("rescore_error"):
             log.warning(f"{name}: done, but re-scoring its older metrics failed (kept as they "
                         f"were): {o['rescore_error']}")
-        if self.artifact is not None:
-            safe_artifact(update_progress_artifact, self.artifact,
-                           progress=100.0 * len(self.outcomes) / max(self.total, 1))
-        _emit({"event": "shape", "total": self.total, "completed": len(self.outcomes),
+        pct = 100.0 * self.completed / max(self.total, 1)
+        now = time.monotonic()
+        if self.artifact is not None and (pct - self._shown >= 1.0 or now - self._shown_at >= 10.0
+                                          or self.completed == self.total):
+            safe_artifact(update_progress_artifact, self.artifact, progress=pct)
+            self._shown, self._shown_at = pct, now
+        _emit({"event": "shape", "total": self.total, "completed": self.completed,
                "outcome": o, "counts": dict(self.counts)})
 
 
@@ -669,7 +678,7 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                   link_text=REPORT_NAME, key="build-report", description=f"dataset report of {out}")
     mf.write_build_info(out, {**info, "state": "finished", "finished_at": mf.now_iso(),
                               "summary": summary})
-    _emit({"event": "end", "total": len(records), "completed": len(progress.outcomes),
+    _emit({"event": "end", "total": len(records), "completed": progress.completed,
            "counts": dict(progress.counts), "summary": summary})
     return summary
 
@@ -683,7 +692,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                   quality: list[str] | None = None, seed: int | None = None,
                   task_timeout: float | None = None,
                   worker_memory_mb: int | None = None, grid: str | None = None,
-                  boundary: str = "cube", verify: bool = False) -> dict:
+                  boundary: str = "cube", verify: bool = False,
+                  follow_symlinks: bool = False) -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
     Parameters carry the CLI options' names. quality: thresholds "metric>=value" /
@@ -699,7 +709,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     boundary: the generated grid's, "cube" or "quartet" (see validate_build_args); verify:
     re-hash every source file and re-validate every record in full, ignoring the stat cache
     (OUT/.statcache.json, pipeline.statcache; by default a file whose size, mtime, ctime
-    and inode are unchanged is not read again).
+    and inode are unchanged is not read again); follow_symlinks: read through symlinks that
+    lead outside SOURCE (default: such shapes fail with reason outside_source).
     The summary: {"done", "failed", "stale", "pending", "low_quality" (status counts over
     the discovered shapes), "fitted", "skipped", "rescored" (of the skipped, the done
     records re-scored for newer metrics), "failed_now" (this run), "exit_code"
@@ -741,8 +752,9 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
         else:
             grid = grid_for(cfg.resolution, boundary=boundary)
         config_hash, grid_hash, nv = cfg.hash(), grid.hash, int(len(grid.vertices))
-        records = _discover(source, synsets, split_csv, split, limit)
+        records = _discover(source, synsets, split_csv, split, limit, follow_symlinks)
         info = {"source": source, "out": str(out_p), "synsets": synsets,
+                "follow_symlinks": follow_symlinks,
                 "split_csv": str(Path(split_csv).resolve()) if split_csv else None,
                 "split": split, "limit": limit, "preset": preset, "overrides": overrides,
                 "resolution": cfg.resolution, "config": cfg.to_dict(), "config_hash": config_hash,
@@ -776,7 +788,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
             raise
         if stopped:
             log.warning(f"--fail-fast: stopped after the first failure; "
-                        f"{len(jobs) - len(progress.outcomes)} shapes not attempted")
+                        f"{len(jobs) - progress.completed} shapes not attempted")
         summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0)
         scache.prune_missing()
         log.info(f"source and record checks: {scache.hits} from the stat cache, "
@@ -871,7 +883,8 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   split=None, limit=None, workers=1, runner="process", dask_address=None,
                   fail_fast=False, retry_failed=False, quality=None, seed=None,
                   progress=True, as_json=False, echo=print, err=None, task_timeout=None,
-                  worker_memory_mb=None, grid=None, boundary="cube", verify=False) -> int:
+                  worker_memory_mb=None, grid=None, boundary="cube", verify=False,
+                  follow_symlinks=False) -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
 
     Returns the exit status: 0 all shapes done, 3 some failed (the rest done), 2 bad
@@ -891,7 +904,7 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   quality=list(quality) if quality else None, seed=seed,
                   task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
                   grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
-                  verify=verify)
+                  verify=verify, follow_symlinks=follow_symlinks)
     try:
         validate_build_args(params["source"], params["out"], resolution, preset,
                             params["split_csv"], split, limit, workers, runner, dask_address,

@@ -71,6 +71,7 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
              split_csv: Optional[Path] = typer.Option(None, help="ShapeNet split CSV"),
              split: Optional[str] = typer.Option(None, help="train / val / test"),
              limit: Optional[int] = typer.Option(None, help="at most N shapes"),
+             follow_symlinks: bool = typer.Option(False, "--follow-symlinks", help="read through symlinks that lead outside ROOT (default: such shapes fail with outside_source)"),
              as_json: bool = typer.Option(False, "--json", help="JSON lines on stdout")):
     """List the shapes a build would process."""
     import csv
@@ -84,7 +85,8 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
         _err(f"error: split CSV {split_csv}: not found or not a file")
         raise typer.Exit(2)
     try:
-        recs = _discover(root, synsets=synsets, split_csv=split_csv, split=split, limit=limit)
+        recs = _discover(root, synsets=synsets, split_csv=split_csv, split=split, limit=limit,
+                         follow_symlinks=follow_symlinks)
     except (OSError, ValueError, csv.Error) as exc:   # a bad split CSV, an unreadable tree
         msg = str(exc)
         if isinstance(exc, OSError):
@@ -235,6 +237,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
           grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid; R and vertex order are the file's (needed to export for TetraDiffusion)"),
           boundary: str = typer.Option("cube", help="generated grid's boundary: cube (covers [-1,1]^3) | quartet (Quartet's cube: TetraDiffusion's vertex set, see export --td-grid)"),
           verify: bool = typer.Option(False, "--verify", help="re-hash every source file and re-validate every record (ignore the stat cache)"),
+          follow_symlinks: bool = typer.Option(False, "--follow-symlinks", help="read through symlinks that lead outside SOURCE (default: such shapes fail with outside_source)"),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
           as_json: bool = typer.Option(False, "--json", help="print the build summary as JSON on stdout")):
     """Build (or resume) a dataset: the Prefect flow build-dataset. Exit 0 all done, 3 some failed, 2 bad arguments, 143 stopped by SIGTERM."""
@@ -246,7 +249,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
                          quality=quality, seed=seed, progress=progress, as_json=as_json,
                          echo=typer.echo, err=_err, task_timeout=task_timeout,
                          worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary,
-                         verify=verify)
+                         verify=verify, follow_symlinks=follow_symlinks)
     raise typer.Exit(code)
 
 

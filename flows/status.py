@@ -42,6 +42,7 @@ def _build_status(out: Path, source: str | Path | None) -> dict:
     gate = mf.QualityGate.from_dict(info.get("quality"))
     try:
         records = discover(src, synsets=info.get("synsets"), split_csv=info.get("split_csv"),
+                           follow_symlinks=bool(info.get("follow_symlinks")),
                            split=info.get("split"), limit=info.get("limit"))
     except (OSError, ValueError) as exc:
         raise StatusError(f"cannot discover shapes in {src}: {exc}") from None

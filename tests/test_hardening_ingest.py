@@ -502,3 +502,31 @@ def test_manifest_hash_file_never_blocks_on_a_fifo(tmp_path):
     assert result["fp"] is None
     with pytest.raises(OSError):
         mf.hash_file(fifo)
+
+
+def test_cli_follow_symlinks_flag_reaches_discovery(tmp_path):
+    # a synset folder linked from outside SOURCE: refused (no path) unless --follow-symlinks
+    import json as _json
+
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from pipeline.toy import make_toy_tree
+
+    elsewhere = tmp_path / "elsewhere"
+    make_toy_tree(elsewhere, samples=False)
+    src = tmp_path / "src"
+    src.mkdir()
+    synset = sorted(p for p in elsewhere.iterdir() if p.is_dir())[0]
+    (src / synset.name).symlink_to(synset, target_is_directory=True)
+    runner = CliRunner()
+
+    def listed(*extra):
+        res = runner.invoke(app, ["discover", str(src), "--json", *extra])
+        assert res.exit_code == 0, res.output
+        return [_json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
+
+    refused = listed()
+    assert refused and all(r["path"] is None for r in refused)
+    followed = listed("--follow-symlinks")
+    assert followed and all(r["path"] for r in followed)

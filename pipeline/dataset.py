@@ -111,7 +111,7 @@ def select_records(out: str | Path, include_low_quality: bool = False,
         if e.get("status") != "done":
             continue
         folder = mf.record_folder(out, e["synset"], e["model_id"])
-        if store.validate_record(folder, key=e.get("record_key")):
+        if store.validate_record(folder, key=e.get("record_key"), cache=mf.active_stat_cache()):
             continue     # changed since the manifest was written: not a done record any more
         metrics = json.loads((folder / store.META_NAME).read_text()).get("metrics", {})
         is_low = bool(gate.issues(metrics))
@@ -222,7 +222,8 @@ def consolidate(out: str | Path, include_low_quality: bool = False,
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
     shard_size = int(shard_size)
     out = Path(out)
-    chosen, low = select_records(out, include_low_quality, gate)
+    with mf.stat_cache(out):     # records checked in full before and unchanged are trusted
+        chosen, low = select_records(out, include_low_quality, gate)
     if not chosen:
         raise ValueError(f"{out}: no done records to consolidate"
                          + (f" ({len(low)} low quality left out)" if low else ""))

@@ -72,6 +72,11 @@ _HASH_MEMO: dict[tuple, str] = {}
 _ACTIVE_CACHE: StatCache | None = None
 
 
+def active_stat_cache() -> StatCache | None:
+    """The stat cache `stat_cache` made active in this process, if any."""
+    return _ACTIVE_CACHE
+
+
 @contextlib.contextmanager
 def stat_cache(out: str | Path, verify: bool = False) -> Iterator[StatCache]:
     """Use OUT/.statcache.json (pipeline.statcache) for every source hash and record check in

@@ -32,10 +32,11 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 from typing import Callable, Iterator
 
-from prefect import flow, get_run_logger, task
+from prefect import Flow, get_run_logger, task
 from prefect.artifacts import (create_link_artifact, create_markdown_artifact,
                                create_progress_artifact, create_table_artifact,
                                update_progress_artifact)
@@ -65,6 +66,17 @@ TASK_TIMEOUTS = {"oracle": 600.0, "smoke": 900.0, "toy": 3600.0, "fast": 3 * 360
                  "paper": 72 * 3600.0}
 #: exit status of a build stopped by SIGTERM (128 + 15)
 EXIT_TERMINATED = 143
+#: exit status of a build that ended Partial: some shapes failed, at most max_failed of them
+EXIT_PARTIAL = 3
+#: exit status of a build that ended Failed: more than max_failed of the shapes failed, or
+#: none is done
+EXIT_FAILED = 4
+#: name of the final flow-run state (type COMPLETED) of a build with failed shapes; its
+#: event, `prefect.flow-run.Partial`, is what an automation matches
+PARTIAL_STATE = "Partial"
+#: the failure reason of a model folder without its mesh: such shapes are `skipped_no_mesh`
+#: in the summary, not failed (they count towards neither failed nor max_failed)
+NO_MESH_REASON = "missing_mesh"
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
 WORKER_PRELOAD = ("flows.tasks", "fitting.fit", "fitting.record")
@@ -79,6 +91,67 @@ class BuildArgumentError(ValueError):
 
 class BuildInterrupted(BaseException):
     """The build was stopped by SIGTERM (the CLI exits EXIT_TERMINATED)."""
+
+
+def check_max_failed(max_failed) -> float:
+    """max_failed as a float fraction in [0, 1] (BuildArgumentError otherwise)."""
+    try:
+        v = float(max_failed)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if isinstance(max_failed, bool) or not 0.0 <= v <= 1.0:
+        raise BuildArgumentError(f"max_failed must be a fraction in [0, 1] of the shapes, "
+                                 f"got {max_failed!r}")
+    return v
+
+
+def build_verdict(done: int, failed: int, counted: int, max_failed: float) -> tuple[str, int, str]:
+    """(final state name, exit status, why) of a build with `done` and `failed` shapes among
+    `counted` (the discovered shapes less those skipped for having no mesh):
+    Completed / 0 when all are done (low quality included); Failed / EXIT_FAILED when none is
+    done or failed / counted > max_failed; Partial / EXIT_PARTIAL otherwise."""
+    if counted > 0 and done == counted:
+        return "Completed", 0, f"all {counted} shapes done"
+    frac = failed / counted if counted else 0.0
+    if done == 0:
+        return "Failed", EXIT_FAILED, (f"no shape is done ({failed} of {counted} failed)"
+                                       if counted else "no shape to build")
+    if frac > max_failed:
+        return "Failed", EXIT_FAILED, (f"{failed} of {counted} shapes failed ({frac:.1%}), "
+                                       f"above max_failed {max_failed:.1%}")
+    rest = counted - done - failed
+    return PARTIAL_STATE, EXIT_PARTIAL, (f"{done} of {counted} shapes done, {failed} failed "
+                                         f"({frac:.1%}, at most max_failed {max_failed:.1%})"
+                                         + (f", {rest} not attempted or stale" if rest else ""))
+
+
+def _final_state(summary: dict):
+    """The flow run's final state for a summary: Completed, Completed named Partial, or
+    Failed, each with the summary as its data (the result) and a one-line message."""
+    from prefect.states import Completed, Failed
+
+    msg = summary["state_message"]
+    if summary["state"] == "Failed":
+        return Failed(message=msg, data=summary)
+    return Completed(name=summary["state"], message=msg, data=summary)
+
+
+class _SummaryFlow(Flow):
+    """The build-dataset flow. Its run ends Completed, Partial (type COMPLETED) or Failed
+    (build_verdict); called as a plain function it returns the build summary in all three
+    cases (a Failed build's summary too, with exit_code EXIT_FAILED), and raises what the
+    flow raised (BuildArgumentError, BuildLocked, BuildInterrupted). `return_state=True`
+    returns the Prefect state (its .result() is the summary)."""
+
+    def __call__(self, *args, return_state: bool = False, wait_for=None, **kwargs):
+        state = super().__call__(*args, return_state=True, wait_for=wait_for, **kwargs)
+        if return_state:
+            return state
+        if state.is_failed():
+            value = state.result(raise_on_failure=False)
+            if isinstance(value, dict) and "exit_code" in value:
+                return value
+        return state.result()
 
 
 def _deployment_run() -> bool:
@@ -478,8 +551,11 @@ def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) 
              f"- source: {md_code(summary['source'])}", f"- config: preset {md_code(summary['preset'])}, "
              f"hash `{summary['config_hash']}`, grid R={summary['resolution']} `{summary['grid_hash'][:12]}`",
              f"- shapes: {summary['shapes']} (done {summary['done']}, of which low quality "
-             f"{summary['low_quality']}; failed {summary['failed']}; stale {summary['stale']}; "
+             f"{summary['low_quality']}; failed {summary['failed']}; skipped (no mesh) "
+             f"{summary.get('skipped_no_mesh', 0)}; stale {summary['stale']}; "
              f"pending {summary['pending']})",
+             f"- final state: **{summary.get('state', '?')}** (exit {summary['exit_code']}): "
+             f"{md_escape(summary.get('state_message', ''))}",
              f"- this run: fitted {summary['fitted']}, skipped (already done) {summary['skipped']} "
              f"(of which re-scored, no refit: {summary['rescored']}), "
              f"failed {summary['failed_now']}, in {summary['seconds']:.1f} s",
@@ -644,9 +720,10 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
 
 
 def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Progress,
-            stopped: bool, seconds: float) -> dict:
+            stopped: bool, seconds: float, max_failed: float = 1.0) -> dict:
     """Classify every shape from the folder, rebuild the manifest, write the report,
-    the artifacts and build.json; returns the summary."""
+    the artifacts and build.json; returns the summary, whose "state" / "exit_code" are
+    build_verdict's (a model folder without its mesh is skipped_no_mesh, not failed)."""
     config_hash, grid_hash, nv = info["config_hash"], info["grid_hash"], info["num_vertices"]
     states = [mf.classify(out, r.synset, r.model_id, r.path, config_hash=config_hash,
                           grid_hash=grid_hash, num_vertices=nv, gate=gate, split=r.split)
@@ -658,6 +735,10 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
     from prefect.runtime import flow_run
 
     summary = {k: doc[k] for k in ("done", "failed", "stale", "pending", "low_quality")}
+    no_mesh = sum(st.status == "failed" and st.reason == NO_MESH_REASON for st in states)
+    summary["failed"] -= no_mesh
+    counted = len(records) - no_mesh
+    state, exit_code, why = build_verdict(summary["done"], summary["failed"], counted, max_failed)
     summary.update(shapes=len(records), fitted=progress.counts["fitted"],
                    skipped=progress.counts["skipped"], rescored=progress.counts["rescored"],
                    failed_now=progress.counts["failed"],
@@ -665,7 +746,10 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                    resolution=info["resolution"], config_hash=config_hash, grid_hash=grid_hash,
                    stopped_early=stopped, report=str(out / REPORT_NAME),
                    manifest=str(out / mf.MANIFEST_NAME),
-                   exit_code=0 if doc["done"] == len(records) else 3,
+                   skipped_no_mesh=no_mesh, max_failed=max_failed,
+                   failed_fraction=summary["failed"] / counted if counted else 0.0,
+                   state=state, exit_code=exit_code,
+                   state_message=why + (f"; {no_mesh} skipped (no mesh)" if no_mesh else ""),
                    flow_run_id=str(flow_run.id) if flow_run.id else None)
     from flows.report import write_report
 
@@ -683,7 +767,7 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
     return summary
 
 
-@flow(name=FLOW_NAME, log_prints=True)
+@partial(_SummaryFlow, name=FLOW_NAME, log_prints=True)
 def build_dataset(source: str, out: str, resolution: int | None = None, preset: str = "toy",
                   synsets: list[str] | None = None, split_csv: str | None = None,
                   split: str | None = None, limit: int | None = None, workers: int = 1,
@@ -693,7 +777,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                   task_timeout: float | None = None,
                   worker_memory_mb: int | None = None, grid: str | None = None,
                   boundary: str = "cube", verify: bool = False,
-                  follow_symlinks: bool = False) -> dict:
+                  follow_symlinks: bool = False, max_failed: float = 1.0) -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
     Parameters carry the CLI options' names. quality: thresholds "metric>=value" /
@@ -710,11 +794,20 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     re-hash every source file and re-validate every record in full, ignoring the stat cache
     (OUT/.statcache.json, pipeline.statcache; by default a file whose size, mtime, ctime
     and inode are unchanged is not read again); follow_symlinks: read through symlinks that
-    lead outside SOURCE (default: such shapes fail with reason outside_source).
-    The summary: {"done", "failed", "stale", "pending", "low_quality" (status counts over
-    the discovered shapes), "fitted", "skipped", "rescored" (of the skipped, the done
-    records re-scored for newer metrics), "failed_now" (this run), "exit_code"
-    (0 all done, 3 otherwise), "stopped_early", "report", "manifest", "flow_run_id", ...}.
+    lead outside SOURCE (default: such shapes fail with reason outside_source); max_failed:
+    the largest fraction of failed shapes (of those with a mesh) that still ends Partial.
+    The flow run's final state (build_verdict): Completed when every shape is done (low
+    quality included); Completed named "Partial" (event prefect.flow-run.Partial) when some
+    failed, at most max_failed of them; Failed when more failed, or none is done. A model
+    folder without its mesh (reason missing_mesh) is skipped: "skipped_no_mesh", not failed.
+    Called as a function it returns the summary whatever the state (return_state=True: the
+    state, whose result is the summary).
+    The summary: {"done", "failed" (missing_mesh excluded), "stale", "pending",
+    "low_quality" (status counts over the discovered shapes), "skipped_no_mesh", "fitted",
+    "skipped", "rescored" (of the skipped, the done records re-scored for newer metrics),
+    "failed_now" (this run), "state" (Completed | Partial | Failed), "state_message",
+    "exit_code" (0 Completed, EXIT_PARTIAL 3, EXIT_FAILED 4), "max_failed",
+    "failed_fraction", "stopped_early", "report", "manifest", "flow_run_id", ...}.
     Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
     """
 
@@ -727,6 +820,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                                           task_timeout=task_timeout,
                                           worker_memory_mb=worker_memory_mb, deployed=deployed,
                                           grid=grid, boundary=boundary)
+    max_failed = check_max_failed(max_failed)
     grid_file = grid
     if task_timeout is None:
         task_timeout = default_task_timeout(preset, overrides.get("resolution"))
@@ -789,7 +883,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
         if stopped:
             log.warning(f"--fail-fast: stopped after the first failure; "
                         f"{len(jobs) - progress.completed} shapes not attempted")
-        summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0)
+        summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0,
+                          max_failed=max_failed)
         scache.prune_missing()
         log.info(f"source and record checks: {scache.hits} from the stat cache, "
                  f"{scache.misses} hashed" + (" (--verify)" if verify else ""))
@@ -797,7 +892,9 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                  f"failed {summary['failed']}; fitted {summary['fitted']}, skipped "
                  f"{summary['skipped']} (re-scored {summary['rescored']}) in "
                  f"{summary['seconds']:.1f} s; report {summary['report']}")
-        return summary
+        (log.info if summary["state"] == "Completed" else log.warning)(
+            f"final state {summary['state']}: {summary['state_message']}")
+        return _final_state(summary)
 
 
 # ------------------------------------------------------------------------- CLI driver
@@ -884,11 +981,14 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   fail_fast=False, retry_failed=False, quality=None, seed=None,
                   progress=True, as_json=False, echo=print, err=None, task_timeout=None,
                   worker_memory_mb=None, grid=None, boundary="cube", verify=False,
-                  follow_symlinks=False) -> int:
+                  follow_symlinks=False, max_failed=1.0) -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
 
-    Returns the exit status: 0 all shapes done, 3 some failed (the rest done), 2 bad
-    arguments or OUT locked by another build, EXIT_TERMINATED (143) stopped by SIGTERM
+    Returns the exit status, agreeing with the flow run's final state (build_verdict):
+    0 all shapes done (state Completed; low quality included, model folders without a mesh
+    skipped), EXIT_PARTIAL 3 some failed, at most max_failed of them (state Partial, type
+    COMPLETED), EXIT_FAILED 4 more than max_failed failed or none is done (state Failed),
+    2 bad arguments or OUT locked by another build, EXIT_TERMINATED 143 stopped by SIGTERM
     (shapes in flight are not done; a rerun resumes them).
     """
     import json as _json
@@ -904,8 +1004,9 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   quality=list(quality) if quality else None, seed=seed,
                   task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
                   grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
-                  verify=verify, follow_symlinks=follow_symlinks)
+                  verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed)
     try:
+        check_max_failed(max_failed)
         validate_build_args(params["source"], params["out"], resolution, preset,
                             params["split_csv"], split, limit, workers, runner, dask_address,
                             params["quality"], seed, task_timeout=task_timeout,
@@ -933,9 +1034,13 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
     if as_json:
         echo(_json.dumps(summary, indent=2, sort_keys=True))
     err(f"{summary['done']}/{summary['shapes']} shapes done (low quality {summary['low_quality']}), "
-        f"{summary['failed']} failed; fitted {summary['fitted']}, skipped {summary['skipped']} "
+        f"{summary['failed']} failed"
+        + (f", {summary['skipped_no_mesh']} skipped (no mesh)" if summary.get("skipped_no_mesh")
+           else "")
+        + f"; fitted {summary['fitted']}, skipped {summary['skipped']} "
         + (f"(re-scored {summary['rescored']}) " if summary.get("rescored") else "")
         + f"in {summary['seconds']:.1f} s")
+    err(f"state {summary['state']} (exit {summary['exit_code']}): {summary['state_message']}")
     err(f"report: {summary['report']}")
     return int(summary["exit_code"])
 

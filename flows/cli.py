@@ -9,7 +9,53 @@ from typing import Optional
 import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  context_settings={"help_option_names": ["-h", "--help"]},
                   help="tetrapipe: meshes -> A15 tetrahedral-grid datasets (TetraDiffusion).")
+
+
+def _hide_flag_types() -> None:
+    """Show an on/off flag without a value type: typer >= 0.2x puts its type after every
+    option in the rich help, so a flag read `--json <bool>` as though it took a value (and
+    `--help <bool>`). Flags (and only flags: a counter keeps its type) get no type column,
+    for every command of this CLI."""
+    from typer.core import TyperOption
+
+    if getattr(TyperOption.display_type_rich, "_tetrapipe_flags", False):
+        return
+    shown = TyperOption.display_type_rich
+
+    def display_type_rich(self, ctx):
+        if self.is_flag and not self.count:
+            return None
+        return shown(self, ctx)
+
+    display_type_rich._tetrapipe_flags = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+_hide_flag_types()
+
+
+def package_version() -> str:
+    """The installed tetrapipe distribution's version ("unknown" when not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tetrapipe")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"tetrapipe {package_version()}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                       help="print the version and exit")) -> None:
+    pass
 
 
 def _err(msg: str) -> None:
@@ -239,8 +285,16 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
           verify: bool = typer.Option(False, "--verify", help="re-hash every source file and re-validate every record (ignore the stat cache)"),
           follow_symlinks: bool = typer.Option(False, "--follow-symlinks", help="read through symlinks that lead outside SOURCE (default: such shapes fail with outside_source)"),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
+          max_failed: float = typer.Option(1.0, "--max-failed", min=0.0, max=1.0, metavar="FRACTION", help="above this fraction of failed shapes (of those with a mesh) the run is Failed and the exit status 4 (default 1.0: only a build with no shape done is Failed)"),
           as_json: bool = typer.Option(False, "--json", help="print the build summary as JSON on stdout")):
-    """Build (or resume) a dataset: the Prefect flow build-dataset. Exit 0 all done, 3 some failed, 2 bad arguments, 143 stopped by SIGTERM."""
+    """Build (or resume) a dataset: the Prefect flow build-dataset.
+
+    Exit status (the flow run's final state agrees): 0 all shapes done, low quality included
+    (Completed); 3 some failed, at most --max-failed of them (Partial, a COMPLETED-type
+    state: event prefect.flow-run.Partial); 4 more than --max-failed failed, or no shape is
+    done (Failed); 2 bad arguments or OUT locked by another build; 143 stopped by SIGTERM.
+    Model folders without a mesh are skipped (skipped_no_mesh), not failed.
+    """
     from flows.build import run_build_cli
 
     code = run_build_cli(source=source, out=out, resolution=resolution, preset=preset, synsets=synsets,
@@ -249,7 +303,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
                          quality=quality, seed=seed, progress=progress, as_json=as_json,
                          echo=typer.echo, err=_err, task_timeout=task_timeout,
                          worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary,
-                         verify=verify, follow_symlinks=follow_symlinks)
+                         verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed)
     raise typer.Exit(code)
 
 

@@ -31,7 +31,7 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
     another train_minutes, up to the preset's steps). Returns the build's exit status (3: the
     malformed entries failed, as they should; the rest is done), or 2 on bad arguments.
     """
-    from flows.build import run_build_cli
+    from flows.build import EXIT_FAILED, run_build_cli
     from flows.status import build_status, format_status
 
     if train and (samples < 1 or sample_steps < 1 or train_minutes <= 0):
@@ -43,7 +43,7 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
     make_toy_tree(src, samples=True, bad=True)
     t0 = time.perf_counter()
     code = run_build_cli(source=src, out=dataset, preset=preset, workers=workers, echo=echo, err=err)
-    if code == 2:
+    if code in (2, EXIT_FAILED):       # bad arguments, or no shape done: nothing to train on
         return code
     echo(format_status(build_status(dataset, src)))
     echo(f"demo: build exit status {code} in {time.perf_counter() - t0:.0f} s "

@@ -96,7 +96,7 @@ class DeployResult:
 # ----------------------------------------------------------------------------- parameters
 _BUILD_KEYS = ("source", "out", "resolution", "preset", "synsets", "split_csv", "split",
                "limit", "workers", "runner", "dask_address", "fail_fast", "retry_failed",
-               "quality", "seed", "grid", "task_timeout", "worker_memory_mb")
+               "quality", "seed", "grid", "task_timeout", "worker_memory_mb", "max_failed")
 _PATH_KEYS = ("source", "out", "split_csv", "grid")
 
 
@@ -149,6 +149,13 @@ def build_defaults(cron: str | None = None, dask_allow: str | None = None, **par
     for k in ("task_timeout", "worker_memory_mb"):
         if k in p and not p[k] >= 0:
             raise DeployError(f"{k} must be >= 0 (0: no limit), got {p[k]}")
+    if "max_failed" in p:       # the fraction of failed shapes above which a run is Failed
+        from flows.build import check_max_failed
+
+        try:
+            p["max_failed"] = check_max_failed(p["max_failed"])
+        except BuildArgumentError as exc:
+            raise DeployError(str(exc)) from None
     try:
         check_dask_address(p.get("dask_address"), deployed=True, allow=dask_allow)
     except BuildArgumentError as exc:

@@ -346,7 +346,7 @@ _LISTENERS: list[Callable[[dict], None]] = []
 
 @contextmanager
 def progress_listener(fn: Callable[[dict], None]) -> Iterator[None]:
-    """Call fn(event) as the build goes: {"event": "start"|"shape"|"end", "total",
+    """Call fn(event) as the build goes: {"event": "start"|"shape"|"done"|"end", "total",
     "completed", "outcome" (per shape), "counts"}. The CLI's progress bar uses it."""
     _LISTENERS.append(fn)
     try:
@@ -594,17 +594,22 @@ def _failure_outcome(job: dict, reason: str, message: str, transient: bool = Fal
 
 
 def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv: int,
-               retry_failed: bool) -> tuple[list[dict], list[dict], int]:
+               retry_failed: bool) -> tuple[list[dict], list[dict], int, int]:
     """(jobs to run, outcomes of shapes whose deterministic failure for the same inputs is
     on record: not retried unless retry_failed, how many of the jobs to run need a worker:
-    a fit, or a re-score of a done record with older metrics)."""
-    todo, known, to_fit = [], [], 0
+    a fit, or a re-score of a done record with older metrics, how many shapes are done and
+    current). Done shapes with current metrics get no task run at all: a task run costs
+    ~20-50 ms of Prefect bookkeeping even when its cache answers, 20+ minutes for a no-op
+    rerun of 50,000 shapes; they are counted as skipped."""
+    todo, known, to_fit, done = [], [], 0, 0
     for job in jobs:
         folder = mf.record_folder(out, job["synset"], job["model_id"])
         if mf.is_done(folder, job["path"], config_hash, grid_hash, nv) is not None:
-            # memoised: the task's own check (cache key, then body) costs nothing more
-            todo.append(job)
-            to_fit += needs_rescore_at(folder)
+            if needs_rescore_at(folder):      # re-scored in a worker (still "skipped")
+                todo.append(job)
+                to_fit += 1
+            else:
+                done += 1
             continue
         failure = mf.read_failure(folder)
         repeat = (failure is not None and not failure.get("transient")
@@ -619,7 +624,7 @@ def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv
         else:
             todo.append(job)
             to_fit += 1
-    return todo, known, to_fit
+    return todo, known, to_fit, done
 
 
 class _Progress:
@@ -637,6 +642,26 @@ class _Progress:
                                        key="build-progress",
                                        description=f"shapes finished of {total} in {out}")
         _emit({"event": "start", "total": total, "completed": 0, "counts": dict(self.counts)})
+
+    def add_done(self, n: int) -> None:
+        """n shapes found done and current (no task run): counted as skipped at once."""
+        if n <= 0:
+            return
+        self.counts["skipped"] += n
+        self.completed += n
+        get_run_logger().info(f"{n} shapes already done (records current): skipped")
+        self._update(force=True)
+        _emit({"event": "done", "total": self.total, "completed": self.completed,
+               "counts": dict(self.counts)})
+
+    def _update(self, force: bool = False) -> None:
+        pct = 100.0 * self.completed / max(self.total, 1)
+        now = time.monotonic()
+        if self.artifact is not None and (force or pct - self._shown >= 1.0
+                                          or now - self._shown_at >= 10.0
+                                          or self.completed == self.total):
+            safe_artifact(update_progress_artifact, self.artifact, progress=pct)
+            self._shown, self._shown_at = pct, now
 
     def add(self, o: dict) -> None:
         log = get_run_logger()
@@ -657,12 +682,7 @@ class _Progress:
         elif o.get("rescore_error"):
             log.warning(f"{name}: done, but re-scoring its older metrics failed (kept as they "
                         f"were): {o['rescore_error']}")
-        pct = 100.0 * self.completed / max(self.total, 1)
-        now = time.monotonic()
-        if self.artifact is not None and (pct - self._shown >= 1.0 or now - self._shown_at >= 10.0
-                                          or self.completed == self.total):
-            safe_artifact(update_progress_artifact, self.artifact, progress=pct)
-            self._shown, self._shown_at = pct, now
+        self._update()
         _emit({"event": "shape", "total": self.total, "completed": self.completed,
                "outcome": o, "counts": dict(self.counts)})
 
@@ -861,9 +881,10 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                  "grid_file": grid_file, "boundary": boundary} for r in records]
         log.info(f"{len(jobs)} shapes from {source}: preset {preset}, R={cfg.resolution}, "
                  f"{workers} worker(s), runner {runner}")
-        todo, known_failed, to_fit = _partition(jobs, out_p, config_hash, grid_hash, nv,
-                                                retry_failed)
+        todo, known_failed, to_fit, already = _partition(jobs, out_p, config_hash, grid_hash, nv,
+                                                         retry_failed)
         progress = _Progress(len(jobs), out_p)
+        progress.add_done(already)
         for o in known_failed:
             progress.add(o)
         try:

@@ -997,7 +997,11 @@ def load_shape(path: str | Path, *, limits: IngestLimits | None = None,
         return _build(path, data, suffix, limits, cfg)
     except ShapeError:
         raise
-    except (MemoryError, ValueError, IndexError, TypeError, OverflowError, KeyError) as exc:
+    except MemoryError:
+        # under the worker's address-space limit: the mesh needs more memory than a worker has
+        raise ShapeError("too_large", path, "out of memory while reading it (the worker's "
+                         "memory limit, --worker-memory)") from None
+    except (ValueError, IndexError, TypeError, OverflowError, KeyError) as exc:
         # a corner of a format the readers did not anticipate: still a bad input, not a crash
         raise ShapeError("unreadable", path, safe_message(exc)) from None
 

@@ -530,3 +530,21 @@ def test_cli_follow_symlinks_flag_reaches_discovery(tmp_path):
     assert refused and all(r["path"] is None for r in refused)
     followed = listed("--follow-symlinks")
     assert followed and all(r["path"] for r in followed)
+
+
+def test_out_of_memory_while_reading_is_too_large(tmp_path, monkeypatch):
+    # a MemoryError inside the readers (the worker's address-space limit) is the mesh being
+    # too large for a worker, not an unreadable file
+    from pipeline import ingest
+    from pipeline.errors import ShapeError
+
+    mesh = tmp_path / "m.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+
+    def boom(*a, **k):
+        raise MemoryError
+
+    monkeypatch.setattr(ingest, "_build", boom)
+    with pytest.raises(ShapeError) as ei:
+        ingest.load_shape(mesh)
+    assert ei.value.reason == "too_large"

@@ -205,11 +205,12 @@ def test_build_publishes_prefect_artifacts(full_build):
     with get_client(sync_client=True) as client:
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(
             flow_run_id=ArtifactFilterFlowRunId(any_=[summary["flow_run_id"]])))
-    by_type = {a.type: a for a in arts}
-    assert {"progress", "table", "markdown"} <= set(by_type)
-    assert float(by_type["progress"].data) == pytest.approx(100.0)
-    assert "fitted 3" in by_type["markdown"].data
-    table = by_type["table"].data
+    by_key = {a.key: a for a in arts}     # the report link is a "markdown"-type artifact too
+    assert {"build-progress", "build-metrics", "build-summary", "build-report"} <= set(by_key)
+    assert float(by_key["build-progress"].data) == pytest.approx(100.0)
+    assert "fitted 3" in by_key["build-summary"].data
+    assert "report.html" in by_key["build-report"].data
+    table = by_key["build-metrics"].data
     table = json.loads(table) if isinstance(table, str) else table
     assert len(table) == N_SHAPES and {"shape", "fscore_h", "chamfer_l1"} <= set(table[0])
 
@@ -315,8 +316,11 @@ def test_fail_fast_stops_at_first_failure(toy_tree_bad, tmp_path, prefect_harnes
         shutil.copytree(toy_tree_bad / BAD_SYNSET / model_id, src / BAD_SYNSET / model_id)
     s = build_dataset(source=str(src), out=str(tmp_path / "out"), workers=1, runner="thread",
                       fail_fast=True, **SMOKE)
-    assert s["stopped_early"] and s["exit_code"] == 3
-    assert 1 <= s["failed"] < len(BAD_CASES) and s["pending"] == len(BAD_CASES) - s["failed"]
+    # nothing is done in this tree: the run ends Failed (exit 4); a mesh-less folder is
+    # skipped, not failed
+    assert s["stopped_early"] and s["exit_code"] == 4
+    assert 1 <= s["failed"] < len(BAD_CASES)
+    assert s["pending"] == len(BAD_CASES) - s["failed"] - s["skipped_no_mesh"]
 
 
 def test_bad_arguments_exit_2(procedural_tree, tmp_path):

@@ -186,7 +186,7 @@ def test_task_timeout_fails_as_timeout_after_one_retry(procedural_tree, tmp_path
     t0 = time.perf_counter()
     s = fb.build_dataset(source=str(src), out=str(out), workers=1, task_timeout=12, **SMOKE)
     assert time.perf_counter() - t0 < 120
-    assert s["failed"] == 1 and s["exit_code"] == 3
+    assert s["failed"] == 1 and s["exit_code"] == 4       # nothing done: the run failed
     failure = mf.read_failure(out / key)
     assert failure["reason"] == "timeout" and failure["transient"] is False
     assert failure["attempts"] == 2 and "12 s" in failure["message"]

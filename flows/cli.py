@@ -2,11 +2,18 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Optional
 
 import typer
+
+# The temporary Prefect server a command starts when no PREFECT_API_URL is set must come up
+# on a loaded machine too: Prefect's default 20 s startup timeout was measured to run out
+# on this 2-core VM with a training run and a test suite beside it (set before Prefect
+# reads its settings; an explicit setting wins)
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   context_settings={"help_option_names": ["-h", "--help"]},

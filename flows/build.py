@@ -530,10 +530,18 @@ def _final_failure(exc: BaseException, timeout: float | None,
     return reason, msg, True, 1 + fit_shape_task.retries
 
 
-def _metrics_table(states: list[mf.ShapeState]) -> list[dict]:
+#: rows of the per-shape metrics table artifact: beyond this the artifact (one API request,
+#: one DB row) holds the failed, stale and low-quality shapes first; report.html has them all
+METRICS_TABLE_ROWS = 2000
+
+
+def _metrics_table(states: list[mf.ShapeState], limit: int = METRICS_TABLE_ROWS) -> list[dict]:
     cols = ("fscore_h", "fscore_half_h", "chamfer_l1", "normal_consistency", "silhouette_iou",
             "color_psnr")
     rows = []
+    if len(states) > limit:
+        states = sorted(states, key=lambda st: (st.status == "done" and not st.low_quality,
+                                                st.key))[:limit]
     for st in states:
         row = {"shape": st.key, "status": st.status, "low_quality": st.low_quality,
                "reason": st.reason or "", "fit_seconds": round(st.fit_seconds or 0.0, 2)}
@@ -542,6 +550,10 @@ def _metrics_table(states: list[mf.ShapeState]) -> list[dict]:
             row[c] = round(v, 4) if isinstance(v, (int, float)) else None
         rows.append(row)
     return rows
+
+
+#: failed shapes listed in the markdown summary (the rest are counted; the report has all)
+MARKDOWN_FAILED_ROWS = 50
 
 
 def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) -> str:
@@ -568,7 +580,10 @@ def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) 
         lines += ["| failed shape | reason | message |", "|---|---|---|"]
         lines += [f"| {md_escape(st.key)} | {md_escape(st.reason)} | "
                   f"{md_escape((st.message or '').splitlines()[0][:120] if st.message else '')} |"
-                  for st in failed]
+                  for st in failed[:MARKDOWN_FAILED_ROWS]]
+        if len(failed) > MARKDOWN_FAILED_ROWS:
+            lines += ["", f"... and {len(failed) - MARKDOWN_FAILED_ROWS} more failed shapes "
+                          f"(report.html groups them all by reason)"]
     return "\n".join(lines) + "\n"
 
 
@@ -775,7 +790,10 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
 
     write_report(out, doc, info={**info, "summary": summary})
     safe_artifact(create_table_artifact, table=_metrics_table(states), key="build-metrics",
-                   description=f"per-shape metrics of {out}")
+                   description=f"per-shape metrics of {out}" + (
+                       f" ({METRICS_TABLE_ROWS} of {len(states)} shapes: failed, stale and "
+                       f"low quality first; report.html has all)"
+                       if len(states) > METRICS_TABLE_ROWS else ""))
     safe_artifact(create_markdown_artifact, _summary_markdown(summary, states, out / REPORT_NAME),
                    key="build-summary", description=f"build summary of {out}")
     safe_artifact(create_link_artifact, link=(out / REPORT_NAME).resolve().as_uri(),

@@ -46,11 +46,13 @@ def _build_status(out: Path, source: str | Path | None) -> dict:
                            split=info.get("split"), limit=info.get("limit"))
     except (OSError, ValueError) as exc:
         raise StatusError(f"cannot discover shapes in {src}: {exc}") from None
-    states = [mf.classify(out, r.synset, r.model_id, r.path, config_hash=cfg.hash(),
-                          grid_hash=grid.hash, num_vertices=len(grid.vertices), gate=gate,
+    # once: TetGrid.hash hashes the arrays on every access (0.1 s at R=128)
+    config_hash, grid_hash, nv = cfg.hash(), grid.hash, len(grid.vertices)
+    states = [mf.classify(out, r.synset, r.model_id, r.path, config_hash=config_hash,
+                          grid_hash=grid_hash, num_vertices=nv, gate=gate,
                           split=r.split) for r in records]
     doc = mf.summarize(states)
-    doc.update(out=str(out), source=str(src), config_hash=cfg.hash(), grid_hash=grid.hash)
+    doc.update(out=str(out), source=str(src), config_hash=config_hash, grid_hash=grid_hash)
     return doc
 
 
@@ -58,6 +60,7 @@ def _imported_status(out: Path, info: dict) -> dict:
     """Status of an `import --format td` output: every folder in OUT, classified against
     the sample.pth it was read from (a changed or removed file shows as stale)."""
     grid = grid_from_doc(info["grid"], out)
+    grid_hash, nv = grid.hash, grid.num_vertices
     gate = mf.QualityGate.from_dict(info.get("quality"))
     entries = mf.Manifest(out).read()
     states = []
@@ -67,11 +70,11 @@ def _imported_status(out: Path, info: dict) -> dict:
         src = (meta or {}).get("source") or (failure or {}).get("source")
         split = (entries.get(mf.shape_key(synset, model_id)) or {}).get("split")
         states.append(mf.classify(out, synset, model_id, src, config_hash=info["config_hash"],
-                                  grid_hash=grid.hash, num_vertices=grid.num_vertices,
+                                  grid_hash=grid_hash, num_vertices=nv,
                                   gate=gate, split=split))
     doc = mf.summarize(states)
     doc.update(out=str(out), source=info["source"], config_hash=info["config_hash"],
-               grid_hash=grid.hash)
+               grid_hash=grid_hash)
     return doc
 
 

@@ -34,7 +34,7 @@ import fcntl
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -149,12 +149,14 @@ def current_source_hashes(meta: dict, source: str | Path | None) -> dict[str, st
 
 
 def current_key(folder: str | Path, source: str | Path | None, config_hash: str,
-                grid_hash: str) -> str | None:
-    """The key the record in `folder` would need now (None when no record or sources gone)."""
-    try:
-        meta = json.loads((Path(folder) / store.META_NAME).read_text())
-    except (OSError, ValueError):
-        return None
+                grid_hash: str, meta: dict | None = None) -> str | None:
+    """The key the record in `folder` would need now (None when no record or sources gone).
+    meta: the record's meta.json when the caller has read it already."""
+    if meta is None:
+        try:
+            meta = json.loads((Path(folder) / store.META_NAME).read_text())
+        except (OSError, ValueError):
+            return None
     hashes = current_source_hashes(meta, source)
     return None if hashes is None else store.record_key(hashes, config_hash, grid_hash)
 
@@ -306,7 +308,13 @@ class ShapeState:
         return shape_key(self.synset, self.model_id)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        # shallow (dataclasses.asdict deep-copies every metrics dict: 35% of a 2,000-shape
+        # status); lists and dicts are copied one level, which is all they hold
+        return {f: (list(v) if isinstance(v, list) else dict(v) if isinstance(v, dict) else v)
+                for f, v in ((f, getattr(self, f)) for f in _STATE_FIELDS)}
+
+
+_STATE_FIELDS = tuple(f.name for f in fields(ShapeState))
 
 
 def _meta(folder: Path) -> dict | None:
@@ -330,10 +338,10 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
         st.fit_seconds = (meta.get("timings") or {}).get("total_s")
         st.computed_at = meta.get("computed_at")
         st.record_key = meta.get("key")
-        key = current_key(folder, source, config_hash, grid_hash)
+        key = current_key(folder, source, config_hash, grid_hash, meta=meta)
         problems = (["stale: a source file it was made from is gone"] if key is None else
                     store.validate_record(folder, key=key, num_vertices=num_vertices,
-                                          cache=_ACTIVE_CACHE))
+                                          cache=_ACTIVE_CACHE, meta=meta))
         if not problems:
             st.status = "done"
             st.quality_issues = (gate or QualityGate()).issues(st.metrics)

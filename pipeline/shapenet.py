@@ -197,10 +197,33 @@ def _within(real: str, top: str) -> bool:
     return real == top or real.startswith(top.rstrip(os.sep) + os.sep)
 
 
-def _escapes(p: Path, root_real: str, follow: bool) -> bool:
+def _no_links_below(p: Path, root: Path | None) -> bool:
+    """True when `p` lies lexically under `root` and no component from below `root` down to
+    `p` is a symlink: then its real path is realpath(root)/<the same relative path>. A few
+    lstat calls instead of realpath's one per component from / (discovery at 50k shapes)."""
+    if root is None:
+        return False
+    try:
+        rel = p.relative_to(root)
+    except ValueError:
+        return False
+    q = root
+    for part in rel.parts:
+        if part in ("..", "."):
+            return False
+        q = q / part
+        if os.path.islink(q):
+            return False
+    return True
+
+
+def _escapes(p: Path, root_real: str, follow: bool, root: Path | None = None) -> bool:
     """Whether `p` must not be used: its real path is outside the root (unless `follow`), or
     inside a pseudo file system (always, unless the root itself is there)."""
-    real = os.path.realpath(p)
+    if _no_links_below(p, root):
+        real = root_real                   # same top folder: only the root's check matters
+    else:
+        real = os.path.realpath(p)
     if any(_within(real, fs) and not _within(root_real, fs) for fs in _PSEUDO_FS):
         return True
     return not follow and not _within(real, root_real)
@@ -253,12 +276,13 @@ def _walk(root: Path, follow_symlinks: bool = False):
                 yield ("file", rel, p)
 
 
-def _refusal(p: Path | None, root_real: str, follow: bool) -> tuple[str, str] | None:
+def _refusal(p: Path | None, root_real: str, follow: bool,
+             root: Path | None = None) -> tuple[str, str] | None:
     """(reason, detail) when the mesh path `p` must not be opened, else None."""
     if p is None:
         return None
     try:
-        if _escapes(p, root_real, follow):
+        if _escapes(p, root_real, follow, root):
             return "outside_source", "its real path lies outside the source tree (a symlink)"
         st = os.stat(p)
     except FileNotFoundError:
@@ -327,7 +351,7 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
     raw: list[tuple] = []
 
     def add(synset, stem, p, mesh, folder):
-        bad = _refusal(mesh, root_real, follow_symlinks)
+        bad = _refusal(mesh, root_real, follow_symlinks, root)
         if bad is not None:
             raw.append((synset, stem, str(p), None, folder, (*bad, mesh)))
         else:

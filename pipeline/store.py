@@ -199,20 +199,23 @@ def read_record(folder: str | Path) -> Record:
 
 
 def validate_record(folder: str | Path, key: str | None = None,
-                    num_vertices: int | None = None, cache=None) -> list[str]:
+                    num_vertices: int | None = None, cache=None,
+                    meta: dict | None = None) -> list[str]:
     """Problems with the record in `folder` (empty = complete, valid and, if given, same key).
 
     cache: a pipeline.statcache.StatCache. A record whose sample.npz the cache knows, by its
     unchanged stat, to match meta.json's checksum was validated in full before: only its
-    meta.json is read (key, vertex count). A full validation that passes is remembered."""
+    meta.json is read (key, vertex count; `meta` when the caller read it already). A full
+    validation that passes is remembered."""
     folder = Path(folder)
     if not (folder / META_NAME).exists():
         return ["no meta.json"]
     if cache is not None:
-        try:
-            meta = json.loads((folder / META_NAME).read_text())
-        except (OSError, ValueError) as exc:
-            return [f"unreadable record: {exc}"]
+        if meta is None:
+            try:
+                meta = json.loads((folder / META_NAME).read_text())
+            except (OSError, ValueError) as exc:
+                return [f"unreadable record: {exc}"]
         if cache.verified(folder / SAMPLE_NAME, meta.get("sample_sha256")):
             problems = []
             if num_vertices is not None and meta.get("num_vertices") != num_vertices:

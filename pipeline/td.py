@@ -312,7 +312,8 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     out.mkdir(parents=True, exist_ok=True)
     copy_grid_file(grid_file, out)
     gdoc = {**grid_meta(grid), "file": "grid.npz", "origin": str(grid_file.resolve())}
-    summary = ImportSummary(out=str(out), grid_hash=grid.hash, num_vertices=grid.num_vertices)
+    ghash = grid.hash               # once: TetGrid.hash hashes the arrays on every access
+    summary = ImportSummary(out=str(out), grid_hash=ghash, num_vertices=grid.num_vertices)
     states = []
     for synset, model_id, path in samples:
         check_name(synset, "synset")
@@ -334,7 +335,7 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
             hashes = {str(path.resolve()): sha}
             meta = {"source": str(path.resolve()), "source_files": hashes, "grid": gdoc,
                     "config": {"preset": "import-td"}, "config_hash": IMPORT_CONFIG_HASH,
-                    "key": store.record_key(hashes, IMPORT_CONFIG_HASH, grid.hash),
+                    "key": store.record_key(hashes, IMPORT_CONFIG_HASH, ghash),
                     "metrics": metrics, "metrics_version": METRICS_VERSION,
                     "imported": {"format": "td", "source": str(path.resolve()), "sha256": sha,
                                  "scored_against": None if mesh_src is None else str(mesh_src)},
@@ -349,22 +350,22 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
             msg = str(exc) if isinstance(exc, (TDError, ValueError)) else type(exc).__name__
             mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
                              message=msg, source=str(path), config_hash=IMPORT_CONFIG_HASH,
-                             grid_hash=grid.hash)
+                             grid_hash=ghash)
             summary.failed += 1
             summary.failures.append({"synset": synset, "model_id": model_id, "reason": reason,
                                      "message": msg})
         states.append(mf.classify(out, synset, model_id, str(path.resolve()),
-                                  config_hash=IMPORT_CONFIG_HASH, grid_hash=grid.hash,
+                                  config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
                                   num_vertices=grid.num_vertices, gate=_gate(bool(sources)),
                                   split=split))
     gate = _gate(bool(sources))
-    mf.rebuild_manifest(out, states, config_hash=IMPORT_CONFIG_HASH, grid_hash=grid.hash,
+    mf.rebuild_manifest(out, states, config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
                         num_vertices=grid.num_vertices, gate=gate)
     mf.write_build_info(out, {
         "source": str(src.resolve()), "out": str(out.resolve()), "preset": "import-td",
         "imported": {"format": "td", "meshes": None if meshes is None else str(meshes)},
         "resolution": grid.resolution, "config": {"preset": "import-td"},
-        "config_hash": IMPORT_CONFIG_HASH, "grid_hash": grid.hash, "grid": gdoc,
+        "config_hash": IMPORT_CONFIG_HASH, "grid_hash": ghash, "grid": gdoc,
         "num_vertices": grid.num_vertices, "quality": gate.to_dict(), "state": "completed",
         "finished_at": mf.now_iso(), "summary": {k: v for k, v in summary.to_dict().items()
                                                  if k != "failures"}})

@@ -381,7 +381,8 @@ def test_markdown_summary_escapes_names_and_messages(tmp_path):
     summary = {"out": "out](javascript:alert(1))", "source": "/src`x", "preset": "toy",
                "config_hash": "c" * 16, "resolution": 16, "grid_hash": "g" * 16, "shapes": 1,
                "done": 0, "low_quality": 0, "failed": 1, "stale": 0, "pending": 0, "fitted": 0,
-               "skipped": 0, "rescored": 0, "failed_now": 1, "seconds": 1.0}
+               "skipped": 0, "rescored": 0, "failed_now": 1, "seconds": 1.0, "exit_code": 4,
+               "state": "Failed", "state_message": "0 of 1 done"}
     st = mf.ShapeState(synset="s|x", model_id="[click](javascript:alert(1))", status="failed",
                        reason="unreadable", message="<img src=x onerror=alert(1)> | *b*\nsecond")
     md = _summary_markdown(summary, [st], tmp_path / "report.html")
@@ -392,3 +393,23 @@ def test_markdown_summary_escapes_names_and_messages(tmp_path):
     assert "](" not in md.replace("\\]\\(", "")       # no link syntax survives
     assert "<img" not in md and "second" not in md
     assert "``/src`x``" in md                         # the source path as one code span
+
+
+def test_artifacts_stay_bounded_at_scale():
+    # at 50k shapes the table artifact and the markdown summary hold the shapes that need a
+    # look first, capped (report.html holds them all)
+    from flows.build import (MARKDOWN_FAILED_ROWS, METRICS_TABLE_ROWS, _metrics_table,
+                             _summary_markdown)
+
+    states = [mf.ShapeState(synset="s", model_id=f"m{i:05d}",
+                            status="failed" if i % 50 == 0 else "done", reason="unreadable")
+              for i in range(3 * METRICS_TABLE_ROWS)]
+    rows = _metrics_table(states)
+    assert len(rows) == METRICS_TABLE_ROWS
+    assert rows[0]["status"] == "failed" and sum(r["status"] == "failed" for r in rows) == 120
+    summary = {"out": "o", "source": "s", "preset": "toy", "config_hash": "c", "resolution": 16,
+               "grid_hash": "g" * 16, "shapes": len(states), "done": 5880, "low_quality": 0,
+               "failed": 120, "stale": 0, "pending": 0, "fitted": 0, "skipped": 0,
+               "rescored": 0, "failed_now": 0, "seconds": 1.0, "exit_code": 3}
+    md = _summary_markdown(summary, states, Path("report.html"))
+    assert md.count("| s/m") == MARKDOWN_FAILED_ROWS and "and 70 more failed shapes" in md

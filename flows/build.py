@@ -625,6 +625,11 @@ def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv
                 to_fit += 1
             else:
                 done += 1
+            # a fit killed between writing its record and removing its work folder leaves
+            # checkpoints of a finished shape: nothing will resume them
+            work = mf.work_folder(out, job["synset"], job["model_id"])
+            if os.path.isdir(work):
+                shutil.rmtree(work, ignore_errors=True)
             continue
         failure = mf.read_failure(folder)
         repeat = (failure is not None and not failure.get("transient")

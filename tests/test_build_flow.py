@@ -39,6 +39,12 @@ def _raise_value_error(msg):
     raise ValueError(msg)
 
 
+def _sleep_span(seconds):
+    t0 = time.time()
+    time.sleep(seconds)
+    return os.getpid(), t0, time.time()
+
+
 def _sleep_pid(seconds):
     time.sleep(seconds)
     return os.getpid()
@@ -61,17 +67,17 @@ def test_pool_runs_calls_concurrently_in_distinct_processes():
         results = [None, None]
 
         def call(i):
-            results[i] = pool.run(_sleep_pid, 1.0)
+            results[i] = pool.run(_sleep_span, 1.0)
 
-        t0 = time.perf_counter()
         threads = [threading.Thread(target=call, args=(i,)) for i in range(2)]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
-        assert len(set(results)) == 2
-        # both slept at once (process start-up included, far from the 2 s of a serial run)
-        assert time.perf_counter() - t0 < 2.0 + 8.0
+        assert len({r[0] for r in results}) == 2              # two processes
+        # both slept at once: the two sleep intervals overlap (wall-clock time.time() is
+        # shared by the processes; no bound on how long start-up takes on a loaded machine)
+        assert max(r[1] for r in results) < min(r[2] for r in results)
 
 
 def test_dead_worker_is_replaced_and_reported_as_transient(tmp_path):

@@ -158,3 +158,21 @@ def test_build_rerun_reads_only_what_changed(procedural_tree, tmp_path, prefect_
     reads.clear()
     s = build_dataset(**kw, verify=True)
     assert s["fitted"] == 0 and len(set(reads)) >= 4    # sources and samples re-read
+
+
+def test_rerun_removes_the_work_folder_of_a_done_shape(procedural_tree, tmp_path, prefect_harness):
+    # killed between its record's meta.json and the work folder's removal: the next build
+    # finds the shape done and removes the leftover checkpoints (no task run needed)
+    from flows.build import build_dataset
+
+    out = tmp_path / "out"
+    kw = dict(source=str(procedural_tree), out=str(out), preset="smoke", limit=1, workers=1,
+              runner="thread")
+    assert build_dataset(**kw)["fitted"] == 1
+    (folder,) = [p.parent for p in out.glob("*/*/meta.json")]
+    work = out / mf.WORK_DIR / folder.parent.name / folder.name
+    work.mkdir(parents=True)
+    (work / "checkpoint.pt").write_bytes(b"left by a killed fit")
+    s = build_dataset(**kw)
+    assert s["fitted"] == 0 and s["done"] == 1
+    assert not (out / mf.WORK_DIR).exists()

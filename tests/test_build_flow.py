@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import wait_for as _wait_for
 
 from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
@@ -373,15 +374,6 @@ def test_concurrent_build_refused(procedural_tree, tmp_path, prefect_harness):
         holder.wait()
     assert not _done_keys(out)
 
-
-def _wait_for(pred, timeout, what, proc=None):
-    deadline = time.time() + timeout
-    while not pred():
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"build exited ({proc.returncode}) before {what}")
-        if time.time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
 
 
 @pytest.mark.slow

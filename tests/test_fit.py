@@ -2,6 +2,7 @@
 oracle, determinism, resume from a checkpoint, divergence handling, target-view caching."""
 import numpy as np
 import pytest
+from helpers import interrupt_at as _interrupt_at
 
 from fitting import fit as fit_mod
 from fitting.config import FitConfig
@@ -63,22 +64,6 @@ def test_same_seed_same_result(baseline, chair, grid):
     np.testing.assert_array_equal(res.deform, again.deform)
     np.testing.assert_array_equal(res.color, again.color)
 
-
-class _Interrupt(Exception):
-    pass
-
-
-def _interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
-    """Run a fit in `workdir` that dies (as a kill would) at iteration `stop_at`."""
-    def hook(it, loss):
-        if it == stop_at:
-            raise _Interrupt()
-        return loss
-
-    f = ShapeFitter(shape, grid, cfg, workdir=workdir)
-    f.loss_hook = hook
-    with pytest.raises(_Interrupt):
-        f.run()
 
 
 def test_interrupted_fit_resumes_from_checkpoint(baseline, chair, grid, tmp_path, monkeypatch):

@@ -21,11 +21,12 @@ from urllib.parse import unquote
 
 import numpy as np
 import pytest
+from helpers import interrupt_at as _interrupt_at
 import torch
 
 from fitting import fit as fit_mod
 from fitting.config import FitConfig
-from fitting.fit import ShapeFitter, fit_shape
+from fitting.fit import fit_shape
 from pipeline import atomic
 from pipeline import manifest as mf
 from pipeline.grid import make_grid
@@ -64,22 +65,6 @@ def _cfg():
     """A short smoke fit: 10 stage-1 iterations, checkpoints at 5 and 10."""
     return FitConfig.smoke(iters_stage1=10, iters_stage2=0, checkpoint_every=5)
 
-
-class _Interrupt(Exception):
-    pass
-
-
-def _interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
-    """A fit in `workdir` that dies (as a kill would) at iteration `stop_at`."""
-    def hook(it, loss):
-        if it == stop_at:
-            raise _Interrupt()
-        return loss
-
-    f = ShapeFitter(shape, grid, cfg, workdir=workdir)
-    f.loss_hook = hook
-    with pytest.raises(_Interrupt):
-        f.run()
 
 
 def _same_fit(a, b) -> None:

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import wait_for as _wait_for
 from typer.testing import CliRunner
 
 from flows.cli import app
@@ -198,15 +199,6 @@ def test_task_timeout_fails_as_timeout_after_one_retry(procedural_tree, tmp_path
     s2 = fb.build_dataset(source=str(src), out=str(out), workers=1, task_timeout=12, **SMOKE)
     assert s2["failed"] == 1 and _attempts(out) == pids
 
-
-def _wait_for(pred, timeout, what, proc=None):
-    deadline = time.time() + timeout
-    while not pred():
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"build exited ({proc.returncode}) before {what}")
-        if time.time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
 
 
 @pytest.mark.slow

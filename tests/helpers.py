@@ -1,0 +1,36 @@
+"""Helpers shared by several test files (kill-like interruptions, polling)."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+
+class Interrupt(Exception):
+    """What a test's loss hook raises to stop a fit as a kill would."""
+
+
+def interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
+    """Run a fit in `workdir` that dies (as a kill would) at iteration `stop_at`."""
+    from fitting.fit import ShapeFitter
+
+    def hook(it, loss):
+        if it == stop_at:
+            raise Interrupt()
+        return loss
+
+    f = ShapeFitter(shape, grid, cfg, workdir=workdir)
+    f.loss_hook = hook
+    with pytest.raises(Interrupt):
+        f.run()
+
+
+def wait_for(pred, timeout, what, proc=None):
+    """Poll `pred` every 0.1 s; AssertionError when `proc` exits first or on timeout."""
+    deadline = time.time() + timeout
+    while not pred():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"build exited ({proc.returncode}) before {what}")
+        if time.time() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)

@@ -93,13 +93,13 @@ def nearest_training(sample_dir: Path, train_records, n_candidates: int = 3) -> 
     s_cl = [sample_point_cloud(v, f, 1024, seed=i) for i, (v, f) in enumerate(samples)]
     t_cl = [sample_point_cloud(v, f, 1024, seed=10_000 + i) for i, (v, f) in enumerate(train)]
     d = pairwise_chamfer(s_cl, t_cl)                            # (S, T) cloud CD
-    h = None
+    meta0 = json.loads((train_records[0].folder / "meta.json").read_text())
+    h = float(meta0["grid"]["spacing"])                         # only the F-score thresholds use it
     rows = []
     for i, (v, f) in enumerate(samples):
         best = None
         for j in np.argsort(d[i])[:n_candidates]:
             tv, tf = train[j]
-            h = h or 2.0 / 32
             cd = surface_metrics(v, f, tv, tf, h, n_samples=20_000, seed=0)["chamfer_l1"]
             if best is None or cd < best[0]:
                 best = (cd, train_records[j].key)

@@ -315,6 +315,7 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     ghash = grid.hash               # once: TetGrid.hash hashes the arrays on every access
     summary = ImportSummary(out=str(out), grid_hash=ghash, num_vertices=grid.num_vertices)
     states = []
+    gate = _gate(bool(sources))
     for synset, model_id, path in samples:
         check_name(synset, "synset")
         check_name(model_id, "model id")
@@ -356,9 +357,8 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
                                      "message": msg})
         states.append(mf.classify(out, synset, model_id, str(path.resolve()),
                                   config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
-                                  num_vertices=grid.num_vertices, gate=_gate(bool(sources)),
+                                  num_vertices=grid.num_vertices, gate=gate,
                                   split=split))
-    gate = _gate(bool(sources))
     mf.rebuild_manifest(out, states, config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
                         num_vertices=grid.num_vertices, gate=gate)
     mf.write_build_info(out, {

@@ -61,6 +61,10 @@ def _record(rng: random.Random, synset: str, model_id: str, split: str, r: float
         base.update(status="failed", reason=reason, message=msg.format(src=base["source"]),
                     transient=reason == "timeout")
         return base
+    if r < 0.0105:                                     # a model folder without a mesh
+        base.update(status="skipped", reason="missing_mesh",
+                    message=f"/data/ShapeNetCore.v2/{synset}/{model_id}: model folder has no mesh file")
+        return base
     f = min(1.0, max(0.0, rng.betavariate(25, 1.0)))
     m = {"fscore_h": f, "fscore_half_h": max(0.0, f - abs(rng.gauss(0.12, 0.05))),
          "chamfer_l1": rng.lognormvariate(-4.6, 0.45), "normal_consistency": min(1.0, rng.gauss(0.9, 0.04)),
@@ -95,6 +99,7 @@ def synthetic_status(n: int, seed: int = 0) -> tuple[dict, dict]:
         shapes.append(_record(rng, synset, model_id, split, rng.random()))
     status = {s: sum(st["status"] == s for st in shapes) for s in ("done", "failed", "stale", "pending")}
     status["low_quality"] = sum(st["low_quality"] for st in shapes)
+    status["skipped_no_mesh"] = sum(st["status"] == "skipped" for st in shapes)
     status["shapes"] = shapes
     summary = {**{k: status[k] for k in ("done", "failed", "stale", "pending", "low_quality")},
                "shapes": n, "fitted": status["done"], "skipped": 0, "rescored": 0,

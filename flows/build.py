@@ -76,7 +76,7 @@ EXIT_FAILED = 4
 PARTIAL_STATE = "Partial"
 #: the failure reason of a model folder without its mesh: such shapes are `skipped_no_mesh`
 #: in the summary, not failed (they count towards neither failed nor max_failed)
-NO_MESH_REASON = "missing_mesh"
+NO_MESH_REASON = mf.NO_MESH_REASON
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
 WORKER_PRELOAD = ("flows.tasks", "fitting.fit", "fitting.record")
@@ -775,8 +775,7 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
     from prefect.runtime import flow_run
 
     summary = {k: doc[k] for k in ("done", "failed", "stale", "pending", "low_quality")}
-    no_mesh = sum(st.status == "failed" and st.reason == NO_MESH_REASON for st in states)
-    summary["failed"] -= no_mesh
+    no_mesh = doc["skipped_no_mesh"]           # already out of doc["failed"]
     counted = len(records) - no_mesh
     state, exit_code, why = build_verdict(summary["done"], summary["failed"], counted, max_failed)
     summary.update(shapes=len(records), fitted=progress.counts["fitted"],

@@ -52,7 +52,7 @@ PAGE_SIZE = 100
 EXAMPLES = 20
 
 #: the row status codes of the embedded JSON (index into this tuple)
-ROW_STATUSES = ("done", "low", "failed", "stale", "pending")
+ROW_STATUSES = ("done", "low", "failed", "stale", "pending", "skipped")
 #: the embedded JSON's columns, in order (one array per record)
 ROW_FIELDS = ("synset", "model_id", "split", "status", *[k for k, _, _, _ in COLUMNS],
               "oracle_fscore_h", "fit_seconds", "computed_at", "preview", "note")
@@ -76,8 +76,15 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _row_status(st) -> str:
+def _status(st) -> str:
+    """A shape's status, "skipped" for a model folder without a mesh (a ShapeState says
+    failed / missing_mesh; summarize()'s dicts already say skipped)."""
     s = _get(st, "status")
+    return "skipped" if s == "failed" and _get(st, "reason") == mf.NO_MESH_REASON else s
+
+
+def _row_status(st) -> str:
+    s = _status(st)
     return "low" if s == "done" and _get(st, "low_quality") else s
 
 
@@ -94,7 +101,7 @@ def _fmt(key: str, v) -> str:
 # ---------------------------------------------------------------------------- aggregates
 def synset_summary(shapes) -> list[dict]:
     """Per synset (sorted): {"synset", "shapes", "done", "low_quality", "failed", "stale",
-    "pending", "median": {metric: median over done records (low quality included) or None}}.
+    "pending", "skipped" (no mesh), "median": {metric: median over done records (low quality included) or None}}.
     `shapes`: status-document entries (dicts) or ShapeStates."""
     groups: dict[str, dict] = {}
     values: dict[str, dict[str, list]] = {}
@@ -103,10 +110,10 @@ def synset_summary(shapes) -> list[dict]:
         g = groups.get(syn)
         if g is None:
             g = groups[syn] = {"synset": syn, "shapes": 0, "done": 0, "low_quality": 0,
-                               "failed": 0, "stale": 0, "pending": 0}
+                               "failed": 0, "stale": 0, "pending": 0, "skipped": 0}
             values[syn] = {k: [] for k in SYNSET_METRICS}
         g["shapes"] += 1
-        s = _get(st, "status")
+        s = _status(st)
         if s in g:
             g[s] += 1
         if s == "done":
@@ -130,11 +137,12 @@ def synset_table_markdown(states) -> str:
 
     rows = synset_summary(states)
     head = ["synset", "shapes", "done", "low quality", "failed", "stale", "pending",
-            *[f"median {_HEAD[k]}" for k in SYNSET_METRICS]]
+            "skipped (no mesh)", *[f"median {_HEAD[k]}" for k in SYNSET_METRICS]]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for g in rows:
         cells = [md_escape(g["synset"]) if g["synset"] else "(no synset)",
-                 *[str(g[k]) for k in ("shapes", "done", "low_quality", "failed", "stale", "pending")],
+                 *[str(g[k]) for k in ("shapes", "done", "low_quality", "failed", "stale", "pending",
+                                       "skipped")],
                  *[_fmt(k, g["median"][k]) for k in SYNSET_METRICS]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -201,7 +209,7 @@ def _hist_svg(key: str, h: dict, gate: mf.QualityGate) -> dict:
 def _failure_groups(shapes) -> list[dict]:
     groups: dict[str, dict] = {}
     for st in shapes:
-        if _get(st, "status") != "failed":
+        if _status(st) != "failed":
             continue
         reason = str(_get(st, "reason") or "unknown")
         g = groups.setdefault(reason, {"reason": reason, "count": 0, "transient": 0, "examples": []})
@@ -259,7 +267,7 @@ th{background:#eef0f4;position:sticky;top:0;white-space:nowrap}
 #shapes th[data-col]{cursor:pointer;user-select:none}#shapes th[data-col]:hover{background:#e2e6ee}
 th.asc::after{content:" \\25B2";font-size:10px}th.desc::after{content:" \\25BC";font-size:10px}
 td.num,th.num{text-align:right;font-variant-numeric:tabular-nums}
-tr.low td{background:#fff6e5}tr.failed td{background:#fdecea}tr.stale td,tr.pending td{color:#6b7280}
+tr.low td{background:#fff6e5}tr.failed td{background:#fdecea}tr.stale td,tr.pending td,tr.skipped td{color:#6b7280}
 .badge{display:inline-block;border-radius:10px;padding:0 8px;font-size:12px;background:#e5e7eb}
 .badge.done{background:#d1fadf;color:#05603a}.badge.failed{background:#fee4e2;color:#912018}
 .badge.low{background:#fef0c7;color:#93370d}.badge.stale{background:#ebe9fe;color:#5925dc}
@@ -351,12 +359,12 @@ _TEMPLATE = r"""<!doctype html><html lang=en><head><meta charset=utf-8>
 
 <h2>Per synset ({{ synsets|length }})</h2>
 <table id=synsets><thead><tr><th>synset</th><th class=num>shapes</th><th class=num>done</th>
-<th class=num>low quality</th><th class=num>failed</th><th class=num>stale</th><th class=num>pending</th>
+<th class=num>low quality</th><th class=num>failed</th><th class=num>stale</th><th class=num>pending</th><th class=num>skipped (no mesh)</th>
 {%- for k in synset_metrics %}<th class=num>median {{ heads[k] }}</th>{% endfor %}</tr></thead><tbody>
 {%- for g in synsets %}
 <tr><td>{% if g.synset %}{{ g.synset }}{% else %}<span class=muted>(no synset)</span>{% endif %}</td>
 <td class=num>{{ g.shapes }}</td><td class=num>{{ g.done }}</td><td class=num>{{ g.low_quality }}</td>
-<td class=num>{{ g.failed }}</td><td class=num>{{ g.stale }}</td><td class=num>{{ g.pending }}</td>
+<td class=num>{{ g.failed }}</td><td class=num>{{ g.stale }}</td><td class=num>{{ g.pending }}</td><td class=num>{{ g.skipped }}</td>
 {%- for k in synset_metrics %}<td class=num>{{ fmt(k, g.median[k]) }}</td>{% endfor %}</tr>
 {%- endfor %}
 </tbody></table>
@@ -400,7 +408,7 @@ _TEMPLATE = r"""<!doctype html><html lang=en><head><meta charset=utf-8>
 <h2>Shapes ({{ n_shapes }})</h2>
 <div class=controls><input type=search id=q placeholder="filter: synset/name, split, status, reason" aria-label=filter>
 <select id=stf aria-label="status"><option value="">all statuses</option><option value=done>done</option>
-<option value=low>low quality</option><option value=failed>failed</option><option value=stale>stale</option><option value=pending>pending</option></select>
+<option value=low>low quality</option><option value=failed>failed</option><option value=stale>stale</option><option value=pending>pending</option><option value=skipped>skipped (no mesh)</option></select>
 <select id=size aria-label="rows per page">{% for n in (50, 100, 250, 1000) %}<option{% if n == page_size %} selected{% endif %}>{{ n }}</option>{% endfor %}</select>
 <button id=first>&laquo;</button><button id=prev>&lsaquo; prev</button><button id=next>next &rsaquo;</button><button id=last>&raquo;</button>
 <label><input type=checkbox id=big> large thumbnails</label>
@@ -435,7 +443,9 @@ def _gate_text(q: dict | None) -> str:
 
 
 def _note(st) -> str:
-    s = _get(st, "status")
+    s = _status(st)
+    if s == "skipped":
+        return f"no mesh: {_one_line(_get(st, 'message'), 160)}"
     if s == "failed":
         return f"{_get(st, 'reason') or 'unknown'}: {_one_line(_get(st, 'message'), 160)}"
     if s == "done" and _get(st, "low_quality"):
@@ -457,6 +467,8 @@ def render_report(out: str | Path, status: dict, info: dict | None = None) -> st
     cards = [("done", status.get("done", 0), "done"), ("low", status.get("low_quality", 0), "low quality"),
              ("failed", status.get("failed", 0), "failed"), ("stale", status.get("stale", 0), "stale"),
              ("", status.get("pending", 0), "pending")]
+    if status.get("skipped_no_mesh"):
+        cards.append(("", status["skipped_no_mesh"], "skipped (no mesh)"))
     if summary:
         cards += [("", summary.get("fitted", 0), "fitted this run"),
                   ("", summary.get("skipped", 0), "skipped (done)"),
@@ -501,14 +513,15 @@ def render_report(out: str | Path, status: dict, info: dict | None = None) -> st
         if h:
             hists.append(_hist_svg(k, h, gate))
 
-    counts = {k: status.get(k) for k in ("done", "failed", "stale", "pending", "low_quality")}
+    counts = {k: status.get(k) for k in ("done", "failed", "stale", "pending", "low_quality",
+                                         "skipped_no_mesh")}
     return _TPL.render(
         name=out.name, info={k: ("" if info.get(k) is None else info.get(k))
                          for k in ("source", "preset", "resolution", "config_hash")},
         grid_hash=str(info.get("grid_hash", ""))[:12], gate=_gate_text(info.get("quality")), when=when,
         css=Markup(_CSS), js=Markup(_JS), cards=cards,
         synsets=synset_summary(shapes), synset_metrics=SYNSET_METRICS, heads=_HEAD, fmt=_fmt,
-        hists=hists, failures=_failure_groups(shapes), n_failed=sum(_get(st, "status") == "failed" for st in shapes),
+        hists=hists, failures=_failure_groups(shapes), n_failed=sum(_status(st) == "failed" for st in shapes),
         low=_low_groups(shapes), n_low=sum(bool(_get(st, "low_quality")) for st in done),
         n_shapes=len(shapes), page_size=PAGE_SIZE, first_rows=first_rows,
         metric_heads=[(k, h) for k, h, _, _ in COLUMNS] + [("oracle_fscore_h", "oracle F@h"),

@@ -81,7 +81,8 @@ def _imported_status(out: Path, info: dict) -> dict:
 def format_status(doc: dict) -> str:
     """Human-readable status: counts, then one line per shape that is not plainly done."""
     lines = [f"{doc['out']}: done {doc['done']} (low quality {doc['low_quality']}), failed "
-             f"{doc['failed']}, stale {doc['stale']}, pending {doc['pending']}"]
+             f"{doc['failed']}, stale {doc['stale']}, pending {doc['pending']}"
+             + (f", skipped (no mesh) {doc['skipped_no_mesh']}" if doc.get("skipped_no_mesh") else "")]
     for s in doc["shapes"]:
         if s["status"] == "done" and not s["low_quality"]:
             continue

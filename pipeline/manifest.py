@@ -42,6 +42,9 @@ from pipeline import atomic, store
 from pipeline.statcache import CACHE_NAME, StatCache
 
 STATUSES = ("done", "failed", "stale", "pending")
+#: the failure reason of a model folder without its mesh (some ShapeNet folders, e.g. in
+#: 02958343, have none): summarize() reports such shapes as "skipped", not failed
+NO_MESH_REASON = "missing_mesh"
 FAILURE_NAME = "failure.json"
 MANIFEST_NAME = "manifest.jsonl"
 BUILD_INFO_NAME = "build.json"
@@ -358,11 +361,22 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
 
 def summarize(states: Iterable[ShapeState]) -> dict:
     """The stable status document: {"done", "failed", "stale", "pending", "shapes": [...]}
-    plus "low_quality" (a count among done)."""
+    plus "low_quality" (a count among done) and "skipped_no_mesh": model folders without a
+    mesh (reason NO_MESH_REASON), whose shape entries say status "skipped" and which count
+    towards none of the four."""
     states = list(states)
     out = {s: sum(st.status == s for st in states) for s in STATUSES}
     out["low_quality"] = sum(st.low_quality for st in states)
-    out["shapes"] = [st.to_dict() for st in states]
+    out["skipped_no_mesh"] = 0
+    shapes = []
+    for st in states:
+        d = st.to_dict()
+        if st.status == "failed" and st.reason == NO_MESH_REASON:
+            d["status"] = "skipped"
+            out["skipped_no_mesh"] += 1
+        shapes.append(d)
+    out["failed"] -= out["skipped_no_mesh"]
+    out["shapes"] = shapes
     return out
 
 

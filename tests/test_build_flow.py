@@ -289,10 +289,13 @@ def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
 
     doc = build_status(out)
     st = {s["model_id"]: s for s in doc["shapes"]}
-    assert (doc["done"], doc["failed"]) == (1, len(BAD_CASES))
+    no_mesh = [m for m, reason in BAD_CASES.items() if reason == mf.NO_MESH_REASON]
+    assert len(no_mesh) == 1
+    assert (doc["done"], doc["failed"], doc["skipped_no_mesh"]) == (1, len(BAD_CASES) - 1, 1)
     assert st["toy_car_0"]["status"] == "done"
     for model_id, reason in BAD_CASES.items():
-        assert st[model_id]["status"] == "failed" and st[model_id]["reason"] == reason, model_id
+        want = "skipped" if model_id in no_mesh else "failed"
+        assert st[model_id]["status"] == want and st[model_id]["reason"] == reason, model_id
         failure = mf.read_failure(out / BAD_SYNSET / model_id)
         assert failure["reason"] == reason and not failure["transient"]
     assert any("report:" in line for line in lines)

@@ -194,23 +194,24 @@ def test_per_synset_table_matches_the_status_document(page):
         want[st["synset"], "low"] += st["status"] == "done" and bool(st["low_quality"])
     rows = p.tables["synsets"]
     assert [r[0] for r in rows] == sorted({st["synset"] for st in status["shapes"]})
-    cols = ("shapes", "done", "low", "failed", "stale", "pending")
+    cols = ("shapes", "done", "low", "failed", "stale", "pending", "skipped")
     for r in rows:
-        assert [int(v) for v in r[1:7]] == [want[r[0], c] for c in cols], r
+        assert [int(v) for v in r[1:8]] == [want[r[0], c] for c in cols], r
         done = [st["metrics"]["chamfer_l1"] for st in status["shapes"]
                 if st["synset"] == r[0] and st["status"] == "done"]
-        assert float(r[7]) == pytest.approx(statistics.median(done), abs=6e-5)   # median CD
+        assert float(r[8]) == pytest.approx(statistics.median(done), abs=6e-5)   # median CD
     total = {c: sum(int(r[1 + i]) for r in rows) for i, c in enumerate(cols)}
     assert total == {"shapes": N, "done": status["done"], "low": status["low_quality"],
-                     "failed": status["failed"], "stale": status["stale"], "pending": status["pending"]}
+                     "failed": status["failed"], "stale": status["stale"], "pending": status["pending"],
+                     "skipped": status["skipped_no_mesh"]}
     # the markdown artifact's table: same counts, one line per synset
     md = synset_table_markdown([mf.ShapeState(**st) for st in status["shapes"]])
     lines = md.splitlines()
     assert len(lines) == 2 + len(rows)
     for line, r in zip(lines[2:], rows):
         cells = [c.strip() for c in line.strip("|").split("|")]
-        assert cells[0] == r[0] and cells[1:7] == r[1:7]
-        assert len(cells) == 7 + len(SYNSET_METRICS)
+        assert cells[0] == r[0] and cells[1:8] == r[1:8]
+        assert len(cells) == 8 + len(SYNSET_METRICS)
 
 
 def test_markdown_synset_table_escapes_names():
@@ -218,7 +219,7 @@ def test_markdown_synset_table_escapes_names():
            mf.ShapeState(synset="<b>", model_id="m", status="failed", reason="unreadable")]
     md = synset_table_markdown(sts)
     for line in md.splitlines()[2:]:
-        assert len(re.findall(r"(?<!\\)\|", line)) == 8 + len(SYNSET_METRICS), line
+        assert len(re.findall(r"(?<!\\)\|", line)) == 9 + len(SYNSET_METRICS), line
     assert "<b>" not in md and "](" not in md.replace("\\]\\(", "")
     assert synset_summary(sts)[1]["median"]["fscore_h"] == 1.0
 

@@ -109,6 +109,15 @@ def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect
     assert "1 failed" in st.message and "1 skipped (no mesh)" in st.message
     assert "prefect.flow-run.Partial" in _flow_run_events(s["flow_run_id"], "prefect.flow-run.Partial")
     assert "state Partial (exit 3)" in res.stderr
+    # status and the report agree: the mesh-less folder is skipped, not failed
+    res_st = runner.invoke(app, ["status", str(out), "--json"])
+    doc = json.loads(res_st.stdout)
+    assert (doc["done"], doc["failed"], doc["skipped_no_mesh"]) == (1, 1, 1), res_st.output
+    by_id = {x["model_id"]: x["status"] for x in doc["shapes"]}
+    assert by_id == {"toy_car_0": "done", "toy_garbage_0": "failed", "toy_missing_0": "skipped"}
+    assert "skipped (no mesh) 1" in runner.invoke(app, ["status", str(out)]).stdout
+    html = (out / "report.html").read_text()
+    assert "skipped (no mesh)" in html and "<h2>Failures (1)</h2>" in html
     # the same dataset, no refit: 1 of 2 failed is above --max-failed 0.0 ...
     res, s = _cli_build(car_tree, out, "--max-failed", "0.0")
     assert res.exit_code == 4, res.output

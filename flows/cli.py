@@ -247,15 +247,19 @@ def demo(out: Path = typer.Argument(Path("demo-out"), help="output folder"),
          train_minutes: float = typer.Option(3.0, "--train-minutes", help="training time limit (minutes)"),
          train_steps: Optional[int] = typer.Option(None, "--train-steps", help="training steps (default: the toy preset's)"),
          samples: int = typer.Option(4, help="meshes to sample"),
-         sample_steps: int = typer.Option(32, "--sample-steps", help="sampler steps")):
-    """Main job on the bundled toy data: toy tree -> build-dataset -> status and report -> train the toy model briefly -> sample meshes."""
+         sample_steps: int = typer.Option(64, "--sample-steps", help="sampler steps"),
+         category: str = typer.Option("chair", help="procedural category the model trains on "
+                                      "(chair | car | airplane | motorbike), or 'none': the toy tree's dataset"),
+         category_count: int = typer.Option(64, "--category-count", help="members of the category (70% train)")):
+    """Main job on the bundled toy data: toy tree -> build-dataset -> status and report; a procedural category -> build-dataset (oracle, R=32) -> train the toy model briefly -> sample meshes."""
     if train:
         _quiet_prefect()
     from flows.demo import run_demo
 
     code = run_demo(out, preset=preset, workers=workers, train=train, train_minutes=train_minutes,
                     train_steps=train_steps, samples=samples, sample_steps=sample_steps,
-                    echo=typer.echo, err=_err)
+                    category=None if category.lower() == "none" else category,
+                    category_count=category_count, echo=typer.echo, err=_err)
     raise typer.Exit(0 if code in (0, 3) else code)
 
 
@@ -607,6 +611,7 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
                   max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this much training"),
                   seed: Optional[int] = typer.Option(None, help="seed (default: the preset's)"),
                   device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default: the preset's, cpu)"),
+                  amp: Optional[str] = typer.Option(None, help="bf16: bfloat16 autocast (1.2-1.4x faster on CPUs with AVX-512 BF16 / AMX; default float32)"),
                   as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
     _quiet_prefect()
@@ -615,7 +620,7 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
     try:
         s = train_flow(dataset=str(dataset), run=str(run), preset=preset, steps=steps, batch=batch,
                        max_seconds=None if max_minutes is None else 60.0 * max_minutes, seed=seed,
-                       device=device)
+                       device=device, amp=amp)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)

@@ -1,10 +1,14 @@
 """The README's main job (`make demo` / `tetrapipe demo`): write the toy tree, build its
-dataset with the build-dataset flow, print the status, train the toy model briefly on the
-dataset (the train flow) and sample a few meshes from it (the sample flow); and
+dataset with the build-dataset flow (Mitsuba fits, malformed entries failing with their
+reasons), print the status; then write a procedural category (`pipeline.toy.make_category`,
+64 chairs by default), build it with the `oracle` preset at R=32, train the toy model on its
+train split (the train flow) and sample a few meshes from it (the sample flow); and
 `tetrapipe oracle`, a quick per-shape table of the direct baseline (no fitting).
 
-Layout of OUT: source/ (toy tree), dataset/ (build output, report.html), run/ (checkpoint,
-loss.csv, loss.png), samples/ (PLY + GLB + npz per mesh, preview.png, samples.json)."""
+Layout of OUT: source/ (toy tree), dataset/ (its build output, report.html),
+category-source/ + category/ (the category's tree, split.csv and build output), run/
+(checkpoint, loss.csv, loss.png), samples/ (PLY + GLB + npz per mesh, preview.png,
+samples.json). With category None the model trains on dataset/ instead."""
 from __future__ import annotations
 
 import time
@@ -17,26 +21,37 @@ from pipeline.grid import make_grid
 from pipeline.shapenet import discover, load_record
 from pipeline.store import ply_bytes
 from pipeline.surface_metrics import surface_metrics
-from pipeline.toy import make_toy_tree
+from pipeline.toy import CATEGORIES, make_category, make_toy_tree
+
+#: the category the demo's model trains on, its size and grid resolution
+DEMO_CATEGORY, DEMO_CATEGORY_COUNT, DEMO_CATEGORY_RESOLUTION = "chair", 64, 32
 
 
 def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = True,
              train_minutes: float = 3.0, train_steps: int | None = None, samples: int = 4,
-             sample_steps: int = 32, echo=print, err=print) -> int:
-    """Toy tree (with malformed entries) -> build-dataset -> status -> train -> sample.
+             sample_steps: int = 64, category: str | None = DEMO_CATEGORY,
+             category_count: int = DEMO_CATEGORY_COUNT, echo=print, err=print) -> int:
+    """Toy tree (with malformed entries) -> build-dataset -> status; then the category ->
+    build-dataset (oracle, R=32) -> train -> sample.
 
-    preset: the fit preset of the build (toy | smoke | fast | paper); the model is always the toy
-    one (scaled to the dataset's grid). train=False stops after the build. train_minutes /
+    preset: the fit preset of the toy tree's build (toy | smoke | fast | paper); the model is
+    always the toy one (scaled to the dataset's grid). train=False stops after the toy tree's
+    build. category: the procedural category the model trains on (`category_count` members,
+    seed 0, its train split), or None to train on the toy tree's dataset. train_minutes /
     train_steps: training stops at whichever comes first (a rerun resumes the run and trains
-    another train_minutes, up to the preset's steps). Returns the build's exit status (3: the
-    malformed entries failed, as they should; the rest is done), or 2 on bad arguments.
+    another train_minutes, up to the preset's steps). Returns the toy build's exit status (3:
+    the malformed entries failed, as they should; the rest is done), or 2 on bad arguments,
+    or the category build's status when that one found nothing to train on.
     """
     from flows.build import EXIT_FAILED, run_build_cli
     from flows.status import build_status, format_status
 
-    if train and (samples < 1 or sample_steps < 1 or train_minutes <= 0):
-        err(f"error: samples and sample_steps must be >= 1 and train_minutes > 0, got "
-            f"{samples}, {sample_steps}, {train_minutes}")
+    if train and (samples < 1 or sample_steps < 1 or train_minutes <= 0 or category_count < 4):
+        err(f"error: samples and sample_steps must be >= 1, train_minutes > 0 and "
+            f"category_count >= 4, got {samples}, {sample_steps}, {train_minutes}, {category_count}")
+        return 2
+    if train and category is not None and category not in CATEGORIES:
+        err(f"error: unknown category {category!r}; choose from {', '.join(CATEGORIES)} or none")
         return 2
     out = Path(out)
     src, dataset = out / "source", out / "dataset"
@@ -50,9 +65,32 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
          f"(3 = the malformed toy entries failed with their reasons, as intended)")
     echo(f"report: {dataset / 'report.html'}")
     if train:
-        train_and_sample(dataset, out / "run", out / "samples", minutes=train_minutes,
+        train_on = dataset
+        if category is not None:
+            train_on = out / "category"
+            ccode = build_category(out / "category-source", train_on, category, category_count,
+                                   workers=workers, echo=echo, err=err)
+            if ccode in (2, EXIT_FAILED):
+                return ccode
+        train_and_sample(train_on, out / "run", out / "samples", minutes=train_minutes,
                          steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo)
     echo(f"demo: done in {time.perf_counter() - t0:.0f} s")
+    return code
+
+
+def build_category(src: Path, out: Path, category: str, count: int, workers: int = 2,
+                   resolution: int = DEMO_CATEGORY_RESOLUTION, echo=print, err=print) -> int:
+    """`count` members of a procedural category (seed 0) and their split CSV under src, built
+    into out by the build-dataset flow with the oracle preset at `resolution`; returns the
+    build's exit status (a rerun finds the records done and fits nothing)."""
+    from flows.build import run_build_cli
+
+    t0 = time.perf_counter()
+    make_category(src, category, count, seed=0)
+    code = run_build_cli(source=src, out=out, preset="oracle", resolution=resolution,
+                         split_csv=src / "split.csv", workers=workers, echo=echo, err=err)
+    echo(f"demo: {count} procedural {category}s built with the oracle preset at R={resolution} "
+         f"(exit status {code}) in {time.perf_counter() - t0:.0f} s: {out}")
     return code
 
 

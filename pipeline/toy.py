@@ -32,7 +32,7 @@ from PIL import Image
 from pipeline.atomic import write_bytes, write_text
 
 __all__ = [
-    "ATLAS_SIZE", "BAD_CASES", "BAD_SYNSET", "CATEGORY_SPLIT", "COLOUR_RANGES",
+    "ATLAS_SIZE", "BAD_CASES", "BAD_SYNSET", "CATEGORIES", "CATEGORY_SPLIT", "COLOUR_RANGES",
     "MIN_THICKNESS", "NORMALISED_EXTENT", "SAMPLE_MESHES", "SAMPLE_SYNSET", "SPLIT_COLUMNS",
     "SYNSETS", "TILES", "TOY_SHAPES", "WOOD_HSV", "CategoryMember", "Material", "Tile",
     "ToyPart", "ToyShape", "assign_splits", "box_uv", "category_member", "category_splits",
@@ -1080,6 +1080,8 @@ def _motorbike_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
 
 _MEMBER_BUILDERS = {"airplane": _airplane_member, "car": _car_member, "chair": _chair_member,
                     "motorbike": _motorbike_member}
+#: the procedural categories of `make_category` / `category_member`
+CATEGORIES = tuple(sorted(_MEMBER_BUILDERS))
 #: Part groups only some members have (a chair's arms): part -> material.
 _OPTIONAL_PARTS = {"chair": {"arms": "wood"}}
 

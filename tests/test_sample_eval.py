@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -330,7 +331,7 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     calls = []
 
     def fake_build(*, source, out, **kw):
-        calls.append(kw["preset"])
+        calls.append((kw["preset"], Path(out).name, kw.get("split_csv")))
         write_dataset(out, shapes=2, resolution=16)
         return 3
 
@@ -339,9 +340,12 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     monkeypatch.setattr(flows.status, "format_status", lambda doc: f"status of {doc['out']}")
     lines = []
     code = demo.run_demo(tmp_path / "d", preset="smoke", train_steps=3, samples=2,
-                         sample_steps=2, echo=lines.append, err=lines.append)
+                         sample_steps=2, category_count=6, echo=lines.append, err=lines.append)
     text = "\n".join(lines)
-    assert code == 3 and calls == ["smoke"]
+    # the toy tree with the given preset, then the category (oracle, with its split CSV)
+    cat_src = tmp_path / "d" / "category-source"
+    assert code == 3 and calls == [("smoke", "dataset", None), ("oracle", "category", cat_src / "split.csv")]
+    assert len(list((cat_src / "03001627").iterdir())) == 6 and (cat_src / "split.csv").is_file()
     run, samples = tmp_path / "d" / "run", tmp_path / "d" / "samples"
     summary = json.loads((run / tr.SUMMARY_NAME).read_text())
     assert summary["step"] == 3 and summary["shapes"] == 2 and summary["resolution"] == 16
@@ -353,6 +357,14 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
         assert e["ply"] in text
     assert (samples / sm.PREVIEW_NAME).is_file()
     assert str(run / tr.LOSS_PNG_NAME) in text and f"samples: {samples}" in text
+    assert json.loads((run / tr.CONFIG_NAME).read_text())["data"]["folder"].endswith("category/consolidated")
+    # category none: the model trains on the toy tree's dataset; an unknown category is refused
+    calls.clear()
+    assert demo.run_demo(tmp_path / "g", preset="smoke", train_steps=1, samples=1, sample_steps=1,
+                         category=None, echo=lines.append, err=lines.append) == 3
+    assert calls == [("smoke", "dataset", None)] and not (tmp_path / "g" / "category").exists()
+    assert demo.run_demo(tmp_path / "h", category="sofa", echo=lines.append, err=lines.append) == 2
+    assert "unknown category 'sofa'" in lines[-1]
 
     lines.clear()
     assert demo.run_demo(tmp_path / "e", train=False, echo=lines.append, err=lines.append) == 3

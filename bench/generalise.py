@@ -4,7 +4,7 @@
     .venv/bin/tetrapipe build SRC DATA --preset oracle --split-csv SRC/split.csv --workers 2
     .venv/bin/python bench/generalise.py DATA RUN [--minutes 60] [--eval-minutes 10]
         [--samples 64] [--test 64] [--batch 4] [--lr 1e-3] [--warmup 200] [--ema 0.999]
-        [--prune 1] [--sampler-steps 32] [--seed 0]
+        [--prune 1] [--sampler-steps 32] [--seed 0] [--amp none|bf16]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
 Training (pipeline.model.train, ModelConfig.toy) runs on the whole train split, in chunks of
@@ -72,7 +72,7 @@ def train_config(a, steps: int, max_seconds: float | None) -> tr.TrainConfig:
                           ema_decay=a.ema, prune=None if a.prune == "none" else
                           ("exact" if a.prune == "exact" else int(a.prune)),
                           seed=a.seed, checkpoint_every=500, log_every=100, split="train",
-                          max_seconds=max_seconds)
+                          max_seconds=max_seconds, amp=None if a.amp == "none" else a.amp)
 
 
 def score_folders(samples: Path, test_dir: Path) -> dict:
@@ -128,6 +128,7 @@ def main(argv=None) -> int:
     p.add_argument("--prune", default="1")
     p.add_argument("--sampler-steps", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--amp", default="none", help="none | bf16 (TrainConfig.amp)")
     a = p.parse_args(argv)
     run = a.run
     run.mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,7 @@ LOSS_TABLE_ROWS = 50
 
 def configs(preset: str = "toy", steps: int | None = None, batch: int | None = None,
             max_seconds: float | None = None, seed: int | None = None, resolution: int | None = None,
-            device: str | None = None):
+            device: str | None = None, amp: str | None = None):
     """(TrainConfig, ModelConfig) of a preset with the CLI's overrides. resolution: the
     dataset's grid (the model's level 0); see pipeline.model.train.model_config_for."""
     from pipeline.model.train import TrainConfig, model_config_for
@@ -34,7 +34,7 @@ def configs(preset: str = "toy", steps: int | None = None, batch: int | None = N
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r} ({', '.join(PRESETS)})")
     kw = {k: v for k, v in (("steps", steps), ("batch_size", batch), ("max_seconds", max_seconds),
-                            ("seed", seed), ("device", device)) if v is not None}
+                            ("seed", seed), ("device", device), ("amp", amp)) if v is not None}
     return TrainConfig.preset(preset, **kw), model_config_for(preset, resolution)
 
 
@@ -71,7 +71,7 @@ def summary_markdown(s: dict) -> str:
 @flow(name=FLOW_NAME, log_prints=True)
 def train(dataset: str, run: str, preset: str = "toy", steps: int | None = None,
           batch: int | None = None, max_seconds: float | None = None,
-          seed: int | None = None, device: str | None = None) -> dict:
+          seed: int | None = None, device: str | None = None, amp: str | None = None) -> dict:
     """Train (or resume) the model of `preset` on `dataset` into `run`; returns the summary
     of pipeline.model.train.train."""
     from pipeline.model.train import dataset_folder, load_training_set, train as _train
@@ -79,7 +79,7 @@ def train(dataset: str, run: str, preset: str = "toy", steps: int | None = None,
     log = get_run_logger()
     ds, _ = load_training_set(dataset_folder(dataset))
     cfg, mcfg = configs(preset, steps, batch, max_seconds, seed, int(ds.info["resolution"]),
-                        device)
+                        device, amp)
     art = safe_artifact(create_progress_artifact, progress=0.0, key="train-progress",
                 description=f"training steps of {run}")
 

@@ -88,6 +88,42 @@ def test_bfloat16_tetraconv_close_to_float32(small):
     assert float((y16.float() - y32).abs().max() / y32.abs().max()) < 2e-2  # bf16: 8-bit mantissa
 
 
+def test_tetraconv_under_bf16_autocast_runs_in_bf16_with_float32_grads(small):
+    """torch does not autocast a custom Function: TetraConv casts itself, as a Linear would,
+    and its float32 parameters get float32 gradients close to the float32 pass's."""
+    table = small.levels[0].neighbors
+    gen = torch.Generator().manual_seed(4)
+    x = torch.randn(2, table.shape[0], 16, generator=gen)
+    conv = TetraConv(16, 8, table)
+    y32 = conv(x)
+    y32.square().mean().backward()
+    g32 = conv.weight.grad.clone()
+    conv.weight.grad = None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y16 = conv(x)
+    assert y16.dtype == torch.bfloat16
+    assert float((y16.float() - y32.detach()).abs().max() / y32.detach().abs().max()) < 2e-2
+    y16.float().square().mean().backward()
+    assert conv.weight.grad.dtype == torch.float32
+    assert float((conv.weight.grad - g32).abs().max() / g32.abs().max()) < 5e-2
+
+
+def test_groupnorm_statistics_stay_float32_under_bf16(small):
+    from pipeline.model.unet import GroupNorm
+
+    gn = GroupNorm(4, 16)
+    gen = torch.Generator().manual_seed(5)
+    x = 300.0 + torch.randn(2, 500, 16, generator=gen)    # a large mean: bf16 statistics break
+    ref = gn(x)
+    y = gn(x.bfloat16())
+    assert y.dtype == torch.bfloat16
+    # the error is the input's own bf16 rounding (300 +- 1 in 8 bits: steps of 2), not the
+    # statistics': computed in bf16 the variance would be mostly rounding
+    xr = gn(x.bfloat16().float())
+    assert float((y.float() - xr).abs().max()) < 0.05
+    assert float((ref - xr).abs().max()) < 2.5
+
+
 def test_tetraconv_module_checks_shapes(small):
     table = small.levels[0].neighbors
     conv = TetraConv(3, 4, table)

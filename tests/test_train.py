@@ -289,3 +289,22 @@ def test_tetunet_trains_pruned_and_samples_on_the_full_grid(tmp_path):
     dropped = ~run.pruning.kept[0]
     # dropped vertices: a sign (+-1) and no deformation
     assert set(np.unique(sdf[dropped])) <= {-1.0, 1.0} and np.all(deform[dropped] == 0)
+
+
+def test_bf16_autocast_trains_the_tetunet_close_to_float32(tmp_path):
+    """amp="bf16": the loop runs the TetUNet under a bfloat16 autocast; weights, checkpoint
+    and optimiser stay float32, and the first steps' losses follow the float32 run's."""
+    out = write_dataset(tmp_path / "out", shapes=2, resolution=16)
+    mcfg = tr.model_config_for("toy", 16)
+    runs = {}
+    for amp in (None, "bf16"):
+        tr.train(out, tmp_path / f"run_{amp}", cfg(steps=4, batch_size=2, amp=amp), mcfg)
+        runs[amp] = tr.read_loss_log(tmp_path / f"run_{amp}" / tr.LOSS_CSV_NAME)["loss"]
+        ck = tr.load_checkpoint(tmp_path / f"run_{amp}" / tr.CHECKPOINT_NAME)
+        assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+        assert ck["train_config"]["amp"] == amp
+    assert np.all(np.isfinite(runs["bf16"]))
+    # same seeds, same batches and noise: bf16 rounding only (step 1 has identical weights)
+    assert runs["bf16"][0] == pytest.approx(runs[None][0], rel=3e-2)
+    with pytest.raises(ValueError, match="amp"):
+        tr.TrainConfig(amp="fp8")

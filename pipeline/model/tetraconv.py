@@ -133,6 +133,12 @@ def _apply(x, index, k, weight, bias, chunk_bytes):
     c = x.shape[2]
     if weight.shape[1] != k * c:
         raise ValueError(f"weight {tuple(weight.shape)} does not match K={k} x C={c}")
+    if torch.is_autocast_enabled(x.device.type):
+        # a custom Function is not autocast by torch: cast here, as a Linear would be (the
+        # backward accumulates the low-precision gradients in float32)
+        dt = torch.get_autocast_dtype(x.device.type)
+        x, weight = x.to(dt), weight.to(dt)
+        bias = None if bias is None else bias.to(dt)
     rows = chunk_rows(k * c, x.element_size(), x.device, chunk_bytes)
     return _TetraConvFunction.apply(x.contiguous(), weight, bias, index, k, rows)
 

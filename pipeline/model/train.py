@@ -45,6 +45,10 @@ LOSS_COLUMNS = ("step", "loss", "grad_norm", "lr", "seconds")
 CHECKPOINT_FORMAT = 1
 
 
+#: TrainConfig.amp -> autocast dtype (None: float32 throughout)
+AMP_DTYPES = {None: None, "bf16": torch.bfloat16}
+
+
 @dataclass
 class TrainConfig:
     """Optimisation settings (the model's are `pipeline.model.config.ModelConfig`).
@@ -64,7 +68,11 @@ class TrainConfig:
     prune: None (the full grid), "exact" (pipeline.model.prune's receptive-field pruning:
     the output on the training surfaces equals the full network's) or an int r (the core
     dilated by r rings of grid edges, the paper's practice); the network, the data and the
-    noise then live on the kept vertices only.
+    noise then live on the kept vertices only;
+    amp: None (float32) or "bf16": the forward pass and loss under a bfloat16 autocast
+    (TetraConv, Linear and attention in bfloat16; GroupNorm statistics, the gradient
+    accumulation of TetraConv, the weights and the optimiser stay float32): 1.2-1.4x the
+    shapes per second on this CPU (bench/train_step.py).
     """
 
     steps: int = 100_000
@@ -85,6 +93,7 @@ class TrainConfig:
     preload_max_bytes: int = 2 << 30
     prune: str | int | None = None
     device: str = "cpu"                  # "auto" | "cpu" | "cuda[:k]" (pipeline.devices)
+    amp: str | None = None
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
@@ -96,6 +105,9 @@ class TrainConfig:
         if not (self.prune is None or self.prune == "exact"
                 or (isinstance(self.prune, int) and self.prune >= 0)):
             raise ValueError(f"prune must be None, 'exact' or rings >= 0, got {self.prune!r}")
+        if self.amp not in AMP_DTYPES:
+            raise ValueError(f"amp must be one of {sorted(k for k in AMP_DTYPES if k)} or None, "
+                             f"got {self.amp!r}")
 
     # ------------------------------------------------------------------ presets
     @classmethod
@@ -579,6 +591,7 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
             "parameters": n_params, "pruning": prune_state})
         write_loss_png(run_dir)
 
+    amp_dtype = AMP_DTYPES[config.amp]
     start_step, t_call = step, time.perf_counter()
     rows: list[tuple] = []
     stopped_early = False
@@ -589,7 +602,8 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
         for g in opt.param_groups:
             g["lr"] = lr
         x0 = batches.batch(step).to(device, non_blocking=True)
-        loss = diffusion.loss(model, x0, generator=gen)
+        with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
+            loss = diffusion.loss(model, x0, generator=gen).float()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

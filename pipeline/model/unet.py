@@ -69,9 +69,12 @@ class GroupNorm(nn.Module):
         b, n, c = x.shape
         g = self.groups
         s = x if self.core is None else x.index_select(1, self.core)
-        var, mean = torch.var_mean(s.reshape(b, -1, g, c // g), dim=(1, 3), correction=0, keepdim=True)
-        y = (x.view(b, n, g, c // g) - mean) * torch.rsqrt(var + self.eps)
-        return torch.addcmul(self.bias, y.view(b, n, c), self.weight)
+        # statistics in float32 also under a bfloat16 autocast (its 8-bit mantissa would
+        # round the variance of wide groups); the output keeps x's dtype
+        var, mean = torch.var_mean(s.reshape(b, -1, g, c // g).float(), dim=(1, 3), correction=0,
+                                   keepdim=True)
+        y = (x.view(b, n, g, c // g).float() - mean) * torch.rsqrt(var + self.eps)
+        return torch.addcmul(self.bias, y.view(b, n, c), self.weight).to(x.dtype)
 
     def reach(self, needed: np.ndarray) -> np.ndarray:
         return _reach_global(self, needed)

@@ -768,8 +768,11 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
     states = [mf.classify(out, r.synset, r.model_id, r.path, config_hash=config_hash,
                           grid_hash=grid_hash, num_vertices=nv, gate=gate, split=r.split)
               for r in records]
-    mf.rebuild_manifest(out, states, config_hash=config_hash, grid_hash=grid_hash,
-                        num_vertices=nv, gate=gate)
+    every = mf.rebuild_manifest(out, states, config_hash=config_hash, grid_hash=grid_hash,
+                                num_vertices=nv, gate=gate)
+    scache = mf.active_stat_cache()
+    if scache is not None:               # memoised classifications of shapes no longer here
+        scache.prune_states({st.key for st in every})
     _prune_work(out)
     doc = mf.summarize(states)
     from prefect.runtime import flow_run

@@ -135,20 +135,27 @@ def current_source_hashes(meta: dict, source: str | Path | None) -> dict[str, st
     shape's mesh path now (None: use meta's). Returns {path: sha256} or None when a file is
     gone.
     """
-    files = meta.get("source_files")
-    if not isinstance(files, dict) or not files:
+    paths = source_paths(meta, source)
+    if not paths:
         return None
-    old_root = Path(str(meta.get("source", ""))).parent
-    new_root = Path(source).parent if source is not None else old_root
     out = {}
-    for f in files:
-        rel = os.path.relpath(f, old_root)
-        p = Path(os.path.normpath(new_root / rel))
+    for p in paths:
         try:
-            out[str(p)] = hash_file(p)
+            out[p] = hash_file(p)
         except OSError:
             return None
     return out
+
+
+def source_paths(meta: dict, source: str | Path | None) -> list[str]:
+    """The source files a record read (meta.json's `source_files`), at the shape's current
+    location (`source`: its mesh path now; None: meta's): [] when meta lists none."""
+    files = meta.get("source_files")
+    if not isinstance(files, dict) or not files:
+        return []
+    old_root = Path(str(meta.get("source", ""))).parent
+    new_root = Path(source).parent if source is not None else old_root
+    return [os.path.normpath(new_root / os.path.relpath(f, old_root)) for f in files]
 
 
 def current_key(folder: str | Path, source: str | Path | None, config_hash: str,
@@ -317,7 +324,9 @@ class ShapeState:
                 for f, v in ((f, getattr(self, f)) for f in _STATE_FIELDS)}
 
 
+
 _STATE_FIELDS = tuple(f.name for f in fields(ShapeState))
+_STATE_DEFAULTS = {f: v for f, v in ShapeState("", "", "").to_dict().items() if f != "status"}
 
 
 def _meta(folder: Path) -> dict | None:
@@ -327,10 +336,56 @@ def _meta(folder: Path) -> dict | None:
         return None
 
 
+#: bump when classify's rules change: memoised classifications of older rules are ignored
+CLASSIFY_VERSION = 1
+
+
 def classify(out: str | Path, synset: str, model_id: str, source: str | Path | None, *,
              config_hash: str, grid_hash: str, num_vertices: int | None = None,
              gate: QualityGate | None = None, split: str | None = None) -> ShapeState:
-    """Status of one shape in OUT for the given config and grid (reads files, fits nothing)."""
+    """Status of one shape in OUT for the given config and grid (reads files, fits nothing).
+
+    With a stat cache active (`stat_cache`), the answer is memoised there and reused while
+    the same arguments meet the same stat of every file it was made from (the record's
+    meta.json, sample.npz and failure.json, the source files): a status of 50,000 unchanged
+    shapes then costs a few stats per shape, no meta.json read."""
+    cache = _ACTIVE_CACHE
+    if cache is None or cache.verify:
+        return _classify(out, synset, model_id, source, config_hash=config_hash,
+                         grid_hash=grid_hash, num_vertices=num_vertices, gate=gate, split=split)
+    key = shape_key(synset, model_id)
+    # the arguments, hashed (the memo stays small: 50,000 of them live in one JSON file)
+    context = hashlib.sha256(json.dumps(
+        [CLASSIFY_VERSION, None if source is None else str(source), config_hash, grid_hash,
+         num_vertices, (gate or QualityGate()).to_dict(), split], sort_keys=True).encode()
+    ).hexdigest()[:24]
+    folder = os.path.abspath(record_folder(out, synset, model_id))
+    own = [os.path.join(folder, n) for n in (store.META_NAME, store.SAMPLE_NAME, FAILURE_NAME)]
+    hit = cache.state(key, context, own)
+    if hit is not None:
+        try:
+            return ShapeState(synset=synset, model_id=model_id, **hit)
+        except TypeError:                 # a memo of other fields: classify again
+            pass
+    before = cache._stats(own)
+    sources: list[str] = []
+    st = _classify(out, synset, model_id, source, config_hash=config_hash, grid_hash=grid_hash,
+                   num_vertices=num_vertices, gate=gate, split=split, used=sources)
+    if source is not None:
+        sources.append(os.path.abspath(source))
+    if cache._stats(own) == before:
+        # only the fields that differ from a fresh state's (most are empty)
+        d = {f: v for f, v in st.to_dict().items()
+             if f not in ("synset", "model_id") and v != _STATE_DEFAULTS.get(f)}
+        cache.remember_state(key, context, own, sorted(set(map(os.path.abspath, sources))), d)
+    return st
+
+
+def _classify(out: str | Path, synset: str, model_id: str, source: str | Path | None, *,
+              config_hash: str, grid_hash: str, num_vertices: int | None = None,
+              gate: QualityGate | None = None, split: str | None = None,
+              used: list[str] | None = None) -> ShapeState:
+    """classify without the memo; used: gets the source files the record's check read."""
     folder = record_folder(out, synset, model_id)
     st = ShapeState(synset, model_id, "pending", split=split,
                     source=str(source) if source is not None else None)
@@ -341,6 +396,8 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
         st.fit_seconds = (meta.get("timings") or {}).get("total_s")
         st.computed_at = meta.get("computed_at")
         st.record_key = meta.get("key")
+        if used is not None:
+            used.extend(source_paths(meta, source))
         key = current_key(folder, source, config_hash, grid_hash, meta=meta)
         problems = (["stale: a source file it was made from is gone"] if key is None else
                     store.validate_record(folder, key=key, num_vertices=num_vertices,

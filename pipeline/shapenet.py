@@ -203,15 +203,17 @@ def _no_links_below(p: Path, root: Path | None) -> bool:
     lstat calls instead of realpath's one per component from / (discovery at 50k shapes)."""
     if root is None:
         return False
-    try:
-        rel = p.relative_to(root)
-    except ValueError:
+    # on strings: pathlib's relative_to and joins cost 4x the lstat calls themselves
+    ps, top = os.fspath(p), os.fspath(root).rstrip(os.sep)
+    if ps.rstrip(os.sep) == top:
+        return True
+    if not ps.startswith(top + os.sep):
         return False
-    q = root
-    for part in rel.parts:
-        if part in ("..", "."):
+    q = top
+    for part in ps[len(top) + 1:].split(os.sep):
+        if part in ("..", ".", ""):
             return False
-        q = q / part
+        q = q + os.sep + part
         if os.path.islink(q):
             return False
     return True

@@ -10,6 +10,11 @@ recomputed.
 "Racily clean" entries (a file modified within `RACY_NS` of being hashed, where a second
 write in the same timestamp tick could go unseen) are not trusted and are hashed again.
 
+The same file keeps a memo of each shape's classification (`state` / `remember_state`):
+the status a shape had, valid while the same inputs (config, grid, gate, split, source
+path) meet the same stat of every file it was made from (meta.json, sample.npz,
+failure.json, the source files), so a status of 50,000 done shapes reads no meta.json.
+
 The cache is one JSON file (OUT/.statcache.json), read at the start of a build or status and
 written atomically at the end, by the flow process only; worker processes hash what they fit
 themselves. A missing, unreadable or foreign-version file is an empty cache (it only costs a
@@ -46,13 +51,19 @@ class StatCache:
         self.path = Path(path) if path is not None else None
         self.verify = verify
         self.entries: dict[str, list] = {}
+        #: shape key -> [context, source paths, stats of the record's files and the sources
+        #: (None: absent), stored_at ns, state fields]
+        self.states: dict[str, list] = {}
         self.hits = self.misses = 0
+        self.state_hits = 0
         self._dirty = False
         if self.path is not None and not verify:
             try:
                 doc = json.loads(self.path.read_text())
                 if doc.get("version") == VERSION and isinstance(doc.get("files"), dict):
                     self.entries = doc["files"]
+                    if isinstance(doc.get("states"), dict):
+                        self.states = doc["states"]
             except (OSError, ValueError):
                 pass
 
@@ -103,6 +114,53 @@ class StatCache:
             return
         self._store(os.path.abspath(path), st, digest, time.time_ns())
 
+    @staticmethod
+    def _stats(paths: list[str]) -> list:
+        out = []
+        for p in paths:
+            try:
+                out.append(_stat(os.stat(p)))
+            except FileNotFoundError:
+                out.append(None)
+        return out
+
+    def state(self, key: str, context: str, own: list[str]) -> dict | None:
+        """The memoised classification of shape `key` (the state's fields), when it was made
+        in the same `context` and its files (`own`: the record's, whose paths follow from the
+        key; and the memo's source files) have the same stat (absent ones still absent) and
+        were not racily modified when it was stored; else None. A file that cannot be
+        stat'ed is a miss."""
+        e = self.states.get(key)
+        if e is None or e[0] != context:
+            return None
+        try:
+            now = self._stats(own + e[1])
+        except OSError:
+            return None
+        if now != e[2] or any(st is not None and st[1] >= e[3] - RACY_NS for st in now):
+            return None
+        self.state_hits += 1
+        return e[4]
+
+    def remember_state(self, key: str, context: str, own: list[str], sources: list[str],
+                       state: dict) -> None:
+        """Memoise shape `key`'s classification `state` (its fields), made from the record's
+        files `own` and the source files `sources` (absolute; absent ones included)."""
+        try:
+            stats = self._stats(own + sources)
+        except OSError:
+            return
+        self.states[key] = [context, list(sources), stats, time.time_ns(), state]
+        self._dirty = True
+
+    def prune_states(self, keep: set[str]) -> int:
+        """Drop memoised classifications of shapes not in `keep` (shape keys)."""
+        gone = [k for k in self.states if k not in keep]
+        for k in gone:
+            del self.states[k]
+        self._dirty = self._dirty or bool(gone)
+        return len(gone)
+
     def prune(self, keep: set[str]) -> int:
         """Drop entries whose path is not in `keep` (absolute paths): no unbounded growth."""
         gone = [k for k in self.entries if k not in keep]
@@ -120,7 +178,8 @@ class StatCache:
         """Write the cache atomically (when it changed and has a file)."""
         if self.path is None or not self._dirty:
             return
-        atomic.write_bytes(self.path, json.dumps({"version": VERSION, "files": self.entries},
+        atomic.write_bytes(self.path, json.dumps({"version": VERSION, "files": self.entries,
+                                                  "states": self.states},
                                                  separators=(",", ":")).encode())
         self._dirty = False
 

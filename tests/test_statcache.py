@@ -176,3 +176,55 @@ def test_rerun_removes_the_work_folder_of_a_done_shape(procedural_tree, tmp_path
     s = build_dataset(**kw)
     assert s["fitted"] == 0 and s["done"] == 1
     assert not (out / mf.WORK_DIR).exists()
+
+
+def test_status_memo_rereads_exactly_the_changed_shapes(procedural_tree, tmp_path, prefect_harness,
+                                                       monkeypatch):
+    """A second status classifies every unchanged shape from the stat cache's memo (no
+    meta.json read); a touched texture re-reads that shape only (still done); one more byte
+    in a mesh makes exactly that shape stale; another quality gate or --verify's fresh cache
+    classifies everything again; the memo equals a classification without it."""
+    import shutil
+
+    from flows.build import build_dataset
+    from flows.status import build_status
+
+    src = tmp_path / "src"
+    shutil.copytree(procedural_tree, src)
+    out = tmp_path / "out"
+    assert build_dataset(source=str(src), out=str(out), preset="smoke", limit=3, workers=1,
+                         runner="thread")["fitted"] == 3
+    _backdate(src, out)
+    first = build_status(out)                           # stats changed: classified, memoised
+    reads = []
+    real = mf._meta
+    monkeypatch.setattr(mf, "_meta", lambda folder: reads.append(Path(folder).name) or real(folder))
+    doc = build_status(out)
+    assert reads == [] and doc == first and doc["done"] == 3
+    metas = {p.parent.name: json.loads(p.read_text()) for p in out.glob("*/*/meta.json")}
+    a, b = sorted(metas)[:2]
+    texture = next((f for f in metas[a]["source_files"] if f.endswith(".png")), None)
+    touched = texture or next(f for f in metas[a]["source_files"] if f.endswith(".obj"))
+    os.utime(touched, (time.time() - 20, time.time() - 20))
+    doc = build_status(out)
+    assert reads == [a] and doc["done"] == 3
+    reads.clear()
+    mesh = next(f for f in metas[b]["source_files"] if f.endswith(".obj"))
+    with open(mesh, "ab") as fh:
+        fh.write(b"\n# one more byte\n")
+    _old(Path(mesh), 20)
+    doc = build_status(out)
+    assert reads == [b] and (doc["done"], doc["stale"]) == (2, 1)
+    assert {s["model_id"]: s["status"] for s in doc["shapes"]}[b] == "stale"
+    # the same answer without the memo (the plain rules)
+    monkeypatch.setattr(mf, "classify", lambda *x, **k: mf._classify(*x, **k))
+    assert build_status(out) == doc
+    monkeypatch.undo()
+    # another gate is another question: everything classified again
+    info = json.loads((out / mf.BUILD_INFO_NAME).read_text())
+    info["quality"] = {"minimum": {"fscore_h": 0.999999}, "maximum": {}}
+    (out / mf.BUILD_INFO_NAME).write_text(json.dumps(info))
+    reads.clear()
+    monkeypatch.setattr(mf, "_meta", lambda folder: reads.append(Path(folder).name) or real(folder))
+    doc = build_status(out)
+    assert len(reads) == 3 and doc["low_quality"] >= 1

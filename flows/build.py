@@ -23,6 +23,7 @@ does not hold, nor skip a re-score.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
 import queue
 import shutil
@@ -103,6 +104,14 @@ def check_max_failed(max_failed) -> float:
         raise BuildArgumentError(f"max_failed must be a fraction in [0, 1] of the shapes, "
                                  f"got {max_failed!r}")
     return v
+
+
+def check_shapes_per_task(k) -> int:
+    """shapes_per_task as an int >= 1 (BuildArgumentError otherwise)."""
+    if isinstance(k, bool) or not isinstance(k, (int, str)) or not str(k).strip().isdigit() \
+            or int(k) < 1:
+        raise BuildArgumentError(f"shapes_per_task must be an integer >= 1, got {k!r}")
+    return int(k)
 
 
 def build_verdict(done: int, failed: int, counted: int, max_failed: float) -> tuple[str, int, str]:
@@ -422,6 +431,10 @@ def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = Non
     """One shape: skip when done, else fit it (or re-score a done record with older
     metrics) where the runner says (see module docstring). timeout: the wall-clock limit
     of the worker's call, s (process runner: the worker is killed past it; None/0: none)."""
+    return _fit_one(job, runner, pool_id, timeout)
+
+
+def _fit_one(job: dict, runner: str, pool_id: str | None, timeout: float | None) -> dict:
     done = skip_if_done(job, rescore=False)
     if done is not None:
         return done
@@ -431,6 +444,32 @@ def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = Non
             raise RuntimeError(f"no worker pool {pool_id!r} in this process")
         return pool.run(process_shape, job, timeout=timeout or None)
     return process_shape(job)
+
+
+#: the status of a fit-shapes outcome whose shape raised (a transient error, a dead or killed
+#: worker): the flow runs that shape again as a fit-shape task, with its retries
+RETRY_ALONE = "retry-alone"
+
+
+@task(name="fit-shapes", task_run_name="fit {n} shapes from {first}", retries=0,
+      result_serializer="json", persist_result=False)
+def fit_shapes_task(jobs: list[dict], n: int, first: str, runner: str = "process",
+                    pool_id: str | None = None, timeout: float | None = None) -> list[dict]:
+    """Several shapes in one task run (`--shapes-per-task`): each as fit-shape would, one
+    after the other (each with its own worker call and timeout). A shape whose fit raises is
+    returned as {"status": RETRY_ALONE, "error": ...}: the flow hands it to a fit-shape task
+    of its own, so its retries and final failure follow the one-shape rules and the other
+    shapes of the chunk are not run again. n / first: for the task-run name."""
+    out = []
+    for job in jobs:
+        if _INTERRUPTED.is_set():
+            raise BuildInterrupted("build stopped")
+        try:
+            out.append(_fit_one(job, runner, pool_id, timeout))
+        except Exception as exc:
+            out.append({"status": RETRY_ALONE, "synset": job["synset"],
+                        "model_id": job["model_id"], "error": f"{type(exc).__name__}: {exc}"})
+    return out
 
 
 # ------------------------------------------------------------------------- runners
@@ -462,6 +501,12 @@ def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: s
         return
     with ThreadPoolTaskRunner(max_workers=workers) as tr:
         if runner != "process":
+            if to_fit is None or to_fit > 0:
+                # the fits run in this process's threads: import what they use once, here;
+                # two threads importing Mitsuba at once can see it half-initialised
+                # ("module 'mitsuba' has no attribute 'variant'")
+                for name in (*WORKER_PRELOAD, "mitsuba"):
+                    importlib.import_module(name)
             yield tr
             return
         size = workers if to_fit is None else max(1, min(workers, to_fit))
@@ -658,6 +703,7 @@ class _Progress:
         self.total, self.completed = total, 0
         self._shown, self._shown_at = -1.0, 0.0
         self.counts = {"fitted": 0, "skipped": 0, "failed": 0, "rescored": 0}
+        self.task_runs = 0
         self.artifact = safe_artifact(create_progress_artifact, progress=0.0,
                                        key="build-progress",
                                        description=f"shapes finished of {total} in {out}")
@@ -710,52 +756,90 @@ class _Progress:
 def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, workers: int,
               dask_address: str | None, fail_fast: bool, config_hash: str,
               grid_hash: str, to_fit: int | None = None, timeout: float | None = None,
-              memory_limit_mb: int | None = None) -> bool:
-    """Run the fit-shape tasks, at most 2 x workers in flight; returns True when fail_fast
-    stopped the batch. Tasks whose retries ran out are recorded as failures (transient, or
-    for a timeout / out-of-memory death deterministic: _final_failure)."""
+              memory_limit_mb: int | None = None, shapes_per_task: int = 1) -> bool:
+    """Run the shapes as tasks, at most 2 x workers task runs in flight; returns True when
+    fail_fast stopped the batch. shapes_per_task 1: a fit-shape task per shape; K > 1: a
+    fit-shapes task per K shapes (K times fewer task runs, so less Prefect bookkeeping per
+    shape), whose shapes that raised run again alone as fit-shape tasks. Tasks whose retries
+    ran out are recorded as failures (transient, or for a timeout / out-of-memory death
+    deterministic: _final_failure). progress.task_runs counts the task runs submitted."""
     pool_id = f"{os.getpid()}-{id(todo)}"
     stop = fail_fast and progress.counts["failed"] > 0
-    fit_task = fit_shape_task
+    k = check_shapes_per_task(shapes_per_task)
+    fit_task, chunk_task = fit_shape_task, fit_shapes_task
     if timeout and runner == "thread":
         # no worker process to kill here: Prefect's own task timeout (best effort). Not for
         # dask: a task copy made by with_options does not pickle; a Dask worker enforces no
         # limit (its own --lifetime / memory limits apply)
         fit_task = fit_shape_task.with_options(timeout_seconds=timeout)
+        chunk_task = fit_shapes_task.with_options(timeout_seconds=timeout * k)
     with _task_runner(runner, workers, dask_address, pool_id, to_fit, memory_limit_mb) as tr:
         done_q: queue.Queue = queue.Queue()
-        pending, inflight = iter(todo), {}
+        chunks = iter([todo[i:i + k] for i in range(0, len(todo), k)] if k > 1 else [])
+        singles = iter(todo) if k == 1 else iter(())
+        alone: list[dict] = []                 # shapes of a chunk that raised
+        inflight: dict = {}
+
+        def submit(job=None, chunk=None) -> None:
+            if chunk is not None:
+                fut = tr.submit(chunk_task, {"jobs": chunk, "n": len(chunk),
+                                             "first": f"{chunk[0]['synset']}/{chunk[0]['model_id']}",
+                                             "runner": runner, "pool_id": pool_id,
+                                             "timeout": timeout})
+            else:
+                fut = tr.submit(fit_task, {"job": job, "runner": runner, "pool_id": pool_id,
+                                           "timeout": timeout})
+            progress.task_runs += 1
+            inflight[fut] = (job, chunk)
+            fut.add_done_callback(done_q.put)
 
         def submit_next() -> bool:
-            job = next(pending, None)
+            if alone:
+                submit(job=alone.pop(0))
+                return True
+            chunk = next(chunks, None)
+            if chunk is not None:
+                submit(chunk=chunk)
+                return True
+            job = next(singles, None)
             if job is None:
                 return False
-            fut = tr.submit(fit_task, {"job": job, "runner": runner, "pool_id": pool_id,
-                                       "timeout": timeout})
-            inflight[fut] = job
-            fut.add_done_callback(done_q.put)
+            submit(job=job)
             return True
+
+        def failed(job: dict, exc: BaseException) -> dict:
+            reason, msg, transient, attempts = _final_failure(exc, timeout, memory_limit_mb)
+            mf.write_failure(mf.record_folder(out, job["synset"], job["model_id"]),
+                             synset=job["synset"], model_id=job["model_id"], reason=reason,
+                             message=msg, source=job["path"], config_hash=config_hash,
+                             grid_hash=grid_hash, transient=transient, attempts=attempts)
+            return _failure_outcome(job, reason, msg, transient=transient)
 
         while not stop and len(inflight) < max(2 * workers, 2) and submit_next():
             pass
         while inflight:
             fut = done_q.get()
-            job = inflight.pop(fut)
+            job, chunk = inflight.pop(fut)
             try:
-                o = fut.result()
+                res = fut.result()
             except BaseException as exc:       # retries exhausted, or not retryable
                 if _INTERRUPTED.is_set():
                     raise BuildInterrupted("build stopped") from None
-                reason, msg, transient, attempts = _final_failure(exc, timeout, memory_limit_mb)
-                mf.write_failure(mf.record_folder(out, job["synset"], job["model_id"]),
-                                 synset=job["synset"], model_id=job["model_id"], reason=reason,
-                                 message=msg, source=job["path"], config_hash=config_hash,
-                                 grid_hash=grid_hash, transient=transient, attempts=attempts)
-                o = _failure_outcome(job, reason, msg, transient=transient)
-            progress.add(o)
-            stop = stop or (fail_fast and o["status"] == "failed")
-            if not stop:
-                submit_next()
+                if chunk is not None:          # the chunk task itself died: each shape alone
+                    alone.extend(chunk)
+                    res = []
+                else:
+                    res = failed(job, exc)
+            outcomes = res if chunk is not None else [res]
+            for o in outcomes:
+                if o.get("status") == RETRY_ALONE:
+                    alone.append(next(j for j in chunk if j["synset"] == o["synset"]
+                                      and j["model_id"] == o["model_id"]))
+                    continue
+                progress.add(o)
+                stop = stop or (fail_fast and o["status"] == "failed")
+            while not stop and len(inflight) < max(2 * workers, 2) and submit_next():
+                pass
     return stop
 
 
@@ -783,6 +867,7 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
     state, exit_code, why = build_verdict(summary["done"], summary["failed"], counted, max_failed)
     summary.update(shapes=len(records), fitted=progress.counts["fitted"],
                    skipped=progress.counts["skipped"], rescored=progress.counts["rescored"],
+                   task_runs=progress.task_runs,
                    failed_now=progress.counts["failed"],
                    seconds=seconds, out=str(out), source=info["source"], preset=info["preset"],
                    resolution=info["resolution"], config_hash=config_hash, grid_hash=grid_hash,
@@ -822,7 +907,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                   task_timeout: float | None = None,
                   worker_memory_mb: int | None = None, grid: str | None = None,
                   boundary: str = "cube", verify: bool = False,
-                  follow_symlinks: bool = False, max_failed: float = 1.0) -> dict:
+                  follow_symlinks: bool = False, max_failed: float = 1.0,
+                  shapes_per_task: int = 1) -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
     Parameters carry the CLI options' names. quality: thresholds "metric>=value" /
@@ -840,7 +926,9 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     (OUT/.statcache.json, pipeline.statcache; by default a file whose size, mtime, ctime
     and inode are unchanged is not read again); follow_symlinks: read through symlinks that
     lead outside SOURCE (default: such shapes fail with reason outside_source); max_failed:
-    the largest fraction of failed shapes (of those with a mesh) that still ends Partial.
+    the largest fraction of failed shapes (of those with a mesh) that still ends Partial;
+    shapes_per_task: shapes per task run (default 1; K > 1 cuts the task runs K-fold, for
+    presets of seconds per shape such as oracle: see _run_jobs).
     The flow run's final state (build_verdict): Completed when every shape is done (low
     quality included); Completed named "Partial" (event prefect.flow-run.Partial) when some
     failed, at most max_failed of them; Failed when more failed, or none is done. A model
@@ -866,6 +954,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                                           worker_memory_mb=worker_memory_mb, deployed=deployed,
                                           grid=grid, boundary=boundary)
     max_failed = check_max_failed(max_failed)
+    shapes_per_task = check_shapes_per_task(shapes_per_task)
     grid_file = grid
     if task_timeout is None:
         task_timeout = default_task_timeout(preset, overrides.get("resolution"))
@@ -916,7 +1005,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
             stopped = _run_jobs(todo, progress, out=out_p, runner=runner, workers=workers,
                                 dask_address=dask_address, fail_fast=fail_fast,
                                 config_hash=config_hash, grid_hash=grid_hash, to_fit=to_fit,
-                                timeout=task_timeout, memory_limit_mb=worker_memory_mb)
+                                timeout=task_timeout, memory_limit_mb=worker_memory_mb,
+                                shapes_per_task=shapes_per_task)
         except BaseException:       # SIGTERM (Prefect's TerminationSignal, BuildInterrupted)
             _set_interrupted()
             try:
@@ -1027,7 +1117,7 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   fail_fast=False, retry_failed=False, quality=None, seed=None,
                   progress=True, as_json=False, echo=print, err=None, task_timeout=None,
                   worker_memory_mb=None, grid=None, boundary="cube", verify=False,
-                  follow_symlinks=False, max_failed=1.0) -> int:
+                  follow_symlinks=False, max_failed=1.0, shapes_per_task=1) -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
 
     Returns the exit status, agreeing with the flow run's final state (build_verdict):
@@ -1050,9 +1140,11 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
                   quality=list(quality) if quality else None, seed=seed,
                   task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
                   grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
-                  verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed)
+                  verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed,
+                  shapes_per_task=shapes_per_task)
     try:
         check_max_failed(max_failed)
+        check_shapes_per_task(shapes_per_task)
         validate_build_args(params["source"], params["out"], resolution, preset,
                             params["split_csv"], split, limit, workers, runner, dask_address,
                             params["quality"], seed, task_timeout=task_timeout,

@@ -297,6 +297,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
           follow_symlinks: bool = typer.Option(False, "--follow-symlinks", help="read through symlinks that lead outside SOURCE (default: such shapes fail with outside_source)"),
           progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
           max_failed: float = typer.Option(1.0, "--max-failed", min=0.0, max=1.0, metavar="FRACTION", help="above this fraction of failed shapes (of those with a mesh) the run is Failed and the exit status 4 (default 1.0: only a build with no shape done is Failed)"),
+          shapes_per_task: int = typer.Option(1, "--shapes-per-task", min=1, metavar="K", help="shapes per Prefect task run (K > 1: K times fewer task runs; for the seconds-per-shape oracle preset at scale)"),
           as_json: bool = typer.Option(False, "--json", help="print the build summary as JSON on stdout")):
     """Build (or resume) a dataset: the Prefect flow build-dataset.
 
@@ -314,7 +315,8 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
                          quality=quality, seed=seed, progress=progress, as_json=as_json,
                          echo=typer.echo, err=_err, task_timeout=task_timeout,
                          worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary,
-                         verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed)
+                         verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed,
+                         shapes_per_task=shapes_per_task)
     raise typer.Exit(code)
 
 

@@ -96,7 +96,8 @@ class DeployResult:
 # ----------------------------------------------------------------------------- parameters
 _BUILD_KEYS = ("source", "out", "resolution", "preset", "synsets", "split_csv", "split",
                "limit", "workers", "runner", "dask_address", "fail_fast", "retry_failed",
-               "quality", "seed", "grid", "task_timeout", "worker_memory_mb", "max_failed")
+               "quality", "seed", "grid", "task_timeout", "worker_memory_mb", "max_failed",
+               "shapes_per_task")
 _PATH_KEYS = ("source", "out", "split_csv", "grid")
 
 
@@ -154,6 +155,13 @@ def build_defaults(cron: str | None = None, dask_allow: str | None = None, **par
 
         try:
             p["max_failed"] = check_max_failed(p["max_failed"])
+        except BuildArgumentError as exc:
+            raise DeployError(str(exc)) from None
+    if "shapes_per_task" in p:
+        from flows.build import check_shapes_per_task
+
+        try:
+            p["shapes_per_task"] = check_shapes_per_task(p["shapes_per_task"])
         except BuildArgumentError as exc:
             raise DeployError(str(exc)) from None
     try:

@@ -1,7 +1,7 @@
 """ShapeNet-scale bookkeeping: build, rerun, one-file change, status, report, consolidate at N shapes.
 
     .venv/bin/python bench/scale.py N [--work DIR] [--real] [--resolution 16] [--workers 2]
-        [--no-consolidate] [--keep]
+        [--no-consolidate] [--keep] [--shapes-per-task K] [--note TEXT]
 
 Writes a generated ShapeNet-v2 tree of N small meshes under WORK/src: five synsets, every
 fifth model textured (its own 8x8 PNG through an MTL), 1% broken (half garbage OBJ files,
@@ -18,11 +18,13 @@ Prefect server included, sampled every 0.1 s):
 2. no-op rerun (warm stat cache: one stat per file, nothing read);
 3. `touch` of one texture (that file re-hashed, nothing refitted);
 4. one changed byte in one mesh (exactly that shape refitted);
-5. `tetrapipe status OUT --json`;
+5. `tetrapipe status OUT --json`, twice (the second finds every classification memoised);
 6. `tetrapipe consolidate OUT`.
 `--resolution 128` (synthesised) gives records of the paper's size (277,794 vertices, several
 MB each) to measure a rerun's per-record cost there; --no-consolidate skips step 6.
-One JSON line per run is appended to bench/results/scale.jsonl and printed as a table.
+One JSON line per run is appended to bench/results/scale.jsonl and printed as a table, with
+each build's task-run count, the Prefect database's size and, for --real, the first build's
+task runs per second.
 """
 from __future__ import annotations
 
@@ -210,7 +212,8 @@ def timed(cmd: list[str], env: dict | None = None) -> dict:
 
 def build_cmd(src: Path, out: Path, a) -> list[str]:
     return [*CLI, "build", str(src), str(out), "--preset", "oracle", "--resolution",
-            str(a.resolution), "--workers", str(a.workers), "--no-progress", "--json"]
+            str(a.resolution), "--workers", str(a.workers), "--no-progress", "--json",
+            "--shapes-per-task", str(a.shapes_per_task)]
 
 
 def summary_of(res: dict) -> dict:
@@ -218,7 +221,8 @@ def summary_of(res: dict) -> dict:
         s = json.loads(res["stdout"])
     except ValueError:
         return {"error": res["stderr"][-500:]}
-    return {k: s.get(k) for k in ("done", "failed", "fitted", "skipped", "pending", "stale")}
+    return {k: s.get(k) for k in ("done", "failed", "fitted", "skipped", "pending", "stale",
+                                  "skipped_no_mesh", "task_runs")}
 
 
 def main(argv=None) -> int:
@@ -230,13 +234,20 @@ def main(argv=None) -> int:
     p.add_argument("--no-consolidate", action="store_true")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--keep", action="store_true")
+    p.add_argument("--shapes-per-task", type=int, default=1, help="the build's --shapes-per-task")
+    p.add_argument("--note", default=None, help="stored with the result (e.g. the machine's load)")
+    p.add_argument("--results", type=Path, default=ROOT / "bench" / "results" / "scale.jsonl",
+                   help="JSON-lines file the run's row is appended to")
     a = p.parse_args(argv)
     work = a.work or Path(tempfile.mkdtemp(prefix=f"scale{a.n}_"))
     src, out = work / "src", work / "out"
     env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "PREFECT_HOME": str(work / "prefect")}
-    row: dict = {"n": a.n, "real": a.real, "resolution": a.resolution, 
+    row: dict = {"n": a.n, "real": a.real, "resolution": a.resolution,
+                 "shapes_per_task": a.shapes_per_task,
                  "machine": cpu_name(), "date": time.strftime("%Y-%m-%d")}
+    if a.note:
+        row["note"] = a.note
     t = time.perf_counter()
     make_tree(src, a.n)
     row["tree_s"] = round(time.perf_counter() - t, 1)
@@ -256,12 +267,15 @@ def main(argv=None) -> int:
         f.write("# one changed byte\n")
     steps["1 mesh changed"] = timed(build_cmd(src, out, a), env)
     steps["status --json"] = timed([*CLI, "status", str(out), "--json"], env)
+    # the first status after a build re-reads what the build changed; this one is a user's
+    # second look (classifications memoised in the stat cache)
+    steps["status --json again"] = timed([*CLI, "status", str(out), "--json"], env)
     if not a.no_consolidate:
         steps["consolidate"] = timed([*CLI, "consolidate", str(out)], env)
     row["steps"] = {}
     for name, res in steps.items():
         entry = {k: res[k] for k in ("seconds", "rc", "rss_mb", "tree_rss_mb")}
-        if name != "status --json" and name != "consolidate":
+        if not name.startswith("status") and name != "consolidate":
             entry.update(summary_of(res))
         row["steps"][name] = entry
         print(f"{a.n:>7} {name:<26} {res['seconds']:>8.2f} s  rc {res['rc']}  "
@@ -274,9 +288,13 @@ def main(argv=None) -> int:
     row["manifest_bytes"] = (out / "manifest.jsonl").stat().st_size
     row["statcache_bytes"] = (out / ".statcache.json").stat().st_size
     row["report_bytes"] = (out / "report.html").stat().st_size
-    results = ROOT / "bench" / "results"
-    results.mkdir(exist_ok=True)
-    with open(results / "scale.jsonl", "a") as f:
+    db = work / "prefect" / "prefect.db"
+    row["prefect_db_bytes"] = db.stat().st_size if db.is_file() else None
+    first = row["steps"].get("first build")
+    if first and first.get("task_runs"):
+        row["task_runs_per_s"] = round(first["task_runs"] / first["seconds"], 2)
+    a.results.parent.mkdir(parents=True, exist_ok=True)
+    with open(a.results, "a") as f:
         f.write(json.dumps(row) + "\n")
     print(json.dumps({k: v for k, v in row.items() if k != "steps"}))
     if not a.keep:

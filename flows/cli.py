@@ -325,14 +325,14 @@ def status(out: Path = typer.Argument(..., help="dataset output folder"),
            source: Optional[Path] = typer.Option(None, help="source tree (default: the last build's)"),
            as_json: bool = typer.Option(False, "--json", help="the stable JSON document on stdout")):
     """Counts of done / failed / stale / pending shapes and per-shape details (fits nothing)."""
-    from flows.status import StatusError, build_status, format_status
+    from flows.status import StatusError, build_status, format_status, status_json
 
     try:
         doc = build_status(out, source)
     except StatusError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
-    typer.echo(json.dumps(doc, indent=2, sort_keys=True) if as_json else format_status(doc))
+    typer.echo(status_json(doc) if as_json else format_status(doc))
 
 
 @app.command()

@@ -7,6 +7,7 @@ stale records). Fits nothing, writes nothing.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pipeline import manifest as mf
@@ -76,6 +77,21 @@ def _imported_status(out: Path, info: dict) -> dict:
     doc.update(out=str(out), source=info["source"], config_hash=info["config_hash"],
                grid_hash=grid_hash)
     return doc
+
+
+def status_json(doc: dict) -> str:
+    """The status document as JSON text: keys sorted, the top level indented and one shape
+    per line (json's C encoder per shape: an indent=2 dump of 50,000 shapes runs in the
+    pure-Python encoder, 2x the time)."""
+    parts = []
+    for k in sorted(doc):
+        v = doc[k]
+        if k == "shapes" and isinstance(v, list) and v:
+            text = "[\n" + ",\n".join("    " + json.dumps(st, sort_keys=True) for st in v) + "\n  ]"
+        else:
+            text = json.dumps(v, sort_keys=True)
+        parts.append(f"  {json.dumps(k)}: {text}")
+    return "{\n" + ",\n".join(parts) + "\n}"
 
 
 def format_status(doc: dict) -> str:

@@ -228,3 +228,17 @@ def test_status_memo_rereads_exactly_the_changed_shapes(procedural_tree, tmp_pat
     monkeypatch.setattr(mf, "_meta", lambda folder: reads.append(Path(folder).name) or real(folder))
     doc = build_status(out)
     assert len(reads) == 3 and doc["low_quality"] >= 1
+
+
+def test_status_json_round_trips_with_one_shape_per_line():
+    from flows.status import status_json
+
+    shapes = [{"synset": "s", "model_id": f"m{i}", "status": "done", "metrics": {"cd": i / 3},
+               "warnings": ["a \"quoted\"\nline"]} for i in range(5)]
+    doc = {"done": 5, "failed": 0, "out": "/x", "shapes": shapes, "skipped_no_mesh": 0}
+    text = status_json(doc)
+    assert json.loads(text) == doc
+    lines = text.splitlines()
+    assert sum(line.startswith('    {"metrics"') for line in lines) == 5     # one line per shape
+    assert [k for k in json.loads(text)] == sorted(doc)
+    assert json.loads(status_json({**doc, "shapes": []}))["shapes"] == []

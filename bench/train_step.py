@@ -21,7 +21,6 @@ import argparse
 import statistics
 import time
 
-import numpy as np
 import torch
 from machine import cpu_name  # bench/machine.py
 
@@ -105,11 +104,10 @@ def main() -> None:
             times[i].append(one_step(v, diffusion, ac))
     torch.set_num_threads(1)
     base_rate = b / statistics.median(times[0])
-    print(f"\n| variant | batch | median s/step | shapes/s | x baseline |\n|---|---:|---:|---:|---:|")
+    print("\n| variant | batch | median s/step | shapes/s | x baseline |\n|---|---:|---:|---:|---:|")
     for (name, _, bs, _, _), t in zip(specs, times):
         med = statistics.median(t)
         print(f"| {name} | {bs} | {med:.3f} | {bs / med:.2f} | {bs / med / base_rate:.2f} |")
-    np.random.seed(0)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ from flows.tasks import grid_for, make_config, needs_rescore_at, process_shape, 
 from pipeline import atomic, manifest as mf
 from pipeline.grid import BOUNDARIES, copy_grid_file, grid_meta, resolve_grid
 from pipeline.lock import BuildLock, BuildLocked
-from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool, WorkerTimeout
+from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 FLOW_NAME = "build-dataset"
 RUNNERS = ("thread", "process", "dask")
@@ -75,9 +75,6 @@ EXIT_FAILED = 4
 #: name of the final flow-run state (type COMPLETED) of a build with failed shapes; its
 #: event, `prefect.flow-run.Partial`, is what an automation matches
 PARTIAL_STATE = "Partial"
-#: the failure reason of a model folder without its mesh: such shapes are `skipped_no_mesh`
-#: in the summary, not failed (they count towards neither failed nor max_failed)
-NO_MESH_REASON = mf.NO_MESH_REASON
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
 WORKER_PRELOAD = ("flows.tasks", "fitting.fit", "fitting.record")

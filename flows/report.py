@@ -79,8 +79,7 @@ def _finite(v) -> bool:
 def _status(st) -> str:
     """A shape's status, "skipped" for a model folder without a mesh (a ShapeState says
     failed / missing_mesh; summarize()'s dicts already say skipped)."""
-    s = _get(st, "status")
-    return "skipped" if s == "failed" and _get(st, "reason") == mf.NO_MESH_REASON else s
+    return mf.reported_status(_get(st, "status"), _get(st, "reason"))
 
 
 def _row_status(st) -> str:

@@ -324,7 +324,6 @@ class ShapeState:
                 for f, v in ((f, getattr(self, f)) for f in _STATE_FIELDS)}
 
 
-
 _STATE_FIELDS = tuple(f.name for f in fields(ShapeState))
 _STATE_DEFAULTS = {f: v for f, v in ShapeState("", "", "").to_dict().items() if f != "status"}
 
@@ -367,13 +366,13 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
             return ShapeState(synset=synset, model_id=model_id, **hit)
         except TypeError:                 # a memo of other fields: classify again
             pass
-    before = cache._stats(own)
+    before = cache.stats(own)
     sources: list[str] = []
     st = _classify(out, synset, model_id, source, config_hash=config_hash, grid_hash=grid_hash,
                    num_vertices=num_vertices, gate=gate, split=split, used=sources)
     if source is not None:
         sources.append(os.path.abspath(source))
-    if cache._stats(own) == before:
+    if cache.stats(own) == before:
         # only the fields that differ from a fresh state's (most are empty)
         d = {f: v for f, v in st.to_dict().items()
              if f not in ("synset", "model_id") and v != _STATE_DEFAULTS.get(f)}
@@ -416,6 +415,12 @@ def _classify(out: str | Path, synset: str, model_id: str, source: str | Path | 
     return st
 
 
+def reported_status(status: str, reason: str | None) -> str:
+    """The status a report shows: "skipped" for a model folder without a mesh (recorded as
+    failed with NO_MESH_REASON), else `status`."""
+    return "skipped" if status == "failed" and reason == NO_MESH_REASON else status
+
+
 def summarize(states: Iterable[ShapeState]) -> dict:
     """The stable status document: {"done", "failed", "stale", "pending", "shapes": [...]}
     plus "low_quality" (a count among done) and "skipped_no_mesh": model folders without a
@@ -428,9 +433,8 @@ def summarize(states: Iterable[ShapeState]) -> dict:
     shapes = []
     for st in states:
         d = st.to_dict()
-        if st.status == "failed" and st.reason == NO_MESH_REASON:
-            d["status"] = "skipped"
-            out["skipped_no_mesh"] += 1
+        d["status"] = reported_status(st.status, st.reason)
+        out["skipped_no_mesh"] += d["status"] == "skipped"
         shapes.append(d)
     out["failed"] -= out["skipped_no_mesh"]
     out["shapes"] = shapes

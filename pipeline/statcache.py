@@ -115,7 +115,8 @@ class StatCache:
         self._store(os.path.abspath(path), st, digest, time.time_ns())
 
     @staticmethod
-    def _stats(paths: list[str]) -> list:
+    def stats(paths: list[str]) -> list:
+        """[size, mtime_ns, ctime_ns, inode] of each path, None for an absent one."""
         out = []
         for p in paths:
             try:
@@ -134,7 +135,7 @@ class StatCache:
         if e is None or e[0] != context:
             return None
         try:
-            now = self._stats(own + e[1])
+            now = self.stats(own + e[1])
         except OSError:
             return None
         if now != e[2] or any(st is not None and st[1] >= e[3] - RACY_NS for st in now):
@@ -147,7 +148,7 @@ class StatCache:
         """Memoise shape `key`'s classification `state` (its fields), made from the record's
         files `own` and the source files `sources` (absolute; absent ones included)."""
         try:
-            stats = self._stats(own + sources)
+            stats = self.stats(own + sources)
         except OSError:
             return
         self.states[key] = [context, list(sources), stats, time.time_ns(), state]
@@ -155,17 +156,16 @@ class StatCache:
 
     def prune_states(self, keep: set[str]) -> int:
         """Drop memoised classifications of shapes not in `keep` (shape keys)."""
-        gone = [k for k in self.states if k not in keep]
-        for k in gone:
-            del self.states[k]
-        self._dirty = self._dirty or bool(gone)
-        return len(gone)
+        return self._drop(self.states, keep)
 
     def prune(self, keep: set[str]) -> int:
         """Drop entries whose path is not in `keep` (absolute paths): no unbounded growth."""
-        gone = [k for k in self.entries if k not in keep]
+        return self._drop(self.entries, keep)
+
+    def _drop(self, table: dict, keep: set[str]) -> int:
+        gone = [k for k in table if k not in keep]
         for k in gone:
-            del self.entries[k]
+            del table[k]
         self._dirty = self._dirty or bool(gone)
         return len(gone)
 

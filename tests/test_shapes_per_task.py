@@ -77,8 +77,7 @@ def test_a_shape_that_raises_runs_again_alone(procedural_tree, tmp_path, prefect
     assert calls.count(victim["id"]) == 2 and len(calls) == 4   # the others ran once
     names = _task_run_names(s["flow_run_id"])
     assert len(names) == 2 and sum(n.startswith("fit 3 shapes from ") for n in names) == 1
-    assert f"fit {next(iter(procedural_tree.iterdir())).name}/{victim['id']}" in names or any(
-        n.endswith("/" + victim["id"]) and "shapes" not in n for n in names)
+    assert any(n.endswith("/" + victim["id"]) and "shapes" not in n for n in names)  # alone
 
 
 @pytest.mark.parametrize("bad", [0, -1, "x", 1.5, True, None])

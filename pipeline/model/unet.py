@@ -26,6 +26,7 @@ every level the outputs at given vertices depend on.
 """
 from __future__ import annotations
 
+import abc
 import argparse
 import math
 
@@ -136,7 +137,7 @@ def _attention(q, k, v, core):
     return F.scaled_dot_product_attention(q, k, v)
 
 
-class _HeadAttention(nn.Module):
+class _HeadAttention(nn.Module, abc.ABC):
     """x + out(attend(q, k, v)) with q, k, v from GroupNorm(x); keys and values come from the
     core vertices only (a pruned grid's halo must not change the kept outputs)."""
 
@@ -151,9 +152,9 @@ class _HeadAttention(nn.Module):
         self.out = nn.Linear(heads * head_dim, channels)
         _core_buffers(self, core)
 
+    @abc.abstractmethod
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """(B, H, N, D) queries, (B, H, M, D) core keys / values -> (B, H, N, D)."""
-        raise NotImplementedError
 
     def forward(self, x: torch.Tensor, temb: torch.Tensor | None = None) -> torch.Tensor:
         q, k, v = (_split_heads(t, self.heads) for t in self.qkv(self.norm(x)).chunk(3, dim=-1))

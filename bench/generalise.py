@@ -5,6 +5,7 @@
     .venv/bin/python bench/generalise.py DATA RUN [--minutes 60] [--eval-minutes 10]
         [--samples 64] [--test 64] [--batch 4] [--lr 1e-3] [--warmup 200] [--ema 0.999]
         [--prune 1] [--sampler-steps 32] [--seed 0] [--amp none|bf16]
+        [--lr-schedule constant|cosine] [--steps N]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
 Training (pipeline.model.train, ModelConfig.toy) runs on the whole train split, in chunks of
@@ -72,7 +73,8 @@ def train_config(a, steps: int, max_seconds: float | None) -> tr.TrainConfig:
                           ema_decay=a.ema, prune=None if a.prune == "none" else
                           ("exact" if a.prune == "exact" else int(a.prune)),
                           seed=a.seed, checkpoint_every=500, log_every=100, split="train",
-                          max_seconds=max_seconds, amp=None if a.amp == "none" else a.amp)
+                          max_seconds=max_seconds, amp=None if a.amp == "none" else a.amp,
+                          lr_schedule=a.lr_schedule)
 
 
 def score_folders(samples: Path, test_dir: Path) -> dict:
@@ -129,6 +131,11 @@ def main(argv=None) -> int:
     p.add_argument("--sampler-steps", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--amp", default="none", help="none | bf16 (TrainConfig.amp)")
+    p.add_argument("--lr-schedule", default="constant", help="constant | cosine "
+                   "(TrainConfig.lr_schedule; cosine decays to 1%% of --lr at --steps)")
+    p.add_argument("--steps", type=int, default=10_000_000,
+                   help="the run's planned optimiser steps (the cosine's length; the run also "
+                        "stops at --minutes)")
     a = p.parse_args(argv)
     run = a.run
     run.mkdir(parents=True, exist_ok=True)
@@ -171,7 +178,7 @@ def main(argv=None) -> int:
                                         run / "samples" / "untrained", a, test_dir)))
         while trained < a.minutes - 1e-6:
             chunk = min(a.eval_minutes, a.minutes - trained) * 60.0
-            s = tr.train(a.dataset, run / "train", train_config(a, 10_000_000, chunk), mcfg)
+            s = tr.train(a.dataset, run / "train", train_config(a, a.steps, chunk), mcfg)
             trained = s["train_seconds"] / 60.0
             snap = run / "snapshots" / f"m{trained:05.1f}"
             snap.mkdir(parents=True, exist_ok=True)

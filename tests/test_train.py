@@ -5,6 +5,7 @@ runs the real TetUNet end to end.
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
 import io
 import json
@@ -308,3 +309,18 @@ def test_bf16_autocast_trains_the_tetunet_close_to_float32(tmp_path):
     assert runs["bf16"][0] == pytest.approx(runs[None][0], rel=3e-2)
     with pytest.raises(ValueError, match="amp"):
         tr.TrainConfig(amp="fp8")
+
+
+def test_cosine_schedule_reaches_its_floor_at_the_planned_step_and_the_log_records_it(dataset, tmp_path):
+    c = cfg(lr_schedule="cosine", lr_min_ratio=0.1)
+    assert c.lr_at(0) == pytest.approx(1e-2 / 3)                       # warm-up unchanged
+    assert c.lr_at(3) == pytest.approx(1e-2)                           # cosine starts at lr
+    assert c.lr_at(3 + 9 // 3) == pytest.approx(1e-2 * (0.1 + 0.9 * 0.75))   # cos(pi/3) = 1/2
+    assert c.lr_at(12) == pytest.approx(1e-3) and c.lr_at(50) == pytest.approx(1e-3)
+    assert cfg().lr_at(11) == 1e-2                                     # constant stays constant
+    with pytest.raises(ValueError, match="lr_schedule"):
+        cfg(lr_schedule="linear")
+    run(dataset, tmp_path / "run", lr_schedule="cosine", lr_min_ratio=0.1)
+    with open(tmp_path / "run" / tr.LOSS_CSV_NAME) as f:
+        rows = list(csv.DictReader(f))
+    assert [float(r["lr"]) for r in rows] == pytest.approx([c.lr_at(i) for i in range(12)])

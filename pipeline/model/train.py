@@ -45,6 +45,9 @@ LOSS_COLUMNS = ("step", "loss", "grad_norm", "lr", "seconds")
 CHECKPOINT_FORMAT = 1
 
 
+#: TrainConfig.lr_schedule values
+LR_SCHEDULES = ("constant", "cosine")
+
 #: TrainConfig.amp -> autocast dtype (None: float32 throughout)
 AMP_DTYPES = {None: None, "bf16": torch.bfloat16}
 
@@ -69,6 +72,9 @@ class TrainConfig:
     the output on the training surfaces equals the full network's) or an int r (the core
     dilated by r rings of grid edges, the paper's practice); the network, the data and the
     noise then live on the kept vertices only;
+    lr_schedule: "constant" (after the warm-up) or "cosine": a half-cosine from `lr` at the
+    end of the warm-up down to `lr * lr_min_ratio` at `steps` (so `steps` must be the
+    planned length of the run, not a cap);
     amp: None (float32) or "bf16": the forward pass and loss under a bfloat16 autocast
     (TetraConv, Linear and attention in bfloat16; GroupNorm statistics, the gradient
     accumulation of TetraConv, the weights and the optimiser stay float32): 1.2-1.4x the
@@ -94,6 +100,8 @@ class TrainConfig:
     prune: str | int | None = None
     device: str = "cpu"                  # "auto" | "cpu" | "cuda[:k]" (pipeline.devices)
     amp: str | None = None
+    lr_schedule: str = "constant"
+    lr_min_ratio: float = 0.01
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
@@ -105,6 +113,9 @@ class TrainConfig:
         if not (self.prune is None or self.prune == "exact"
                 or (isinstance(self.prune, int) and self.prune >= 0)):
             raise ValueError(f"prune must be None, 'exact' or rings >= 0, got {self.prune!r}")
+        if self.lr_schedule not in LR_SCHEDULES or not 0 <= self.lr_min_ratio <= 1:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min_ratio "
+                             f"<= 1, got {self.lr_schedule!r}, {self.lr_min_ratio!r}")
         if self.amp not in AMP_DTYPES:
             raise ValueError(f"amp must be one of {sorted(k for k in AMP_DTYPES if k)} or None, "
                              f"got {self.amp!r}")
@@ -144,10 +155,16 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def lr_at(self, step: int) -> float:
-        """Learning rate for optimiser step `step` (0-based): linear warm-up, then constant."""
+        """Learning rate for optimiser step `step` (0-based): linear warm-up, then constant or
+        a half-cosine down to lr * lr_min_ratio at step `steps`."""
         if self.warmup_steps and step < self.warmup_steps:
             return self.lr * (step + 1) / self.warmup_steps
-        return self.lr
+        if self.lr_schedule == "constant":
+            return self.lr
+        span = max(1, self.steps - self.warmup_steps)
+        t = min(1.0, (step - self.warmup_steps) / span)
+        r = self.lr_min_ratio
+        return self.lr * (r + (1.0 - r) * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
 # ---------------------------------------------------------------------------- data

@@ -11,10 +11,12 @@ projects back onto that pixel):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from fitting.config import CameraConfig  # noqa: F401  (the component's config lives with the others)
 
 #: Half extent of the normalised object cube: shapes live in [-0.95, 0.95]^3.
 OBJECT_HALF_EXTENT = 0.95
@@ -149,31 +151,7 @@ def rays(camera: Camera, spp: int = 1, jitter_rng: np.random.Generator | None = 
             torch.from_numpy(np.ascontiguousarray(d, np.float32)))
 
 
-@dataclass(frozen=True)
-class CameraConfig:
-    """View sampling around the origin.
 
-    Default radius 4.6 with jitter 0.3: the closest camera (4.3) still sees the whole
-    bounding sphere of [-0.95, 0.95]^3 at fov 45 deg (`view_radius()` = 4.2997), so no
-    part of any normalised shape leaves the image. (TD's code uses 1.3 in units where
-    its renderer's projection differs; here the distance is metric.)
-    `radius_jitter`: the distance is uniform in [radius - jitter, radius + jitter].
-    `up`: world up hint for look_at.
-    """
-
-    radius: float = 4.6
-    fov_y: float = 45.0
-    resolution: int = 128
-    radius_jitter: float = 0.3
-    up: tuple[float, float, float] = field(default=(0.0, 1.0, 0.0))
-
-    def __post_init__(self):
-        if self.radius - self.radius_jitter <= 0:
-            raise ValueError("CameraConfig: radius - radius_jitter must be > 0")
-        if not 0 < self.fov_y < 180:
-            raise ValueError("CameraConfig: fov_y must be in (0, 180)")
-        if self.resolution < 1:
-            raise ValueError("CameraConfig: resolution must be >= 1")
 
 
 def _cameras_at(dirs: np.ndarray, radii: np.ndarray, config: CameraConfig,

@@ -19,11 +19,86 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 
-from fitting.camera import CameraConfig
-from fitting.losses import LossWeights
-from fitting.render import RenderConfig
+#: RenderConfig.backend values (fitting.render implements them)
+BACKENDS = ("torch", "drjit")
+
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """View sampling around the origin.
+
+    Default radius 4.6 with jitter 0.3: the closest camera (4.3) still sees the whole
+    bounding sphere of [-0.95, 0.95]^3 at fov 45 deg (`view_radius()` = 4.2997), so no
+    part of any normalised shape leaves the image. (TD's code uses 1.3 in units where
+    its renderer's projection differs; here the distance is metric.)
+    `radius_jitter`: the distance is uniform in [radius - jitter, radius + jitter].
+    `up`: world up hint for look_at.
+    """
+
+    radius: float = 4.6
+    fov_y: float = 45.0
+    resolution: int = 128
+    radius_jitter: float = 0.3
+    up: tuple[float, float, float] = field(default=(0.0, 1.0, 0.0))
+
+    def __post_init__(self):
+        if self.radius - self.radius_jitter <= 0:
+            raise ValueError("CameraConfig: radius - radius_jitter must be > 0")
+        if not 0 < self.fov_y < 180:
+            raise ValueError("CameraConfig: fov_y must be in (0, 180)")
+        if self.resolution < 1:
+            raise ValueError("CameraConfig: resolution must be >= 1")
+
+
+@dataclass
+class LossWeights:
+    """Loss weights (the paper's values by default)."""
+
+    image: float = 10.0          # colour L1, both layers
+    normal_l1: float = 10.0      # smooth + flat normals, layer 1
+    normal_l2: float = 0.1       # smooth + flat normals, layer 2
+    depth: float = 100.0         # metric depth L1, both layers
+    mask: float = 10.0           # silhouette L1, layer 1
+    chamfer: float = 1.0
+    sdf_reg_start: float = 0.2   # sign-flip cross-entropy, decays (public code let it rise)
+    sdf_reg_end: float = 0.01
+    laplace_start: float = 1.0   # stage 2 umbrella Laplacian (in h^2 units), attenuated
+    laplace_end: float = 0.05
+    surface: float = 0.0         # exact point-to-surface distance, both ways (fast preset)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """resolution: H = W of the output; spp: samples per pixel on a regular k x k sub-grid
+    (k^2 = spp; rendered at k x resolution, antialiased there, box-filtered down);
+    variant: Mitsuba variant or 'auto' (see fitting.raycast.resolve_variant);
+    backend: 'torch' | 'drjit'; threads: Dr.Jit and torch pool sizes (None: leave alone);
+    set_torch_threads: also set torch's; antialias: the edge pass (silhouette gradients);
+    aa_max_walk: triangles the antialias silhouette search may cross per pixel pair;
+    ray_cache: how many cameras' rays to keep."""
+
+    resolution: int = 128
+    spp: int = 1
+    variant: str = "auto"
+    backend: str = "torch"
+    threads: int | None = 1
+    set_torch_threads: bool = True
+    antialias: bool = True
+    aa_max_walk: int = 64
+    ray_cache: int = 256
+
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        k = math.isqrt(self.spp) if self.spp >= 1 else 0
+        if self.spp < 1 or k * k != self.spp:
+            raise ValueError(f"spp must be a square >= 1 (1, 4, 9, ...), got {self.spp}")
+        if self.resolution < 2:
+            raise ValueError("resolution must be >= 2")
 
 
 PRESETS = ("fast", "paper", "toy", "smoke", "oracle")

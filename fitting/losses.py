@@ -5,29 +5,15 @@ views, per layer; depth is metric (distance from the eye), never normalised per 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
+from fitting.config import LossWeights  # noqa: F401  (the component's config lives with the others)
 
-@dataclass
-class LossWeights:
-    """Loss weights (the paper's values by default)."""
 
-    image: float = 10.0          # colour L1, both layers
-    normal_l1: float = 10.0      # smooth + flat normals, layer 1
-    normal_l2: float = 0.1       # smooth + flat normals, layer 2
-    depth: float = 100.0         # metric depth L1, both layers
-    mask: float = 10.0           # silhouette L1, layer 1
-    chamfer: float = 1.0
-    sdf_reg_start: float = 0.2   # sign-flip cross-entropy, decays (public code let it rise)
-    sdf_reg_end: float = 0.01
-    laplace_start: float = 1.0   # stage 2 umbrella Laplacian (in h^2 units), attenuated
-    laplace_end: float = 0.05
-    surface: float = 0.0         # exact point-to-surface distance, both ways (fast preset)
 
 
 def sdf_reg_loss(sdf: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:

@@ -30,55 +30,12 @@ import torch
 
 from fitting.antialias import antialias, edge_adjacency
 from fitting.camera import Camera, rays
+from fitting.config import BACKENDS, RenderConfig  # noqa: F401  (the component's config lives with the others)
 from fitting.raycast import (LAYER2_EPS, Hits, RayCaster, check_mesh, init_mitsuba,
                              mi_device, resolve_variant)
 
-BACKENDS = ("torch", "drjit")
 
 
-@dataclass(frozen=True)
-class RenderConfig:
-    """resolution: H = W of the output; spp: samples per pixel on a regular k x k sub-grid
-    (k^2 = spp; rendered at k x resolution, antialiased there, box-filtered down);
-    variant: Mitsuba variant or 'auto' (see fitting.raycast.resolve_variant);
-    backend: 'torch' | 'drjit'; threads: Dr.Jit and torch pool sizes (None: leave alone);
-    set_torch_threads: also set torch's; antialias: the edge pass (silhouette gradients);
-    aa_max_walk: triangles the antialias silhouette search may cross per pixel pair;
-    ray_cache: how many cameras' rays to keep."""
-
-    resolution: int = 128
-    spp: int = 1
-    variant: str = "auto"
-    backend: str = "torch"
-    threads: int | None = 1
-    set_torch_threads: bool = True
-    antialias: bool = True
-    aa_max_walk: int = 64
-    ray_cache: int = 256
-
-    def __post_init__(self):
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        k = math.isqrt(self.spp) if self.spp >= 1 else 0
-        if self.spp < 1 or k * k != self.spp:
-            raise ValueError(f"spp must be a square >= 1 (1, 4, 9, ...), got {self.spp}")
-        if self.resolution < 2:
-            raise ValueError("resolution must be >= 2")
-
-    @classmethod
-    def fit(cls, **kw) -> "RenderConfig":
-        """The fitting loop's setting: 128 px, 1 spp, antialias on."""
-        return cls(**{"resolution": 128, **kw})
-
-    @classmethod
-    def target(cls, **kw) -> "RenderConfig":
-        """Ground-truth views: same image formation as `fit` (so losses compare alike)."""
-        return cls(**{"resolution": 128, **kw})
-
-    @classmethod
-    def preview(cls, **kw) -> "RenderConfig":
-        """Small and quick: 64 px."""
-        return cls(**{"resolution": 64, **kw})
 
 
 def setup_mitsuba(config: RenderConfig = RenderConfig()) -> str:

@@ -107,7 +107,7 @@ def test_config_validation():
         RenderConfig(backend="nvdiffrast")
     with pytest.raises(ValueError):
         RenderConfig(spp=2)
-    assert RenderConfig.fit().resolution == 128 and RenderConfig.preview().resolution == 64
+    assert RenderConfig().resolution == 128
 
 
 def test_threads_and_clean_exit_with_drjit_backend(tmp_path):

@@ -8,7 +8,7 @@
         [--lr-schedule constant|cosine] [--steps N]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
-Training (pipeline.model.train, ModelConfig.toy) runs on the whole train split, in chunks of
+Training (diffusion.train, ModelConfig.toy) runs on the whole train split, in chunks of
 --eval-minutes of training time, resumed from RUN/train each time; after each chunk --samples
 meshes are sampled (fixed seeds) and scored with `tetrapipe evaluate`'s function
 (flows.evaluate.evaluate_folders: 2048-point clouds, 1-NNA / COV / MMD with CD and EMD)
@@ -43,9 +43,9 @@ from flows.evaluate import evaluate_folders
 from pipeline import atomic
 from pipeline.dataset import consolidate, select_records
 from pipeline.metrics import pairwise_chamfer, sample_point_cloud
-from pipeline.model import sample as sm
-from pipeline.model import train as tr
-from pipeline.model.config import ModelConfig
+from diffusion import sample as sm
+from diffusion import train as tr
+from diffusion.config import ModelConfig
 from pipeline.surface_metrics import surface_metrics
 
 

@@ -108,8 +108,8 @@ def train_bench(device: str, tmp: str, resolution: int, quick: bool) -> dict:
     from fitting.oracle import oracle_sdf
     from pipeline.dataset import normalize
     from pipeline.grid import make_grid
-    from pipeline.model.diffusion import Diffusion
-    from pipeline.model.train import (default_model_factory, diffusion_config, make_pruning,
+    from diffusion.process import Diffusion
+    from diffusion.train import (default_model_factory, diffusion_config, make_pruning,
                                       model_config_for)
 
     dev = torch.device(device)

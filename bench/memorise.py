@@ -77,8 +77,8 @@ def memorise(dataset: str | Path, run: str | Path, train_config, model_config=No
     """Train on `dataset`, sample `samples` meshes, compare them with the training shapes.
     Returns {"train": summary, "samples": samples.json, "rows": chamfer_to_training rows,
     "n_samples", "passed"}."""
-    from pipeline.model.sample import chamfer_to_training, read_mesh, sample, training_shapes
-    from pipeline.model.train import train
+    from diffusion.sample import chamfer_to_training, read_mesh, sample, training_shapes
+    from diffusion.train import train
 
     run = Path(run)
     summary = train(dataset, run / "train", train_config, model_config, log=log)
@@ -96,8 +96,8 @@ def memorise(dataset: str | Path, run: str | Path, train_config, model_config=No
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.model.config import ModelConfig
-    from pipeline.model.train import TrainConfig
+    from diffusion.config import ModelConfig
+    from diffusion.train import TrainConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", type=Path, help="build output with fitted records")

@@ -4,7 +4,7 @@ operator, then variants timed round-robin in one process (same dataset, same pru
     .venv/bin/python bench/train_step.py DATASET [--rounds 12] [--batch 4] [--prune 1]
 
 DATASET: a build output (consolidated first if needed), e.g. the generalisation bench's 400
-procedural chairs at R=32. Each timed call is one optimiser step of `pipeline.model.train`'s
+procedural chairs at R=32. Each timed call is one optimiser step of `diffusion.train`'s
 loop (batch, v-prediction loss, backward, clip, AdamW, EMA update); variants run one step
 each per round, so load changes hit them alike; medians are reported, with the throughput
 (shapes per second) against the baseline (float32, the bench's batch, one thread):
@@ -24,9 +24,9 @@ import time
 import torch
 from machine import cpu_name  # bench/machine.py
 
-from pipeline.model import train as tr
-from pipeline.model.config import ModelConfig
-from pipeline.model.diffusion import EMA, Diffusion
+from diffusion import train as tr
+from diffusion.config import ModelConfig
+from diffusion.process import EMA, Diffusion
 
 
 def make_variant(ds, resolution: int, mcfg: ModelConfig, prune, batch: int, seed: int = 0):

@@ -64,7 +64,7 @@ def point_clouds(files: list[Path], n_points: int = 2048, seed: int = 0
 
     Mesh k's cloud uses seed + k. Unreadable files raise ShapeError naming the file."""
     from pipeline.metrics import sample_point_cloud
-    from pipeline.model.sample import read_mesh
+    from diffusion.sample import read_mesh
 
     clouds, used, skipped = [], [], []
     for k, p in enumerate(files):

@@ -1,4 +1,4 @@
-"""The `sample` Prefect flow: pipeline.model.sample.sample with progress and summary artifacts.
+"""The `sample` Prefect flow: diffusion.sample.sample with progress and summary artifacts.
 
 `tetrapipe sample RUN OUT [--count K] [--steps 32] [--seed S]
 [--interpolate SEED_A SEED_B --frames F]` runs it: coloured meshes (PLY and GLB), the raw
@@ -32,7 +32,7 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
            interpolate: list[int] | None = None, frames: int = 8, device: str = "cpu") -> dict:
     """Sample `count` meshes (or `frames` slerp frames between the two `interpolate` seeds)
     from the EMA weights of `run` into `out`; returns the samples.json document."""
-    from pipeline.model.sample import sample as _sample
+    from diffusion.sample import sample as _sample
 
     log = get_run_logger()
     total = frames if interpolate else count

@@ -1,4 +1,4 @@
-"""The `train` Prefect flow: pipeline.model.train.train with progress and loss artifacts.
+"""The `train` Prefect flow: diffusion.train.train with progress and loss artifacts.
 
 `tetrapipe train DATASET RUN [--preset toy] [--steps N] [--batch B]` runs it. DATASET is a
 build output (consolidated first when it is not yet) or a consolidated folder; RUN the run
@@ -28,8 +28,8 @@ def configs(preset: str = "toy", steps: int | None = None, batch: int | None = N
             max_seconds: float | None = None, seed: int | None = None, resolution: int | None = None,
             device: str | None = None, amp: str | None = None):
     """(TrainConfig, ModelConfig) of a preset with the CLI's overrides. resolution: the
-    dataset's grid (the model's level 0); see pipeline.model.train.model_config_for."""
-    from pipeline.model.train import TrainConfig, model_config_for
+    dataset's grid (the model's level 0); see diffusion.train.model_config_for."""
+    from diffusion.train import TrainConfig, model_config_for
 
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r} ({', '.join(PRESETS)})")
@@ -42,7 +42,7 @@ def loss_table(run_dir: str | Path, rows: int = LOSS_TABLE_ROWS) -> list[dict]:
     """The loss log thinned to at most `rows` evenly spaced rows (the last one included)."""
     import numpy as np
 
-    from pipeline.model.train import LOSS_CSV_NAME, moving_average, read_loss_log
+    from diffusion.train import LOSS_CSV_NAME, moving_average, read_loss_log
 
     log = read_loss_log(Path(run_dir) / LOSS_CSV_NAME)
     n = len(log["step"])
@@ -73,8 +73,8 @@ def train(dataset: str, run: str, preset: str = "toy", steps: int | None = None,
           batch: int | None = None, max_seconds: float | None = None,
           seed: int | None = None, device: str | None = None, amp: str | None = None) -> dict:
     """Train (or resume) the model of `preset` on `dataset` into `run`; returns the summary
-    of pipeline.model.train.train."""
-    from pipeline.model.train import dataset_folder, load_training_set, train as _train
+    of diffusion.train.train."""
+    from diffusion.train import dataset_folder, load_training_set, train as _train
 
     log = get_run_logger()
     ds, _ = load_training_set(dataset_folder(dataset))

@@ -359,9 +359,9 @@ def test_shard_not_matching_splits_json_is_refused(tmp_path, grid):
 
 
 def test_streamed_pruning_equals_the_array_one(tmp_path, grid):
-    from pipeline.model.config import ModelConfig
-    from pipeline.model.hierarchy import build_hierarchy
-    from pipeline.model.prune import prune, surface_vertices
+    from diffusion.config import ModelConfig
+    from diffusion.hierarchy import build_hierarchy
+    from diffusion.prune import prune, surface_vertices
 
     out, _ = _many(tmp_path, grid, {"s1": 5, "s2": 2})
     ds.consolidate(out, shard_size=2)

@@ -4,7 +4,7 @@ import torch
 
 from fitting.config import FitConfig
 from pipeline.devices import resolve_device
-from pipeline.model.train import TrainConfig
+from diffusion.train import TrainConfig
 
 
 def test_resolve_device_rules():

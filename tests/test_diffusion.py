@@ -1,4 +1,4 @@
-"""Diffusion schedule, loss, ancestral sampler and EMA (pipeline.model.diffusion).
+"""Diffusion schedule, loss, ancestral sampler and EMA (diffusion.process).
 
 References are written independently here in float64 numpy/math (the textbook forms, not the
 module's stable rewrites), and full sampler loops are checked against closed-form denoisers.
@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch import nn
 
-from pipeline.model.diffusion import (
+from diffusion.process import (
     EMA, Diffusion, DiffusionConfig, alpha_sigma, logsnr_schedule, loss_weight,
 )
 

@@ -3,8 +3,8 @@ control on 1-NNA (chamfer), judged the way `tetrapipe evaluate` judges: 1024-poi
 the sampled meshes against the category's fitted meshes.
 
 The whole loop runs for real: `make_category` -> the build-dataset flow (oracle preset,
-R=16) -> `pipeline.model.train.train` (the toy model at R=16, pruned to one ring) ->
-`pipeline.model.sample.sample` -> pipeline.metrics. The untrained control is the same
+R=16) -> `diffusion.train.train` (the toy model at R=16, pruned to one ring) ->
+`diffusion.sample.sample` -> pipeline.metrics. The untrained control is the same
 model at step 0 (same seeds), sampled the same way. Brief training cannot reach the
 held-out members yet (bench/generalise.py measures that over an hour), so the reference set
 is the training split: the model must have learnt the shapes it saw, which an untrained
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow
 
 def _clouds(folder: Path, n: int, seed: int) -> list[np.ndarray]:
     from pipeline.metrics import sample_point_cloud
-    from pipeline.model.sample import read_mesh
+    from diffusion.sample import read_mesh
 
     out = []
     for i, p in enumerate(sorted(folder.glob("*.ply"))):
@@ -44,8 +44,8 @@ def _scores(samples: list[np.ndarray], refs: list[np.ndarray]) -> dict:
 def test_brief_training_beats_the_untrained_model_on_1nna(tmp_path, prefect_harness):
     from flows.build import build_dataset
     from pipeline.dataset import consolidate, select_records
-    from pipeline.model import sample as sm
-    from pipeline.model import train as tr
+    from diffusion import sample as sm
+    from diffusion import train as tr
     from pipeline.toy import make_category
 
     src, data = tmp_path / "src", tmp_path / "data"

@@ -20,8 +20,8 @@ from pipeline import manifest as mf
 from pipeline.dataset import consolidate
 from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
-from pipeline.model import sample as sm
-from pipeline.model import train as tr
+from diffusion import sample as sm
+from diffusion import train as tr
 from pipeline.toy import SYNSETS, make_toy_tree
 
 pytestmark = pytest.mark.slow

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.grid import make_grid
-from pipeline.model.hierarchy import build_hierarchy
-from pipeline.model.neighbors import (KERNEL_SIZE, assign_bins, knn_table, lattice_coords,
+from diffusion.hierarchy import build_hierarchy
+from diffusion.neighbors import (KERNEL_SIZE, assign_bins, knn_table, lattice_coords,
                                       nearest_bin_collisions, neighbor_table, table_collisions)
 
 
@@ -126,7 +126,7 @@ def test_hierarchy_tables_and_cache(tmp_path, caplog):
     # a corrupt cache file is rebuilt, with a warning, to the same content
     victim = next(f for f in files if f.name.startswith("nbr_r012"))
     victim.write_bytes(b"garbage")
-    with caplog.at_level(logging.WARNING, logger="pipeline.model.hierarchy"):
+    with caplog.at_level(logging.WARNING, logger="diffusion.hierarchy"):
         h3 = build_hierarchy([16, 12, 8], cache_dir=tmp_path)
     assert any("rebuilding" in r.message for r in caplog.records)
     assert np.array_equal(h3.levels[1].neighbors, h.levels[1].neighbors)

@@ -7,10 +7,10 @@ import torch
 
 from pipeline.dataset import normalize, surface_mask
 from pipeline.marching import marching_tets
-from pipeline.model.config import ModelConfig
-from pipeline.model.hierarchy import build_hierarchy
-from pipeline.model.prune import dilate, prune, push_down, surface_vertices
-from pipeline.model.unet import TetUNet
+from diffusion.config import ModelConfig
+from diffusion.hierarchy import build_hierarchy
+from diffusion.prune import dilate, prune, push_down, surface_vertices
+from diffusion.unet import TetUNet
 
 #: Two levels, every kind of block (linear attention, self-attention, transformer), on a
 #: grid large enough against the receptive field that the exact pruning drops vertices.

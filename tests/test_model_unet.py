@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.model.config import ModelConfig
-from pipeline.model.hierarchy import build_hierarchy
-from pipeline.model.tetraconv import TetraConv, tetra_conv, tetra_conv_dense
-from pipeline.model.unet import TetUNet
+from diffusion.config import ModelConfig
+from diffusion.hierarchy import build_hierarchy
+from diffusion.tetraconv import TetraConv, tetra_conv, tetra_conv_dense
+from diffusion.unet import TetUNet
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_tetraconv_under_bf16_autocast_runs_in_bf16_with_float32_grads(small):
 
 
 def test_groupnorm_statistics_stay_float32_under_bf16(small):
-    from pipeline.model.unet import GroupNorm
+    from diffusion.unet import GroupNorm
 
     gn = GroupNorm(4, 16)
     gen = torch.Generator().manual_seed(5)
@@ -181,7 +181,7 @@ def test_toy_parameter_count_matches_hand_count(toy):
     assert net.num_parameters() == n
 
 
-#: TetUNet parameters of the paper128 preset (`python -m pipeline.model.unet --preset paper128`),
+#: TetUNet parameters of the paper128 preset (`python -m diffusion.unet --preset paper128`),
 #: pinned so that a change to the architecture shows up here.
 PAPER128_PARAMETERS = 296_320_263
 
@@ -213,7 +213,7 @@ def test_unet_rejects_mismatched_hierarchy(toy, small):
 def test_reach_covers_the_gradient_support(toy):
     """The outputs at a vertex depend (autograd) only on inputs `reach` marks, with core
     masks in place (with none, everything is reached through the global operations)."""
-    from pipeline.model.prune import push_down
+    from diffusion.prune import push_down
 
     cfg, h = toy
     n0 = h.levels[0].num_vertices

@@ -1,4 +1,4 @@
-"""pipeline.model.sample (noise, slerp, mesh extraction and export, the sample call) and the
+"""diffusion.sample (noise, slerp, mesh extraction and export, the sample call) and the
 evaluate flow's mesh collection and metrics (flows/evaluate.py)."""
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from PIL import Image
 
 from pipeline.errors import ShapeError
 from pipeline.grid import make_grid
-from pipeline.model import sample as sm
-from pipeline.model import train as tr
+from diffusion import sample as sm
+from diffusion import train as tr
 from test_train import R, TinyConfig, tiny_factory, write_dataset
 
 

@@ -105,7 +105,7 @@ def test_load_td_grid_keeps_order_and_records_the_frame():
 
 
 def test_hierarchy_accepts_a_grid_file(tmp_path):
-    from pipeline.model.hierarchy import build_hierarchy
+    from diffusion.hierarchy import build_hierarchy
 
     base = G.load_grid(TD32)
     h = build_hierarchy([32, 24, 16], cache_dir=tmp_path, base=base)
@@ -354,9 +354,9 @@ def test_cli_grid_conflicts_exit_2(tmp_path, procedural_tree):
 def test_train_and_sample_on_a_grid_file(td_build, tmp_path):
     """The model side runs on TD's grid: hierarchy level 0 is the file's grid (pruned with the
     toy preset's rings), the run keeps a copy of it, and sampling needs no dataset."""
-    from pipeline.model import sample as sm
-    from pipeline.model import train as tr
-    from pipeline.model.config import ModelConfig
+    from diffusion import sample as sm
+    from diffusion import train as tr
+    from diffusion.config import ModelConfig
 
     ds.consolidate(td_build, include_low_quality=True)
     run = tmp_path / "run"

@@ -1,4 +1,4 @@
-"""pipeline.model.train: the training loop, checkpoints, exact resume, loss log and plot.
+"""diffusion.train: the training loop, checkpoints, exact resume, loss log and plot.
 
 The loop is exercised with a tiny per-vertex network (fast); tests/test_memorisation.py
 runs the real TetUNet end to end.
@@ -19,7 +19,7 @@ from torch import nn
 from pipeline import manifest as mf
 from pipeline import store
 from pipeline.grid import make_grid
-from pipeline.model import train as tr
+from diffusion import train as tr
 
 R = 8
 
@@ -174,7 +174,7 @@ def test_progress_events(dataset, tmp_path):
 
 def _fixed_loss(model, x0):
     """Diffusion loss at pinned times and noise (the training loss is too noisy to compare)."""
-    from pipeline.model.diffusion import Diffusion, DiffusionConfig
+    from diffusion.process import Diffusion, DiffusionConfig
 
     d = Diffusion(DiffusionConfig.for_resolution(R))
     g = torch.Generator().manual_seed(0)
@@ -256,7 +256,7 @@ def test_presets():
 
 # ---------------------------------------------------------------------------- real network
 def test_model_config_for_the_data_resolution():
-    from pipeline.model.config import ModelConfig
+    from diffusion.config import ModelConfig
 
     assert tr.model_config_for("toy", 32) == ModelConfig.toy()
     small = tr.model_config_for("toy", 16)
@@ -269,7 +269,7 @@ def test_model_config_for_the_data_resolution():
 
 
 def test_tetunet_trains_pruned_and_samples_on_the_full_grid(tmp_path):
-    from pipeline.model import sample as sm
+    from diffusion import sample as sm
 
     out = write_dataset(tmp_path / "out", shapes=2, resolution=16)
     mcfg = tr.model_config_for("toy", 16)

@@ -145,7 +145,7 @@ class LoadedRun:
     """A run's EMA model, diffusion, grid and facts, ready to sample.
 
     run_dir: the training run folder (checkpoint.pt). ema: load the EMA weights (default)
-    or the raw ones. model_factory: as for `pipeline.model.train.train`; a custom one is
+    or the raw ones. model_factory: as for `diffusion.train.train`; a custom one is
     called with the checkpoint's model-config dict.
     """
 
@@ -153,8 +153,8 @@ class LoadedRun:
                  model_factory: Callable | None = None, threads: int | None = 1,
                  device: str = "cpu"):
         from pipeline.grid import make_grid
-        from pipeline.model.diffusion import EMA, Diffusion, DiffusionConfig
-        from pipeline.model.train import (CHECKPOINT_NAME, default_model_factory,
+        from diffusion.process import EMA, Diffusion, DiffusionConfig
+        from diffusion.train import (CHECKPOINT_NAME, default_model_factory,
                                           load_checkpoint, make_pruning, model_config_from_dict)
 
         if threads:
@@ -321,7 +321,7 @@ def training_shapes(dataset_root: str | Path, split: str | None = None, gt: bool
     from pipeline import manifest as mf
     from pipeline import store
     from pipeline.ingest import load_shape
-    from pipeline.model.train import load_training_set
+    from diffusion.train import load_training_set
 
     ds, folder = load_training_set(dataset_root, split)
     out = []

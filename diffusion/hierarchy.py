@@ -10,7 +10,7 @@ dataset's grid, which may be an external grid file, e.g. TetraDiffusion's, passe
 - ``up[l]`` (N_l, K) int64: the K parents of each fine vertex, indices into level l+1: the
   transposed TetraConv's table.
 
--1 marks a missing entry (only pruned hierarchies have them, see `pipeline.model.prune`).
+-1 marks a missing entry (only pruned hierarchies have them, see `diffusion.prune`).
 
 Tables are cached under ``<cache>/model/`` as .npz files keyed by the grid hash(es), the
 table options and `neighbors.NEIGHBOR_VERSION`, written atomically (pipeline.atomic); a
@@ -29,7 +29,7 @@ import numpy as np
 
 from pipeline.atomic import save_npz
 from pipeline.grid import TetGrid, make_grid
-from pipeline.model.neighbors import (KERNEL_SIZE, NEIGHBOR_VERSION, NeighborConfig, knn_table,
+from diffusion.neighbors import (KERNEL_SIZE, NEIGHBOR_VERSION, NeighborConfig, knn_table,
                                       neighbor_table, table_collisions)
 from pipeline.paths import cache_dir as _cache_root
 
@@ -41,7 +41,7 @@ class Level:
     """One resolution of the hierarchy.
 
     grid       the level's TetGrid (for a pruned level: the kept vertices and the tets
-               among them, see `pipeline.model.prune`)
+               among them, see `diffusion.prune`)
     neighbors  (N, 16) int64: self + 15 direction bins, -1 = missing
     stats      the table's stats (`neighbors.neighbor_table`)
     index      pruned levels: (N,) int64 ids of these vertices in the unpruned level, else None

@@ -4,7 +4,7 @@
 `pipeline.dataset.consolidate` first when it is missing), normalises the split to [-1, 1]
 with non-surface masking (`pipeline.dataset.TetDataset`), builds the grid hierarchy for the
 dataset's resolution and the TetUNet, and minimises the v-prediction diffusion loss
-(`pipeline.model.diffusion.Diffusion`) with AdamW, gradient clipping and an EMA copy.
+(`diffusion.process.Diffusion`) with AdamW, gradient clipping and an EMA copy.
 
 Run folder (everything written atomically except the appended loss log):
 - `checkpoint.pt`: model, EMA, optimiser, step, RNG states (torch global, the diffusion
@@ -54,7 +54,7 @@ AMP_DTYPES = {None: None, "bf16": torch.bfloat16}
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings (the model's are `pipeline.model.config.ModelConfig`).
+    """Optimisation settings (the model's are `diffusion.config.ModelConfig`).
 
     steps: total optimiser steps of the run (a resumed run continues up to it);
     batch_size: shapes per step, drawn epoch by epoch without replacement;
@@ -68,7 +68,7 @@ class TrainConfig:
     diffusion: `DiffusionConfig` fields overriding the default for the data resolution;
     preload_max_bytes: keep the normalised split in memory up to this size, else read
     each batch from the memory map;
-    prune: None (the full grid), "exact" (pipeline.model.prune's receptive-field pruning:
+    prune: None (the full grid), "exact" (diffusion.prune's receptive-field pruning:
     the output on the training surfaces equals the full network's) or an int r (the core
     dilated by r rings of grid edges, the paper's practice); the network, the data and the
     noise then live on the kept vertices only;
@@ -258,7 +258,7 @@ class BatchSource:
 def default_model_factory(model_config, resolution: int, pruning=None, grid=None) -> torch.nn.Module:
     """TetUNet on the hierarchy of `model_config.resolutions` (level 0 must be the data's),
     or on `pruning.hierarchy` when given (see `make_pruning`)."""
-    from pipeline.model.unet import TetUNet
+    from diffusion.unet import TetUNet
 
     if pruning is not None:
         return TetUNet(model_config, pruning.hierarchy)
@@ -266,7 +266,7 @@ def default_model_factory(model_config, resolution: int, pruning=None, grid=None
 
 
 def _hierarchy(model_config, resolution: int, grid=None):
-    from pipeline.model.hierarchy import build_hierarchy
+    from diffusion.hierarchy import build_hierarchy
 
     res = list(model_config.resolutions)
     if res[0] != resolution:
@@ -278,10 +278,10 @@ def _hierarchy(model_config, resolution: int, grid=None):
 
 def make_pruning(model_config, resolution: int, mode: str | int, sdf=None,
                  core0: np.ndarray | None = None, grid=None):
-    """pipeline.model.prune.Pruning for the training shapes' sdf (S, N) (or an iterable of
+    """diffusion.prune.Pruning for the training shapes' sdf (S, N) (or an iterable of
     (B, N) blocks of it, `TetDataset.channel(0)`) or a level-0 core mask (N,) bool (a checkpoint keeps it, so sampling rebuilds the same pruning).
     mode: "exact" (receptive field) or rings (int)."""
-    from pipeline.model.prune import prune
+    from diffusion.prune import prune
 
     return prune(_hierarchy(model_config, resolution, grid), model_config, sdf=sdf, core0=core0,
                  rings=None if mode == "exact" else int(mode))
@@ -293,7 +293,7 @@ def config_to_dict(cfg) -> dict:
 
 def model_config_from_dict(d: dict):
     """ModelConfig from its checkpointed dict."""
-    from pipeline.model.config import ModelConfig
+    from diffusion.config import ModelConfig
 
     return ModelConfig.from_dict(d)
 
@@ -318,7 +318,7 @@ def model_config_for(preset: str = "toy", resolution: int | None = None):
     grid is not the preset's level 0, the level ladder is scaled to it
     (`scaled_resolutions`) and the per-level lists are cut to the levels kept.
     """
-    from pipeline.model.config import ModelConfig
+    from diffusion.config import ModelConfig
 
     if preset == "toy":
         cfg = ModelConfig.toy()
@@ -342,7 +342,7 @@ def diffusion_config(resolution: int, overrides: dict | None = None):
     """DiffusionConfig for data at `resolution`: the schedule's shift follows the grid
     (`DiffusionConfig.for_resolution`: noise_d / image_d = 32 / R, the paper's 32/128 at
     R=128, no shift at the toy's R=32), `overrides` (field: value) on top."""
-    from pipeline.model.diffusion import DiffusionConfig
+    from diffusion.process import DiffusionConfig
 
     base = dataclasses.asdict(DiffusionConfig.for_resolution(resolution))
     base.update(overrides or {})
@@ -508,11 +508,11 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
     steps, at every checkpoint and at the end. A run folder holding a checkpoint of a
     different model config or dataset raises ValueError (use a new folder).
     """
-    from pipeline.model.diffusion import EMA, Diffusion
+    from diffusion.process import EMA, Diffusion
 
     config = config or TrainConfig.toy()
     if model_config is None:
-        from pipeline.model.config import ModelConfig
+        from diffusion.config import ModelConfig
 
         model_config = ModelConfig.toy()
     factory = model_factory or default_model_factory

@@ -137,7 +137,7 @@ class Diffusion:
     """Training loss and ancestral sampler for a v-prediction network.
 
     `model(z (B, N, C), logsnr (B,)) -> v_hat (B, N, C)` is any callable (e.g.
-    pipeline.model.unet.TetUNet). The caller chooses train/eval mode (dropout) itself.
+    diffusion.unet.TetUNet). The caller chooses train/eval mode (dropout) itself.
     """
 
     def __init__(self, config: DiffusionConfig | None = None):

@@ -31,7 +31,7 @@ def _per_level(name: str, values: list, n: int) -> list:
 
 @dataclass
 class ModelConfig:
-    """Architecture of `pipeline.model.unet.TetUNet`.
+    """Architecture of `diffusion.unet.TetUNet`.
 
     resolutions       A15 grid R per level, strictly decreasing (multiples of 4)
     channels          feature channels per level

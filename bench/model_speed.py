@@ -4,11 +4,11 @@ memory, and the grid pruning's kept fraction and speed-up, variants timed in one
 Variants (the toy ModelConfig at the dataset's resolution, the toy TrainConfig's batch):
 - full:     TetUNet on the whole grid
 - exact:    receptive-field pruning (lossless for the network; on the toy R=32 grid it keeps
-            nearly everything, see pipeline/model/prune.py)
+            nearly everything, see diffusion/prune.py)
 - rings-R:  the core dilated by R rings of level-0 edges (the paper's practice; lossless
             for the data, not for the network)
 
-Training: each timed call is one optimiser step of `pipeline.model.train`'s loop (batch
+Training: each timed call is one optimiser step of `diffusion.train`'s loop (batch
 from the dataset, v-prediction loss, backward, clip, AdamW, EMA update). Variants are
 timed round-robin, one step of each per round, so the shared machine's load hits them
 alike; the median is reported with the speed-up against `full`. Sampling: one 32-step
@@ -18,7 +18,7 @@ steps and one sample) and reports its peak RSS (VmHWM of /proc/self/status; torc
 allocations are not seen by tracemalloc, and ru_maxrss would carry the parent's peak over
 the child's exec) next to its RSS after the imports and after training (/proc/self/statm).
 
-    .venv/bin/python bench/diffusion.py DATASET [--rounds 15] [--sample-rounds 3]
+    .venv/bin/python bench/model_speed.py DATASET [--rounds 15] [--sample-rounds 3]
         [--batch 4] [--rings 1 2] [--threads 1]
 
 DATASET: a build output (consolidated first if needed), e.g. the toy tree built with
@@ -62,8 +62,8 @@ class Variant:
     """One model variant with its optimiser, EMA, batches and noise generator."""
 
     def __init__(self, name: str, dataset: str, batch: int, prune):
-        from pipeline.model.diffusion import EMA, Diffusion
-        from pipeline.model.train import (BatchSource, TrainConfig, default_model_factory,
+        from diffusion.process import EMA, Diffusion
+        from diffusion.train import (BatchSource, TrainConfig, default_model_factory,
                                           diffusion_config, load_training_set, make_pruning,
                                           model_config_for)
 
@@ -106,7 +106,7 @@ class Variant:
     def sample(self, steps: int, grid) -> tuple[float, int]:
         """Seconds of one `steps`-step sample + marching tets; its face count."""
         from pipeline.dataset import denormalize
-        from pipeline.model.sample import extract_mesh
+        from diffusion.sample import extract_mesh
 
         self.model.eval()
         t0 = time.perf_counter()
@@ -134,8 +134,8 @@ def child(dataset: str, name: str, batch: int, steps: int, sample_steps: int, th
     from pipeline.grid import make_grid
 
     from pipeline.dataset import denormalize  # noqa: F401  (imports before the baseline)
-    from pipeline.model.sample import extract_mesh  # noqa: F401
-    from pipeline.model.unet import TetUNet  # noqa: F401
+    from diffusion.sample import extract_mesh  # noqa: F401
+    from diffusion.unet import TetUNet  # noqa: F401
 
     base, base_peak = rss_mb(), peak_rss_mb()
     v = Variant(name, dataset, batch, parse_prune(name))
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="also print the results as JSON")
     args = ap.parse_args(argv)
 
-    from pipeline.model.train import TrainConfig, dataset_folder
+    from diffusion.train import TrainConfig, dataset_folder
 
     batch = args.batch or TrainConfig.toy().batch_size
     if args.child:

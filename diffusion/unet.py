@@ -20,7 +20,7 @@ torch's scaled_dot_product_attention.
 
 Global operations (GroupNorm statistics, attention keys and values) read the level's `core`
 vertices (`Level.core`; all vertices when None). The pruned network relies on this: see
-`pipeline.model.prune`. Every module that mixes vertices has `reach(needed) -> needed_in`,
+`diffusion.prune`. Every module that mixes vertices has `reach(needed) -> needed_in`,
 and `TetUNet.reach` walks the same graph as `forward` backwards to find which vertices of
 every level the outputs at given vertices depend on.
 """
@@ -36,9 +36,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from pipeline.model.config import ModelConfig
-from pipeline.model.hierarchy import Hierarchy
-from pipeline.model.tetraconv import TetraConv
+from diffusion.config import ModelConfig
+from diffusion.hierarchy import Hierarchy
+from diffusion.tetraconv import TetraConv
 
 
 def _core_buffers(module: nn.Module, core: np.ndarray | None) -> None:
@@ -406,9 +406,9 @@ class TetUNet(nn.Module):
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m pipeline.model.unet [--preset toy|paper128|paper192]``: parameter counts
+    """``python -m diffusion.unet [--preset toy|paper128|paper192]``: parameter counts
     (weights are allocated on the meta device; the hierarchy is built or read from cache)."""
-    from pipeline.model.hierarchy import build_hierarchy
+    from diffusion.hierarchy import build_hierarchy
 
     ap = argparse.ArgumentParser(description="TetUNet parameter counts")
     ap.add_argument("--preset", nargs="+", default=["toy", "paper128", "paper192"])

@@ -6,8 +6,8 @@
 - `tetraconv`: TetraConv (one gather, one matmul), strided / transposed via the kNN tables
 - `unet`: TetUNet (resblocks, attention, U-ViT skips)
 - `prune`: lossless pruning of the hierarchy for a training set
-- `diffusion`, `train`, `sample`: the diffusion process, training and sampling
+- `process`, `train`, `sample`: the diffusion process, training and sampling
 
-Submodules are imported on first use (``from pipeline.model.unet import TetUNet``), so
+Submodules are imported on first use (``from diffusion.unet import TetUNet``), so
 importing this package costs nothing.
 """

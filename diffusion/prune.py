@@ -47,8 +47,8 @@ from scipy.sparse.csgraph import connected_components
 
 from pipeline.dataset import surface_mask
 from pipeline.grid import TetGrid, build_edges
-from pipeline.model.config import ModelConfig
-from pipeline.model.hierarchy import Hierarchy
+from diffusion.config import ModelConfig
+from diffusion.hierarchy import Hierarchy
 
 
 def surface_vertices(sdf, edges: np.ndarray) -> np.ndarray:
@@ -222,7 +222,7 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
     core = push_down(hierarchy, core0)
     if rings is None:
         reference = hierarchy.with_core(core)
-        from pipeline.model.unet import TetUNet
+        from diffusion.unet import TetUNet
 
         with torch.device("meta"):           # structure only: no weights are allocated
             net = TetUNet(config, reference)
@@ -292,10 +292,10 @@ def _dropped_regions(edges: np.ndarray, kept: np.ndarray, new_id: np.ndarray):
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m pipeline.model.prune DATASET [--preset toy] [--split train]``: the kept
+    """``python -m diffusion.prune DATASET [--preset toy] [--split train]``: the kept
     fraction per level for a consolidated dataset (OUT or OUT/consolidated)."""
     from pipeline.dataset import TetDataset
-    from pipeline.model.hierarchy import build_hierarchy
+    from diffusion.hierarchy import build_hierarchy
 
     ap = argparse.ArgumentParser(description="kept fraction of the lossless pruning")
     ap.add_argument("dataset")

@@ -18,7 +18,8 @@ from fitting.oracle import oracle_mesh, oracle_sdf
 from pipeline import atomic
 from pipeline.errors import ShapeError
 from pipeline.grid import make_grid
-from pipeline.shapenet import discover, load_record
+from pipeline.ingest import load_record
+from pipeline.shapenet import discover
 from pipeline.store import ply_bytes
 from pipeline.surface_metrics import surface_metrics
 from pipeline.toy import CATEGORIES, make_category, make_toy_tree

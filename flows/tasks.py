@@ -26,6 +26,7 @@ import time
 import traceback
 from pathlib import Path
 
+from flows.presets import fit_config
 from pipeline import manifest as mf
 from pipeline.errors import ShapeError
 from pipeline.workers import worker_info
@@ -37,9 +38,7 @@ _GRIDS: dict[int, object] = {}       # per-process grid cache: a worker fits man
 
 def make_config(preset: str, overrides: dict | None = None):
     """FitConfig of a build: a preset plus keyword overrides (e.g. resolution, seed)."""
-    from fitting.config import FitConfig
-
-    return FitConfig.preset(preset, **(overrides or {}))
+    return fit_config(preset, **(overrides or {}))
 
 
 def grid_for(resolution: int, grid_file: str | Path | None = None, boundary: str = "cube"):
@@ -127,7 +126,8 @@ def _rescore(job: dict, folder: Path, key: str, meta: dict) -> dict:
 
 
 def _load(job: dict):
-    from pipeline.shapenet import ShapeRecord, load_record
+    from pipeline.ingest import load_record
+    from pipeline.shapenet import ShapeRecord
 
     return load_record(ShapeRecord.from_dict(job["record"]))
 

@@ -42,13 +42,14 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from pipeline.errors import ShapeError
+from pipeline.formats import MESH_SUFFIXES
 from pipeline.obj import ObjSyntaxError, decode_text, parse_mtl, parse_obj, parse_off, quote_ref
+from pipeline.shapenet import ShapeRecord, mesh_refusal
 from pipeline.store import NotRegularFile, file_kind, hash_source_file, read_regular
 from pipeline.texture import MAX_DECODE_PIXELS, SurfaceIndex, barycentric, decode_uint8, \
     open_image, safe_message, sample_bilinear
 
 #: file suffixes load_shape reads
-MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")
 
 
 @dataclass(frozen=True)
@@ -1053,3 +1054,26 @@ def _build(path: Path, data: bytes, suffix: str, limits: IngestLimits,
         warnings=warnings,
         stats=clean.stats,
     )
+
+
+# ---------------------------------------------------------------------------- records
+_PROBLEM_DETAIL = {"outside_source": "its real path lies outside the source tree (a symlink); "
+                                     "discover with follow_symlinks=True to allow it",
+                   "not_a_file": "not a regular file (FIFO, device, socket, ...); never opened"}
+
+
+def load_record(record: ShapeRecord, *, limits: IngestLimits | None = None,
+                config: IngestConfig | None = None) -> Shape:
+    """load_shape for a record; a model folder without its mesh -> ShapeError('missing_mesh');
+    a record discovery refused -> ShapeError(record.problem). The mesh path is checked again
+    (outside the root, not a regular file) in case the tree changed since discovery."""
+    if record.problem is not None:
+        where = record.problem_path or record.folder or record.root / record.key
+        raise ShapeError(record.problem, where, _PROBLEM_DETAIL.get(record.problem, ""))
+    if record.path is None:
+        folder = record.folder or record.root / record.key
+        raise ShapeError("missing_mesh", folder, "model folder has no mesh file")
+    bad = mesh_refusal(record.path, os.path.realpath(record.root), record.follow_symlinks)
+    if bad is not None:
+        raise ShapeError(bad[0], record.path, bad[1])
+    return load_shape(record.path, limits=limits, config=config)

@@ -34,7 +34,7 @@ import fcntl
 import hashlib
 import json
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -319,12 +319,13 @@ class ShapeState:
 
     def to_dict(self) -> dict:
         # shallow (dataclasses.asdict deep-copies every metrics dict: 35% of a 2,000-shape
-        # status); lists and dicts are copied one level, which is all they hold
-        return {f: (list(v) if isinstance(v, list) else dict(v) if isinstance(v, dict) else v)
-                for f, v in ((f, getattr(self, f)) for f in _STATE_FIELDS)}
+        # status); the three containers are copied one level, which is all they hold
+        d = dict(self.__dict__)
+        d["warnings"], d["quality_issues"] = list(self.warnings), list(self.quality_issues)
+        d["metrics"] = dict(self.metrics)
+        return d
 
 
-_STATE_FIELDS = tuple(f.name for f in fields(ShapeState))
 _STATE_DEFAULTS = {f: v for f, v in ShapeState("", "", "").to_dict().items() if f != "status"}
 
 
@@ -336,7 +337,9 @@ def _meta(folder: Path) -> dict | None:
 
 
 #: bump when classify's rules change: memoised classifications of older rules are ignored
-CLASSIFY_VERSION = 1
+CLASSIFY_VERSION = 2
+
+_CONTEXT_BASES: dict[tuple, "hashlib._Hash"] = {}   # classify: build-wide arguments -> hash state
 
 
 def classify(out: str | Path, synset: str, model_id: str, source: str | Path | None, *,
@@ -353,12 +356,18 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
         return _classify(out, synset, model_id, source, config_hash=config_hash,
                          grid_hash=grid_hash, num_vertices=num_vertices, gate=gate, split=split)
     key = shape_key(synset, model_id)
-    # the arguments, hashed (the memo stays small: 50,000 of them live in one JSON file)
-    context = hashlib.sha256(json.dumps(
-        [CLASSIFY_VERSION, None if source is None else str(source), config_hash, grid_hash,
-         num_vertices, (gate or QualityGate()).to_dict(), split], sort_keys=True).encode()
-    ).hexdigest()[:24]
-    folder = os.path.abspath(record_folder(out, synset, model_id))
+    # the arguments, hashed (the memo stays small: 50,000 of them live in one JSON file); the
+    # build-wide ones are encoded once per build, not once per shape (1.2 s at 50,000)
+    g = gate or QualityGate()
+    shared = (config_hash, grid_hash, num_vertices,
+              tuple(sorted(g.minimum.items())), tuple(sorted(g.maximum.items())))
+    base = _CONTEXT_BASES.get(shared)
+    if base is None:
+        base = _CONTEXT_BASES[shared] = hashlib.sha256(repr((CLASSIFY_VERSION, shared)).encode())
+    h = base.copy()
+    h.update(repr((None if source is None else str(source), split)).encode())
+    context = h.hexdigest()[:24]
+    folder = os.path.abspath(os.path.join(out, synset, model_id))    # record_folder, as a str
     own = [os.path.join(folder, n) for n in (store.META_NAME, store.SAMPLE_NAME, FAILURE_NAME)]
     hit = cache.state(key, context, own)
     if hit is not None:

@@ -7,7 +7,7 @@ Layouts recognised while walking the tree (os.scandir, one visit per folder):
   relative to the root ("" at the top), its model id the file stem made filesystem-safe and
   unique within the synset.
 Every sub-folder of an 8-digit synset folder is a model folder, so one without its mesh still
-yields a record (path None) that fails later with reason `missing_mesh` (see `load_record`).
+yields a record (path None) that fails later with reason `missing_mesh` (see `pipeline.ingest.load_record`).
 
 Symlinks: real paths are resolved, and an entry (file or folder) whose real path lies outside
 the root yields a record that fails with reason `outside_source`; nothing behind it is listed,
@@ -27,8 +27,7 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.errors import ShapeError
-from pipeline.ingest import MESH_SUFFIXES, IngestConfig, IngestLimits, Shape, load_shape
+from pipeline.formats import is_mesh_name as _is_mesh
 from pipeline.store import NotRegularFile, file_kind, read_regular
 
 log = logging.getLogger(__name__)
@@ -130,11 +129,7 @@ class ShapeRecord:
                    bool(d.get("follow_symlinks", False)))
 
 
-def _is_mesh(name: str) -> bool:
-    return name.lower().endswith(MESH_SUFFIXES) and not name.startswith(".")
-
-
-def _exists(p: Path) -> bool:
+def _exists(p: str | Path) -> bool:
     """Whether a name exists at all (a dangling link counts); never raises."""
     try:
         os.lstat(p)
@@ -143,7 +138,7 @@ def _exists(p: Path) -> bool:
         return False
 
 
-def _is_dir(p: Path) -> bool:
+def _is_dir(p: str | Path) -> bool:
     try:
         return stat.S_ISDIR(os.stat(p).st_mode)
     except OSError:
@@ -155,10 +150,11 @@ def _model_mesh(folder: Path) -> Path | None:
 
     Any non-folder entry of the canonical names counts (a FIFO there must fail `not_a_file`,
     not `missing_mesh`); in the fallback, regular files win over special ones."""
+    base = os.fspath(folder)
     for rel in ("models/model_normalized.obj", "model.obj"):
-        p = folder / rel
+        p = os.path.join(base, rel)          # strings: pathlib costs more than the stats here
         if _exists(p) and not _is_dir(p):
-            return p
+            return folder / rel
     for sub in (folder / "models", folder):
         if not _is_dir(sub):
             continue
@@ -278,7 +274,7 @@ def _walk(root: Path, follow_symlinks: bool = False):
                 yield ("file", rel, p)
 
 
-def _refusal(p: Path | None, root_real: str, follow: bool,
+def mesh_refusal(p: Path | None, root_real: str, follow: bool,
              root: Path | None = None) -> tuple[str, str] | None:
     """(reason, detail) when the mesh path `p` must not be opened, else None."""
     if p is None:
@@ -353,7 +349,7 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
     raw: list[tuple] = []
 
     def add(synset, stem, p, mesh, folder):
-        bad = _refusal(mesh, root_real, follow_symlinks, root)
+        bad = mesh_refusal(mesh, root_real, follow_symlinks, root)
         if bad is not None:
             raw.append((synset, stem, str(p), None, folder, (*bad, mesh)))
         else:
@@ -418,25 +414,3 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
 def _with_split(r: ShapeRecord, split: str | None) -> ShapeRecord:
     return ShapeRecord(r.synset, r.synset_name, r.model_id, r.path, split, r.root, r.folder,
                        r.problem, r.problem_path, r.follow_symlinks)
-
-
-_PROBLEM_DETAIL = {"outside_source": "its real path lies outside the source tree (a symlink); "
-                                     "discover with follow_symlinks=True to allow it",
-                   "not_a_file": "not a regular file (FIFO, device, socket, ...); never opened"}
-
-
-def load_record(record: ShapeRecord, *, limits: IngestLimits | None = None,
-                config: IngestConfig | None = None) -> Shape:
-    """load_shape for a record; a model folder without its mesh -> ShapeError('missing_mesh');
-    a record discovery refused -> ShapeError(record.problem). The mesh path is checked again
-    (outside the root, not a regular file) in case the tree changed since discovery."""
-    if record.problem is not None:
-        where = record.problem_path or record.folder or record.root / record.key
-        raise ShapeError(record.problem, where, _PROBLEM_DETAIL.get(record.problem, ""))
-    if record.path is None:
-        folder = record.folder or record.root / record.key
-        raise ShapeError("missing_mesh", folder, "model folder has no mesh file")
-    bad = _refusal(record.path, os.path.realpath(record.root), record.follow_symlinks)
-    if bad is not None:
-        raise ShapeError(bad[0], record.path, bad[1])
-    return load_shape(record.path, limits=limits, config=config)

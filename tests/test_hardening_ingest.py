@@ -21,7 +21,8 @@ import trimesh
 from pipeline import store
 from pipeline.errors import REASONS, ShapeError
 from pipeline.ingest import IngestConfig, IngestLimits, load_shape
-from pipeline.shapenet import ShapeRecord, discover, load_record, read_split_csv
+from pipeline.ingest import load_record
+from pipeline.shapenet import ShapeRecord, discover, read_split_csv
 from pipeline.texture import MAX_DECODE_PIXELS, sample_bilinear
 
 TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from pipeline.errors import ShapeError
-from pipeline.shapenet import SYNSETS, ShapeRecord, discover, load_record, safe_id, synset_id
+from pipeline.ingest import load_record
+from pipeline.shapenet import SYNSETS, ShapeRecord, discover, safe_id, synset_id
 
 TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
 

@@ -70,14 +70,14 @@ class _Stop(Exception):
 
 def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: int,
          minutes: float, out_dir: str) -> None:
-    from fitting.config import FitConfig
+    from flows.presets import fit_config
     from fitting.fit import ShapeFitter
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 
-    full = FitConfig.preset(preset, resolution=resolution)
+    full = fit_config(preset, resolution=resolution)
     s1 = round(iters * full.iters_stage1 / full.iterations)
-    cfg = FitConfig.preset(preset, resolution=resolution, iters_stage1=s1, iters_stage2=iters - s1)
+    cfg = fit_config(preset, resolution=resolution, iters_stage1=s1, iters_stage2=iters - s1)
     shape = load_shape(path)
     grid = make_grid(resolution)
     log_path = Path(out_dir) / f"{name}.jsonl"
@@ -232,13 +232,13 @@ def plot(a) -> None:
 
 
 def _split_one(preset: str, resolution: int, iters: int, path: str, q) -> None:
-    from fitting.config import FitConfig
+    from flows.presets import fit_config
     from fitting.fit import fit_shape
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 
-    full = FitConfig.preset(preset, resolution=resolution)
-    cfg = FitConfig.preset(preset, resolution=resolution, iters_stage1=iters, iters_stage2=iters,
+    full = fit_config(preset, resolution=resolution)
+    cfg = fit_config(preset, resolution=resolution, iters_stage1=iters, iters_stage2=iters,
                            heldout_views=1, metric_samples=10_000)
     r = fit_shape(load_shape(path), make_grid(resolution), cfg)
     t = r.timings["per_iteration_ms"]

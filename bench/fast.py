@@ -36,13 +36,13 @@ def _vmhwm_mb() -> float:
 def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q) -> None:
     import torch
 
-    from fitting.config import FitConfig
+    from flows.presets import fit_config
     from fitting.fit import ShapeFitter, fit_shape
     from fitting.oracle import oracle_mesh
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 
-    cfg = FitConfig.preset(preset, resolution=resolution, **overrides)
+    cfg = fit_config(preset, resolution=resolution, **overrides)
     shape = load_shape(path)
     grid = make_grid(resolution)
     t0 = time.perf_counter()

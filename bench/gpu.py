@@ -78,7 +78,7 @@ def render_once(variant: str, device: str, tmp: str, res: int) -> dict:
 
 
 def fit_bench(preset: str, device: str, tmp: str, resolution: int, quick: bool) -> dict:
-    from fitting.config import FitConfig
+    from flows.presets import fit_config
     from fitting.fit import fit_shape
     from pipeline.grid import make_grid
 
@@ -88,7 +88,7 @@ def fit_bench(preset: str, device: str, tmp: str, resolution: int, quick: bool) 
                   views=8 if quick else 96)
     if quick:
         kw.update(views=8, heldout_views=2, metric_samples=20_000, iters_stage1=10, iters_stage2=10)
-    cfg = FitConfig.preset(preset, **kw)
+    cfg = fit_config(preset, **kw)
     shape = _shape("car", tmp)
     t0 = time.perf_counter()
     r = fit_shape(shape, make_grid(resolution), cfg)
@@ -109,8 +109,8 @@ def train_bench(device: str, tmp: str, resolution: int, quick: bool) -> dict:
     from pipeline.dataset import normalize
     from pipeline.grid import make_grid
     from diffusion.process import Diffusion
-    from diffusion.train import (default_model_factory, diffusion_config, make_pruning,
-                                      model_config_for)
+    from diffusion.train import default_model_factory, diffusion_config, make_pruning
+    from flows.presets import train_configs
 
     dev = torch.device(device)
     grid = make_grid(resolution)
@@ -122,7 +122,7 @@ def train_bench(device: str, tmp: str, resolution: int, quick: bool) -> dict:
         raws.append(np.concatenate([np.sign(sdf)[:, None], np.zeros((len(sdf), 3)), col], 1))
     data = normalize(np.stack(raws).astype(np.float32), 2.0)
     model_name = "toy" if quick else ("paper192" if resolution == 192 else "paper128")
-    mcfg = model_config_for("toy" if quick else "paper", resolution)
+    mcfg = train_configs("toy" if quick else "paper", resolution)[1]
     pruning = make_pruning(mcfg, resolution, 1, sdf=data[..., 0])
     model = default_model_factory(mcfg, resolution, pruning).to(dev).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)

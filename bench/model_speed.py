@@ -64,14 +64,14 @@ class Variant:
     def __init__(self, name: str, dataset: str, batch: int, prune):
         from diffusion.process import EMA, Diffusion
         from diffusion.train import (BatchSource, TrainConfig, default_model_factory,
-                                          diffusion_config, load_training_set, make_pruning,
-                                          model_config_for)
+                                          diffusion_config, load_training_set, make_pruning)
+        from diffusion.config import ModelConfig
 
         self.name = name
         cfg = TrainConfig.toy(batch_size=batch, prune=prune)
         ds, _ = load_training_set(dataset)
         self.resolution = int(ds.info["resolution"])
-        mcfg = model_config_for("toy", self.resolution)
+        mcfg = ModelConfig.toy().at_resolution(self.resolution)
         self.pruning = None
         t0 = time.perf_counter()
         if prune is not None:

@@ -116,7 +116,7 @@ def _synth_init(resolution: int) -> None:
     from fitting.config import FitConfig
     from pipeline.grid import grid_meta, make_grid
 
-    cfg = FitConfig.preset("oracle", resolution=resolution)
+    cfg = FitConfig.oracle(resolution=resolution)
     grid = make_grid(resolution)
     _CTX.update(cfg=cfg, grid=grid, rec_grid=grid, gmeta=grid_meta(grid))
 

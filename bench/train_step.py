@@ -70,7 +70,7 @@ def main() -> None:
     ds, _ = tr.load_training_set(args.dataset)
     resolution = int(ds.info["resolution"])
     prune = None if args.prune in ("none", "0", "") else args.prune
-    base = tr.model_config_for("toy", resolution)
+    base = ModelConfig.toy().at_resolution(resolution)
     diffusion = Diffusion(tr.diffusion_config(resolution))
     b = args.batch
     no_vit = ModelConfig.from_dict({**base.to_dict(), "vit_depth": 0})

@@ -37,7 +37,6 @@ next to each connected region of dropped vertices (unanimous for masked training
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -289,35 +288,6 @@ def _dropped_regions(edges: np.ndarray, kept: np.ndarray, new_id: np.ndarray):
     da = np.where(kept[a[mixed]], b[mixed], a[mixed])
     fill = np.stack([new_id[ka], comp[did[da]]], axis=1).astype(np.int64)
     return comp.astype(np.int64), fill, int(ncomp)
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m diffusion.prune DATASET [--preset toy] [--split train]``: the kept
-    fraction per level for a consolidated dataset (OUT or OUT/consolidated)."""
-    from pipeline.dataset import TetDataset
-    from diffusion.hierarchy import build_hierarchy
-
-    ap = argparse.ArgumentParser(description="kept fraction of the lossless pruning")
-    ap.add_argument("dataset")
-    ap.add_argument("--preset", default="toy")
-    ap.add_argument("--split", default="train")
-    ap.add_argument("--rings", type=int, nargs="*", default=[],
-                    help="also report fixed-ring dilations")
-    args = ap.parse_args(argv)
-    cfg = ModelConfig.preset(args.preset)
-    ds = TetDataset(args.dataset, args.split, normalize=False, mask_non_surface=False)
-    h = build_hierarchy(cfg.resolutions, knn=cfg.knn)
-    for rings in [None, *args.rings]:
-        p = prune(h, cfg, ds.channel(0, max_rows=16), rings=rings)    # streamed
-        print(f"{p.stats['mode']}, {len(ds)} shapes:")
-        for s in p.stats["levels"]:
-            print(f"  R={s['resolution']}: core {s['core']:,}, kept {s['kept']:,} of "
-                  f"{s['vertices']:,} ({100 * s['kept_fraction']:.1f}%)")
-        print(f"  all levels: {100 * p.stats['kept_fraction']:.1f}% kept")
-
-
-if __name__ == "__main__":
-    main()
 
 
 __all__ = ["Pruning", "dilate", "prune", "push_down", "sub_grid", "surface_vertices"]

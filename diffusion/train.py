@@ -26,13 +26,14 @@ import io
 import json
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
+from diffusion.config import (AMP_MODES, LR_SCHEDULES, TrainConfig,  # noqa: F401  (re-exported)
+                              scaled_resolutions)
 from pipeline import atomic
 from pipeline.devices import resolve_device
 
@@ -45,126 +46,8 @@ LOSS_COLUMNS = ("step", "loss", "grad_norm", "lr", "seconds")
 CHECKPOINT_FORMAT = 1
 
 
-#: TrainConfig.lr_schedule values
-LR_SCHEDULES = ("constant", "cosine")
-
 #: TrainConfig.amp -> autocast dtype (None: float32 throughout)
 AMP_DTYPES = {None: None, "bf16": torch.bfloat16}
-
-
-@dataclass
-class TrainConfig:
-    """Optimisation settings (the model's are `diffusion.config.ModelConfig`).
-
-    steps: total optimiser steps of the run (a resumed run continues up to it);
-    batch_size: shapes per step, drawn epoch by epoch without replacement;
-    lr / weight_decay / betas: AdamW; warmup_steps: linear learning-rate warm-up;
-    grad_clip: max global gradient norm; ema_decay: EMA of the weights (sampling uses it);
-    checkpoint_every: steps between checkpoints (one is always written at the end);
-    log_every: steps between progress reports; seed: batches, noise and initial weights;
-    split: dataset split (None: "train" when present, else the only split);
-    threads: torch threads (1: the CPU is shared by processes, see DESIGN.md);
-    max_seconds: stop (with a checkpoint) after this much training time in this call;
-    diffusion: `DiffusionConfig` fields overriding the default for the data resolution;
-    preload_max_bytes: keep the normalised split in memory up to this size, else read
-    each batch from the memory map;
-    prune: None (the full grid), "exact" (diffusion.prune's receptive-field pruning:
-    the output on the training surfaces equals the full network's) or an int r (the core
-    dilated by r rings of grid edges, the paper's practice); the network, the data and the
-    noise then live on the kept vertices only;
-    lr_schedule: "constant" (after the warm-up) or "cosine": a half-cosine from `lr` at the
-    end of the warm-up down to `lr * lr_min_ratio` at `steps` (so `steps` must be the
-    planned length of the run, not a cap);
-    amp: None (float32) or "bf16": the forward pass and loss under a bfloat16 autocast
-    (TetraConv, Linear and attention in bfloat16; GroupNorm statistics, the gradient
-    accumulation of TetraConv, the weights and the optimiser stay float32): 1.2-1.4x the
-    shapes per second on this CPU (bench/train_step.py).
-    """
-
-    steps: int = 100_000
-    batch_size: int = 8
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    betas: tuple[float, float] = (0.9, 0.999)
-    warmup_steps: int = 1000
-    grad_clip: float = 1.0
-    ema_decay: float = 0.995
-    checkpoint_every: int = 1000
-    log_every: int = 50
-    seed: int = 0
-    split: str | None = None
-    threads: int | None = 1
-    max_seconds: float | None = None
-    diffusion: dict = field(default_factory=dict)
-    preload_max_bytes: int = 2 << 30
-    prune: str | int | None = None
-    device: str = "cpu"                  # "auto" | "cpu" | "cuda[:k]" (pipeline.devices)
-    amp: str | None = None
-    lr_schedule: str = "constant"
-    lr_min_ratio: float = 0.01
-
-    def __post_init__(self):
-        if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
-            raise ValueError("steps >= 0, batch_size, checkpoint_every and log_every >= 1")
-        if not self.lr > 0 or not 0 <= self.ema_decay < 1 or self.warmup_steps < 0:
-            raise ValueError("lr > 0, 0 <= ema_decay < 1, warmup_steps >= 0")
-        self.betas = tuple(float(b) for b in self.betas)
-        self.diffusion = dict(self.diffusion)
-        if not (self.prune is None or self.prune == "exact"
-                or (isinstance(self.prune, int) and self.prune >= 0)):
-            raise ValueError(f"prune must be None, 'exact' or rings >= 0, got {self.prune!r}")
-        if self.lr_schedule not in LR_SCHEDULES or not 0 <= self.lr_min_ratio <= 1:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min_ratio "
-                             f"<= 1, got {self.lr_schedule!r}, {self.lr_min_ratio!r}")
-        if self.amp not in AMP_DTYPES:
-            raise ValueError(f"amp must be one of {sorted(k for k in AMP_DTYPES if k)} or None, "
-                             f"got {self.amp!r}")
-
-    # ------------------------------------------------------------------ presets
-    @classmethod
-    def paper(cls, **kw) -> "TrainConfig":
-        """The paper's optimiser (AdamW 1e-4, clip 1, EMA 0.995); for GPU users."""
-        return cls(**kw)
-
-    @classmethod
-    def toy(cls, **kw) -> "TrainConfig":
-        """CPU-sized: up to 8000 steps of batch 1 at lr 1e-3 (10x the paper's: the toy model
-        is small and trained briefly), 100 warm-up steps, EMA 0.995, plain v-MSE (no min-SNR
-        weighting), the grid pruned to 1 ring around the training surfaces, checkpoint
-        every 500. Meant to be stopped by time (max_seconds).
-
-        Why (bench/memorise.py; BENCHMARKS.md "Diffusion model" has the runs): a batch-4
-        step costs 3.2x a batch-1 step, so batch 1 gives ~3x the optimiser steps per minute; 1-ring pruning runs the network on 55% of the toy grid's vertices for the four
-        toy shapes (1.56x faster steps); min-SNR-5 weighting gives the high-noise steps,
-        where a sample picks its shape, almost no weight, and its samples mixed shapes
-        (3 of 8 failed after 10 min) where plain v-MSE memorised all four; lr 2e-3
-        diverged on four shapes."""
-        base = dict(steps=8000, batch_size=1, lr=1e-3, warmup_steps=100, prune=1,
-                    diffusion={"min_snr": None}, checkpoint_every=500, log_every=50)
-        base.update(kw)
-        return cls(**base)
-
-    @classmethod
-    def preset(cls, name: str, **kw) -> "TrainConfig":
-        try:
-            return {"paper": cls.paper, "toy": cls.toy}[name](**kw)
-        except KeyError:
-            raise ValueError(f"unknown training preset {name!r} (toy, paper)") from None
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    def lr_at(self, step: int) -> float:
-        """Learning rate for optimiser step `step` (0-based): linear warm-up, then constant or
-        a half-cosine down to lr * lr_min_ratio at step `steps`."""
-        if self.warmup_steps and step < self.warmup_steps:
-            return self.lr * (step + 1) / self.warmup_steps
-        if self.lr_schedule == "constant":
-            return self.lr
-        span = max(1, self.steps - self.warmup_steps)
-        t = min(1.0, (step - self.warmup_steps) / span)
-        r = self.lr_min_ratio
-        return self.lr * (r + (1.0 - r) * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
 # ---------------------------------------------------------------------------- data
@@ -272,7 +155,7 @@ def _hierarchy(model_config, resolution: int, grid=None):
     if res[0] != resolution:
         raise ValueError(f"model level 0 is R={res[0]} but the dataset is R={resolution}: "
                          f"use a model config whose resolutions start at {resolution} "
-                         f"(model_config_for(preset, {resolution}))")
+                         f"(ModelConfig.at_resolution({resolution}))")
     return build_hierarchy(res, base=grid)
 
 
@@ -295,46 +178,6 @@ def model_config_from_dict(d: dict):
     """ModelConfig from its checkpointed dict."""
     from diffusion.config import ModelConfig
 
-    return ModelConfig.from_dict(d)
-
-
-def scaled_resolutions(resolutions: list[int], resolution: int) -> list[int]:
-    """A level ladder like `resolutions` starting at `resolution`: each level scaled by
-    resolution / resolutions[0], rounded to a multiple of 4 (at least 4), kept strictly
-    decreasing (levels that would repeat are dropped). e.g. [32, 24, 16] at 16 -> [16, 12, 8]."""
-    out: list[int] = []
-    for r in resolutions:
-        q = max(4, int(round(r * resolution / resolutions[0] / 4)) * 4)
-        if not out or q < out[-1]:
-            out.append(q)
-    out[0] = resolution
-    return out
-
-
-def model_config_for(preset: str = "toy", resolution: int | None = None):
-    """The ModelConfig of a training preset for data at `resolution`.
-
-    "toy" -> ModelConfig.toy(); "paper" -> paper128 (paper192 for R=192). When the data's
-    grid is not the preset's level 0, the level ladder is scaled to it
-    (`scaled_resolutions`) and the per-level lists are cut to the levels kept.
-    """
-    from diffusion.config import ModelConfig
-
-    if preset == "toy":
-        cfg = ModelConfig.toy()
-    elif preset == "paper":
-        cfg = ModelConfig.paper192() if resolution == 192 else ModelConfig.paper128()
-    else:
-        raise ValueError(f"unknown preset {preset!r} (toy, paper)")
-    if resolution is None or cfg.resolutions[0] == resolution:
-        return cfg
-    res = scaled_resolutions(cfg.resolutions, int(resolution))
-    n = len(res)
-    d = cfg.to_dict()
-    for name in ("channels", "num_blocks", "linear_attention", "attention", "dropout", "checkpoint"):
-        d[name] = d[name][:n]
-    d["knn"] = d["knn"][:n - 1]
-    d["resolutions"] = res
     return ModelConfig.from_dict(d)
 
 

@@ -27,7 +27,6 @@ every level the outputs at given vertices depend on.
 from __future__ import annotations
 
 import abc
-import argparse
 import math
 
 import numpy as np
@@ -403,26 +402,6 @@ class TetUNet(nn.Module):
         lines.append(f"  bottleneck {cfg.vit_depth}x transformer: {count(self.bottleneck):,}")
         lines.append(f"  total {self.num_parameters():,} parameters")
         return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m diffusion.unet [--preset toy|paper128|paper192]``: parameter counts
-    (weights are allocated on the meta device; the hierarchy is built or read from cache)."""
-    from diffusion.hierarchy import build_hierarchy
-
-    ap = argparse.ArgumentParser(description="TetUNet parameter counts")
-    ap.add_argument("--preset", nargs="+", default=["toy", "paper128", "paper192"])
-    args = ap.parse_args(argv)
-    for name in args.preset:
-        cfg = ModelConfig.preset(name)
-        h = build_hierarchy(cfg.resolutions, knn=cfg.knn)
-        with torch.device("meta"):
-            net = TetUNet(cfg, h)
-        print(f"[{name}]\n{net.describe()}")
-
-
-if __name__ == "__main__":
-    main()
 
 
 __all__ = ["GroupNorm", "LevelBlock", "LinearAttention", "LogSNREmbedding", "OutHead", "ResBlock",

@@ -1,4 +1,4 @@
-"""FitConfig: one dataclass for the two-stage fit, with presets.
+"""FitConfig: one dataclass for the two-stage fit, with presets (named in flows.presets).
 
 Presets:
 - `fast`: paper resolution (R=128) at CPU cost: both stages, every loss of the paper plus an
@@ -101,7 +101,6 @@ class RenderConfig:
             raise ValueError("resolution must be >= 2")
 
 
-PRESETS = ("fast", "paper", "toy", "smoke", "oracle")
 
 
 @dataclass
@@ -188,15 +187,6 @@ class FitConfig:
                     metric_samples=50_000)
         base.update(kw)
         return cls(**base)
-
-    @classmethod
-    def preset(cls, name: str, **kw) -> "FitConfig":
-        try:
-            make = {"fast": cls.fast, "paper": cls.paper, "toy": cls.toy, "smoke": cls.smoke,
-                    "oracle": cls.oracle}[name]
-        except KeyError:
-            raise ValueError(f"unknown preset {name!r} ({', '.join(PRESETS)})") from None
-        return make(**kw)
 
     # ------------------------------------------------------------------ identity
     def to_dict(self) -> dict:

@@ -45,6 +45,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
 from flows.artifacts import safe_artifact
+from flows.presets import FIT_PRESETS
 from flows.tasks import grid_for, make_config, needs_rescore_at, process_shape, skip_if_done
 from pipeline import atomic, manifest as mf
 from pipeline.grid import BOUNDARIES, copy_grid_file, grid_meta, resolve_grid
@@ -53,7 +54,7 @@ from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 FLOW_NAME = "build-dataset"
 RUNNERS = ("thread", "process", "dask")
-PRESETS = ("toy", "smoke", "paper", "fast", "oracle")   # fitting.config.PRESETS (a test keeps them equal)
+PRESETS = tuple(FIT_PRESETS)
 TRANSIENT = (WorkerDied, OSError, TimeoutError, MemoryError)
 #: retried at most once, then recorded as a deterministic failure (reason timeout / too_large)
 RETRY_ONCE = (TimeoutError, MemoryError)

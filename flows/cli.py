@@ -203,8 +203,8 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
         boundary: str = typer.Option("cube", help="generated grid's boundary: cube | quartet"),
         as_json: bool = typer.Option(False, "--json", help="print meta.json on stdout")):
     """Fit one mesh onto the A15 grid (or --grid FILE; two-stage, Mitsuba renderer) and write its record."""
-    from fitting.config import FitConfig
     from fitting.fit import fit_shape
+    from flows.presets import fit_config
     from fitting.record import write_fit_record
     from pipeline.devices import resolve_device
     from pipeline.errors import ShapeError
@@ -212,7 +212,7 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
     from pipeline.ingest import load_shape
 
     try:
-        cfg = FitConfig.preset(preset, seed=seed, device=device)
+        cfg = fit_config(preset, seed=seed, device=device)
         resolve_device(device)
     except ValueError as exc:
         _err(f"error: {exc}")

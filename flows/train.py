@@ -18,9 +18,10 @@ from prefect.artifacts import (create_markdown_artifact, create_progress_artifac
                                create_table_artifact, update_progress_artifact)
 
 from flows.artifacts import safe_artifact
+from flows.presets import TRAIN_PRESETS, train_configs
 
 FLOW_NAME = "train"
-PRESETS = ("toy", "paper")
+PRESETS = tuple(TRAIN_PRESETS)
 LOSS_TABLE_ROWS = 50
 
 
@@ -28,14 +29,10 @@ def configs(preset: str = "toy", steps: int | None = None, batch: int | None = N
             max_seconds: float | None = None, seed: int | None = None, resolution: int | None = None,
             device: str | None = None, amp: str | None = None):
     """(TrainConfig, ModelConfig) of a preset with the CLI's overrides. resolution: the
-    dataset's grid (the model's level 0); see diffusion.train.model_config_for."""
-    from diffusion.train import TrainConfig, model_config_for
-
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r} ({', '.join(PRESETS)})")
+    dataset's grid (the model's level 0); see flows.presets.train_configs."""
     kw = {k: v for k, v in (("steps", steps), ("batch_size", batch), ("max_seconds", max_seconds),
                             ("seed", seed), ("device", device), ("amp", amp)) if v is not None}
-    return TrainConfig.preset(preset, **kw), model_config_for(preset, resolution)
+    return train_configs(preset, resolution, **kw)
 
 
 def loss_table(run_dir: str | Path, rows: int = LOSS_TABLE_ROWS) -> list[dict]:

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from fitting.config import FitConfig
+from flows.presets import fit_config
 from pipeline.devices import resolve_device
 from diffusion.train import TrainConfig
 
@@ -20,5 +20,5 @@ def test_resolve_device_rules():
 def test_device_is_where_a_fit_runs_not_what_it_computes():
     """Records keep their key whichever device fitted them."""
     for name in ("fast", "toy", "paper", "smoke"):
-        assert FitConfig.preset(name, device="auto").hash() == FitConfig.preset(name).hash()
+        assert fit_config(name, device="auto").hash() == fit_config(name).hash()
     assert TrainConfig.toy().device == "cpu" and TrainConfig.toy(device="auto").device == "auto"

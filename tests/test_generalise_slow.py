@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from diffusion.config import ModelConfig
+
 pytestmark = pytest.mark.slow
 
 
@@ -62,7 +64,7 @@ def test_brief_training_beats_the_untrained_model_on_1nna(tmp_path, prefect_harn
     for r in train_recs:
         (refs / f"{r.model_id}.ply").symlink_to((r.folder / "mesh.ply").resolve())
 
-    mcfg = tr.model_config_for("toy", 16)
+    mcfg = ModelConfig.toy().at_resolution(16)
     scores = {}
     for name, steps, seconds in (("untrained", 0, None), ("trained", 1_000_000, 150.0)):
         cfg = tr.TrainConfig.toy(steps=steps, batch_size=4, max_seconds=seconds, split="train",

@@ -22,6 +22,7 @@ from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
 from diffusion import sample as sm
 from diffusion import train as tr
+from diffusion.config import ModelConfig
 from pipeline.toy import SYNSETS, make_toy_tree
 
 pytestmark = pytest.mark.slow
@@ -70,7 +71,7 @@ def _config(steps):
 
 def test_toy_model_memorises_one_fitted_shape(one_shape, tmp_path):
     out, meta = one_shape
-    mcfg = tr.model_config_for("toy", 16)
+    mcfg = ModelConfig.toy().at_resolution(16)
     s = tr.train(out, tmp_path / "run", _config(STEPS), mcfg)
     assert s["step"] == STEPS and s["shapes"] == 1
     rows = _ratios(tmp_path / "run", out, meta, tmp_path / "samples")

@@ -9,6 +9,7 @@ from diffusion.config import ModelConfig
 from diffusion.hierarchy import build_hierarchy
 from diffusion.tetraconv import TetraConv, tetra_conv, tetra_conv_dense
 from diffusion.unet import TetUNet
+from flows.presets import model_config
 
 
 @pytest.fixture(scope="module")
@@ -181,7 +182,7 @@ def test_toy_parameter_count_matches_hand_count(toy):
     assert net.num_parameters() == n
 
 
-#: TetUNet parameters of the paper128 preset (`python -m diffusion.unet --preset paper128`),
+#: TetUNet parameters of the paper128 preset (`bench/model_info.py params paper128`),
 #: pinned so that a change to the architecture shows up here.
 PAPER128_PARAMETERS = 296_320_263
 
@@ -191,7 +192,7 @@ def test_preset_parameter_counts(tmp_path):
     counted on small grids with their kNN widths, on the meta device."""
     counts = {}
     for name in ("toy", "paper128", "paper192"):
-        cfg = ModelConfig.preset(name)
+        cfg = model_config(name)
         small = ModelConfig.from_dict({**cfg.to_dict(), "resolutions": [20, 16, 12, 8, 4][-cfg.num_levels:]})
         h = build_hierarchy(small.resolutions, cache_dir=tmp_path, knn=small.knn)
         with torch.device("meta"):

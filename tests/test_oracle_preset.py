@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitting.config import PRESETS, FitConfig
+from fitting.config import FitConfig
+from flows.presets import FIT_PRESETS as PRESETS, fit_config
 from fitting.fit import fit_shape
 from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
@@ -17,7 +18,7 @@ def chair(procedural_tree):
 
 
 def test_oracle_preset_is_a_sign_fixed_presolved_record(chair, tmp_path):
-    cfg = FitConfig.preset("oracle", resolution=16)
+    cfg = FitConfig.oracle(resolution=16)
     assert "oracle" in PRESETS and cfg.iterations == 0 and cfg.presolve
     grid = make_grid(16)
     r = fit_shape(chair, grid, cfg, workdir=tmp_path)
@@ -38,7 +39,7 @@ def test_oracle_preset_is_a_sign_fixed_presolved_record(chair, tmp_path):
 
 
 def test_oracle_preset_hash_is_its_own():
-    hashes = {p: FitConfig.preset(p).hash() for p in PRESETS}
+    hashes = {p: fit_config(p).hash() for p in PRESETS}
     assert len(set(hashes.values())) == len(PRESETS)
 
 

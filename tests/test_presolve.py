@@ -153,4 +153,4 @@ def test_new_fields_leave_the_other_presets_hashes_as_they_were():
     assert FitConfig.smoke().hash() == "57281e05de0e8194"
     assert FitConfig.paper().hash() == "75b8ef8a5c69dcc8"
     assert FitConfig.fast().hash() != FitConfig.fast(presolve=False).hash()
-    assert FitConfig.preset("fast").resolution == 128
+    assert FitConfig.fast().resolution == 128

@@ -20,6 +20,8 @@ from pipeline import manifest as mf
 from pipeline import store
 from pipeline.grid import make_grid
 from diffusion import train as tr
+from diffusion.config import ModelConfig, TrainConfig
+from flows.presets import train_configs
 
 R = 8
 
@@ -247,32 +249,32 @@ def test_presets():
     # what memorises four toy shapes within 10 minutes on one core (bench/memorise.py)
     assert toy.prune == 1 and toy.lr == 1e-3 and toy.diffusion == {"min_snr": None}
     assert tr.diffusion_config(32, toy.diffusion).min_snr is None
-    paper = tr.TrainConfig.preset("paper")
+    paper = tr.TrainConfig.paper()
     assert paper.lr == 1e-4 and paper.grad_clip == 1.0 and paper.ema_decay == 0.995
     with pytest.raises(ValueError, match="unknown training preset"):
-        tr.TrainConfig.preset("huge")
+        train_configs("huge")
     assert tr.TrainConfig.toy(steps=5).steps == 5
 
 
 # ---------------------------------------------------------------------------- real network
-def test_model_config_for_the_data_resolution():
-    from diffusion.config import ModelConfig
-
-    assert tr.model_config_for("toy", 32) == ModelConfig.toy()
-    small = tr.model_config_for("toy", 16)
+def test_training_presets_scale_the_model_to_the_data_resolution():
+    assert ModelConfig.toy().at_resolution(32) == ModelConfig.toy()
+    small = ModelConfig.toy().at_resolution(16)
     assert small.resolutions == [16, 12, 8] and small.channels == ModelConfig.toy().channels
-    assert tr.model_config_for("paper", 128).resolutions == [128, 96, 64, 48, 32]
-    assert tr.model_config_for("paper", 192).resolutions[0] == 192
+    assert train_configs("paper", 128)[1].resolutions == [128, 96, 64, 48, 32]
+    assert train_configs("paper", 192)[1] == ModelConfig.paper192()
+    assert train_configs("paper", 64)[1].resolutions[0] == 64
+    assert train_configs("toy", 16) == (TrainConfig.toy(), small)
     assert tr.scaled_resolutions([32, 24, 16], 8) == [8, 4]       # levels that would repeat go
-    with pytest.raises(ValueError, match="unknown preset"):
-        tr.model_config_for("big", 32)
+    with pytest.raises(ValueError, match="unknown training preset"):
+        train_configs("big", 32)
 
 
 def test_tetunet_trains_pruned_and_samples_on_the_full_grid(tmp_path):
     from diffusion import sample as sm
 
     out = write_dataset(tmp_path / "out", shapes=2, resolution=16)
-    mcfg = tr.model_config_for("toy", 16)
+    mcfg = ModelConfig.toy().at_resolution(16)
     s = tr.train(out, tmp_path / "run", cfg(steps=2, batch_size=2, prune=1), mcfg)
     kept0 = s["pruning"]["levels"][0]["kept"]
     n0 = make_grid(16).num_vertices
@@ -296,7 +298,7 @@ def test_bf16_autocast_trains_the_tetunet_close_to_float32(tmp_path):
     """amp="bf16": the loop runs the TetUNet under a bfloat16 autocast; weights, checkpoint
     and optimiser stay float32, and the first steps' losses follow the float32 run's."""
     out = write_dataset(tmp_path / "out", shapes=2, resolution=16)
-    mcfg = tr.model_config_for("toy", 16)
+    mcfg = ModelConfig.toy().at_resolution(16)
     runs = {}
     for amp in (None, "bf16"):
         tr.train(out, tmp_path / f"run_{amp}", cfg(steps=4, batch_size=2, amp=amp), mcfg)

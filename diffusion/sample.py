@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from pipeline import atomic
+from pipeline.store import quantize_colors
 from pipeline.devices import resolve_device
 
 SAMPLES_NAME = "samples.json"
@@ -86,7 +87,7 @@ def glb_bytes(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> by
     """Binary glTF of a mesh with RGBA8 vertex colours (COLOR_0). colors (M, 3) in [0, 1]."""
     import trimesh
 
-    rgba = np.concatenate([(np.clip(colors, 0, 1) * 255 + 0.5).astype(np.uint8),
+    rgba = np.concatenate([quantize_colors(colors),
                            np.full((len(colors), 1), 255, np.uint8)], 1)
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
                            vertex_colors=rgba, process=False)

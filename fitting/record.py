@@ -43,7 +43,7 @@ def build_meta(shape, grid: TetGrid, config: FitConfig, result: FitResult, **ext
 
 def _to_rgb8(img: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
     a = img.clamp(0, 1) * mask + (1 - mask) * 1.0   # white background
-    return (a.numpy() * 255 + 0.5).astype(np.uint8)
+    return store.quantize_colors(a.numpy())
 
 
 def preview_png(renderer: Renderer, shape, result: FitResult, config: FitConfig) -> bytes:

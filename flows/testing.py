@@ -7,7 +7,7 @@ Fixtures:
 - `procedural_tree`: the procedural shapes only (no pymeshlab samples: quicker fits).
 - `prefect_harness`: a session-wide Prefect test harness (temporary SQLite database and
   API server), with result storage in a temporary folder and analytics off.
-- `smoke_config`: fitting.config.FitConfig.preset("smoke") (seconds per shape, R=16).
+- `smoke_config`: fitting.config.FitConfig.smoke() (seconds per shape, R=16).
 
 Prefect and the fitting code are imported inside the fixtures, so loading the plugin costs
 nothing for test runs that do not use them.
@@ -70,4 +70,4 @@ def smoke_config():
     """The smoke fitting preset (a few seconds per shape on one core)."""
     from fitting.config import FitConfig
 
-    return FitConfig.preset("smoke")
+    return FitConfig.smoke()

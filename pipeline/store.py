@@ -109,13 +109,19 @@ def record_key(file_hashes: dict[str, str], config_hash: str, grid_hash: str) ->
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
+def quantize_colors(colors) -> np.ndarray:
+    """Colours in [0, 1] (any shape, clipped) -> uint8, rounded to nearest: the one rule for
+    PLY / GLB vertex colours and rendered previews."""
+    return (np.clip(np.asarray(colors), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
 def ply_bytes(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> bytes:
     """Binary PLY with optional uint8 vertex colours. vertices (M,3), faces (F,3), colors (M,3)."""
     import trimesh
 
     kw = {}
     if colors is not None and len(colors):
-        kw["vertex_colors"] = (np.clip(colors, 0, 1) * 255 + 0.5).astype(np.uint8)
+        kw["vertex_colors"] = quantize_colors(colors)
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
                            process=False, **kw)
     return trimesh.exchange.ply.export_ply(mesh, encoding="binary")

@@ -36,6 +36,7 @@ def _vmhwm_mb() -> float:
 def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q) -> None:
     import torch
 
+    from fitting.config import FitConfig
     from flows.presets import fit_config
     from fitting.fit import ShapeFitter, fit_shape
     from fitting.oracle import oracle_mesh

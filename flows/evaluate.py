@@ -1,13 +1,14 @@
 """The `evaluate` Prefect flow: 1-NNA, MMD and COV (CD and EMD) of sampled meshes vs references.
 
 SAMPLES is a folder of meshes (what `tetrapipe sample` writes: one mesh per stem, PLY
-preferred over GLB); REFERENCE is a built dataset folder (its done records' mesh.ply, the
-fitted meshes, in the same normalised frame as the samples) or a folder of meshes. Each
-mesh becomes a 2048-point area-weighted cloud (pipeline.metrics.sample_point_cloud, seeded
-per mesh), and pipeline.metrics.evaluate_sets computes the scores; its "emd" entry states
-whether EMD was exact (linear assignment on every pair) or on point subsets. Clouds stay in
-the dataset's frame (no per-cloud rescaling). Meshes without faces (a sample whose SDF never
-changes sign) cannot be sampled: they are left out and listed.
+preferred over GLB, SUFFIX_PREFERENCE); REFERENCE is a built dataset folder (its done
+records' mesh.ply, the fitted meshes, in the same normalised frame as the samples) or a
+folder of meshes. Each mesh becomes a 2048-point area-weighted cloud
+(pipeline.metrics.sample_point_cloud, seeded per mesh), and pipeline.metrics.evaluate_sets
+computes the scores; its "emd" entry states whether EMD was exact (linear assignment on
+every pair) or on point subsets. Clouds stay in the dataset's frame (no per-cloud
+rescaling). Meshes without faces (a sample whose SDF never changes sign) cannot be sampled:
+they are left out and listed.
 
 `evaluate_folders` is the plain function (no Prefect); the flow adds artifacts.
 """
@@ -18,11 +19,19 @@ from pathlib import Path
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
+from pipeline import manifest as mf
+from pipeline import store
+from pipeline.dataset import select_records
 from pipeline.errors import ShapeError
+from pipeline.formats import MESH_SUFFIXES
+from pipeline.meshio import read_mesh
+from pipeline.metrics import EMD_MAX_PAIRS, evaluate_sets, sample_point_cloud
 
 FLOW_NAME = "evaluate"
-#: mesh suffixes read, in order of preference when one stem has several
-MESH_SUFFIXES = (".ply", ".glb", ".gltf", ".obj", ".off", ".stl")
+#: which file of a stem is read when one stem has several (all of MESH_SUFFIXES): the PLY
+#: first, since `tetrapipe sample` writes STEM.ply and STEM.glb of the same mesh and the PLY
+#: is the plain copy (one mesh, no scene graph); other ties follow pipeline.formats' order
+SUFFIX_PREFERENCE = (".ply",) + tuple(s for s in MESH_SUFFIXES if s != ".ply")
 
 
 def mesh_files(folder: str | Path) -> list[Path]:
@@ -31,10 +40,6 @@ def mesh_files(folder: str | Path) -> list[Path]:
     A build output (it has a manifest) gives its done, non-low-quality records' mesh.ply.
     Raises FileNotFoundError when `folder` is missing or holds no mesh.
     """
-    from pipeline import manifest as mf
-    from pipeline import store
-    from pipeline.dataset import select_records
-
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder} is not a folder")
@@ -42,7 +47,7 @@ def mesh_files(folder: str | Path) -> list[Path]:
         chosen, _ = select_records(folder)
         files = [s.folder / store.MESH_NAME for s in chosen if (s.folder / store.MESH_NAME).is_file()]
     else:
-        rank = {s: i for i, s in enumerate(MESH_SUFFIXES)}
+        rank = {s: i for i, s in enumerate(SUFFIX_PREFERENCE)}
         best: dict[Path, Path] = {}
         for p in folder.rglob("*"):
             rel = p.relative_to(folder)
@@ -63,9 +68,6 @@ def point_clouds(files: list[Path], n_points: int = 2048, seed: int = 0
     """(clouds (n_points, 3) of the meshes that have area, their files, skipped [{path, reason}]).
 
     Mesh k's cloud uses seed + k. Unreadable files raise ShapeError naming the file."""
-    from pipeline.metrics import sample_point_cloud
-    from diffusion.sample import read_mesh
-
     clouds, used, skipped = [], [], []
     for k, p in enumerate(files):
         v, f = read_mesh(p)
@@ -88,8 +90,6 @@ def evaluate_folders(samples: str | Path, reference: str | Path, n_points: int =
     "sample_files", "reference_files", "skipped_samples", "skipped_references".
     emd_max_pairs: None = pipeline.metrics' default budget.
     """
-    from pipeline.metrics import EMD_MAX_PAIRS, evaluate_sets
-
     s_clouds, s_used, s_skip = point_clouds(mesh_files(samples), n_points, seed)
     # references draw from another seed range: a mesh in both sets gives two independent clouds
     r_clouds, r_used, r_skip = point_clouds(mesh_files(reference), n_points, seed + 100_003)

@@ -39,13 +39,15 @@ import numpy as np
 from convergence import svg_plot  # bench/convergence.py (the script's folder is on sys.path)
 from machine import cpu_name
 
-from flows.evaluate import evaluate_folders
-from pipeline import atomic
-from pipeline.dataset import consolidate, select_records
-from pipeline.metrics import pairwise_chamfer, sample_point_cloud
 from diffusion import sample as sm
 from diffusion import train as tr
 from diffusion.config import ModelConfig
+from fitting.preview import preview_grid
+from flows.evaluate import evaluate_folders
+from pipeline import atomic
+from pipeline.dataset import consolidate, select_records
+from pipeline.meshio import read_mesh
+from pipeline.metrics import pairwise_chamfer, sample_point_cloud
 from pipeline.surface_metrics import surface_metrics
 
 
@@ -83,15 +85,15 @@ def score_folders(samples: Path, test_dir: Path) -> dict:
 
 def sample_and_score(run: Path, out: Path, a, test_dir: Path) -> dict:
     doc = sm.sample(run, out, count=a.samples, steps=a.sampler_steps, seed=10_000,
-                    preview=True, preview_tile=96)
+                    preview=preview_grid, preview_tile=96)
     return {"step": doc["step"], **scores(evaluate_folders(out, test_dir, seed=0))}
 
 
 def nearest_training(sample_dir: Path, train_records, n_candidates: int = 3) -> dict:
     """Exact chamfer-L1 of each sample to its nearest training member's fitted mesh."""
-    samples = [sm.read_mesh(p) for p in sorted(sample_dir.glob("sample_*.ply"))]
+    samples = [read_mesh(p) for p in sorted(sample_dir.glob("sample_*.ply"))]
     samples = [(v, f) for v, f in samples if len(f)]
-    train = [sm.read_mesh(s.folder / "mesh.ply") for s in train_records]
+    train = [read_mesh(s.folder / "mesh.ply") for s in train_records]
     s_cl = [sample_point_cloud(v, f, 1024, seed=i) for i, (v, f) in enumerate(samples)]
     t_cl = [sample_point_cloud(v, f, 1024, seed=10_000 + i) for i, (v, f) in enumerate(train)]
     d = pairwise_chamfer(s_cl, t_cl)                            # (S, T) cloud CD

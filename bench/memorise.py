@@ -35,9 +35,15 @@ from pathlib import Path
 import torch
 from machine import cpu_name  # bench/machine.py (the script's folder is on sys.path)
 
+from diffusion.config import ModelConfig, TrainConfig
+from diffusion.memorise import chamfer_to_training, training_shapes
+from diffusion.sample import sample
+from diffusion.train import train
+from fitting.preview import preview_grid
 from pipeline import atomic
 from pipeline import manifest as mf
 from pipeline.dataset import consolidate, select_records
+from pipeline.meshio import read_mesh
 
 BOUND = 2.0
 
@@ -77,13 +83,10 @@ def memorise(dataset: str | Path, run: str | Path, train_config, model_config=No
     """Train on `dataset`, sample `samples` meshes, compare them with the training shapes.
     Returns {"train": summary, "samples": samples.json, "rows": chamfer_to_training rows,
     "n_samples", "passed"}."""
-    from diffusion.sample import chamfer_to_training, read_mesh, sample, training_shapes
-    from diffusion.train import train
-
     run = Path(run)
     summary = train(dataset, run / "train", train_config, model_config, log=log)
     doc = sample(run / "train", run / "samples", count=samples, steps=sampler_steps,
-                 seed=sample_seed)
+                 seed=sample_seed, preview=preview_grid)
     shapes = training_shapes(dataset)
     n_samples, seed = metric_settings(dataset)
     meshes = [read_mesh(e["ply"]) for e in doc["samples"]]
@@ -96,9 +99,6 @@ def memorise(dataset: str | Path, run: str | Path, train_config, model_config=No
 
 
 def main(argv: list[str] | None = None) -> int:
-    from diffusion.config import ModelConfig
-    from diffusion.train import TrainConfig
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", type=Path, help="build output with fitted records")
     ap.add_argument("run", type=Path, help="output folder (train/, samples/, memorise.json)")

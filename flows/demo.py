@@ -15,6 +15,10 @@ import time
 from pathlib import Path
 
 from fitting.oracle import oracle_mesh, oracle_sdf
+from flows.build import EXIT_FAILED, run_build_cli
+from flows.sample import sample as sample_flow
+from flows.status import build_status, format_status
+from flows.train import train as train_flow
 from pipeline import atomic
 from pipeline.errors import ShapeError
 from pipeline.grid import make_grid
@@ -44,9 +48,6 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
     the malformed entries failed, as they should; the rest is done), or 2 on bad arguments,
     or the category build's status when that one found nothing to train on.
     """
-    from flows.build import EXIT_FAILED, run_build_cli
-    from flows.status import build_status, format_status
-
     if train and (samples < 1 or sample_steps < 1 or train_minutes <= 0 or category_count < 4):
         err(f"error: samples and sample_steps must be >= 1, train_minutes > 0 and "
             f"category_count >= 4, got {samples}, {sample_steps}, {train_minutes}, {category_count}")
@@ -84,8 +85,6 @@ def build_category(src: Path, out: Path, category: str, count: int, workers: int
     """`count` members of a procedural category (seed 0) and their split CSV under src, built
     into out by the build-dataset flow with the oracle preset at `resolution`; returns the
     build's exit status (a rerun finds the records done and fits nothing)."""
-    from flows.build import run_build_cli
-
     t0 = time.perf_counter()
     make_category(src, category, count, seed=0)
     code = run_build_cli(source=src, out=out, preset="oracle", resolution=resolution,
@@ -102,9 +101,6 @@ def train_and_sample(dataset: Path, run: Path, samples_dir: Path, minutes: float
     or `steps` steps) on a build output, then the sample flow (`count` meshes, `sample_steps`
     sampler steps, seeds 0..count-1). Prints where the run, loss curve and samples are;
     returns (training summary, samples.json document)."""
-    from flows.sample import sample as sample_flow
-    from flows.train import train as train_flow
-
     t0 = time.perf_counter()
     s = train_flow(dataset=str(dataset), run=str(run), preset="toy", steps=steps,
                    max_seconds=60.0 * minutes)

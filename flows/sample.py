@@ -7,9 +7,14 @@ channels (npz), preview.png and samples.json in OUT.
 from __future__ import annotations
 
 from prefect import flow, get_run_logger
-from prefect.artifacts import (create_markdown_artifact, create_progress_artifact,
-                               update_progress_artifact)
+from prefect.artifacts import (
+    create_markdown_artifact,
+    create_progress_artifact,
+    update_progress_artifact,
+)
 
+from diffusion.sample import sample as _sample
+from fitting.preview import preview_grid
 from flows.artifacts import safe_artifact
 
 FLOW_NAME = "sample"
@@ -31,9 +36,8 @@ def summary_markdown(doc: dict) -> str:
 def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
            interpolate: list[int] | None = None, frames: int = 8, device: str = "cpu") -> dict:
     """Sample `count` meshes (or `frames` slerp frames between the two `interpolate` seeds)
-    from the EMA weights of `run` into `out`; returns the samples.json document."""
-    from diffusion.sample import sample as _sample
-
+    from the EMA weights of `run` into `out`, with preview.png (fitting.preview.preview_grid);
+    returns the samples.json document."""
     log = get_run_logger()
     total = frames if interpolate else count
     art = safe_artifact(create_progress_artifact, progress=0.0, key="sample-progress",
@@ -46,7 +50,7 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
 
     doc = _sample(run, out, count, steps=steps, seed=seed,
                   interpolate=tuple(interpolate) if interpolate else None, frames=frames,
-                  progress=on_event, device=device)
+                  preview=preview_grid, progress=on_event, device=device)
     safe_artifact(create_markdown_artifact, summary_markdown(doc), key="sample-summary",
           description=f"samples of {run}")
     return doc

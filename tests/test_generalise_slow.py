@@ -17,15 +17,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from diffusion import sample as sm
+from diffusion import train as tr
 from diffusion.config import ModelConfig
+from flows.build import build_dataset
+from pipeline.dataset import consolidate, select_records
+from pipeline.meshio import read_mesh
+from pipeline.metrics import mmd_cov, nna_accuracy, pairwise_chamfer, sample_point_cloud
+from pipeline.toy import make_category
 
 pytestmark = pytest.mark.slow
 
 
 def _clouds(folder: Path, n: int, seed: int) -> list[np.ndarray]:
-    from pipeline.metrics import sample_point_cloud
-    from diffusion.sample import read_mesh
-
     out = []
     for i, p in enumerate(sorted(folder.glob("*.ply"))):
         v, f = read_mesh(p)
@@ -35,8 +39,6 @@ def _clouds(folder: Path, n: int, seed: int) -> list[np.ndarray]:
 
 
 def _scores(samples: list[np.ndarray], refs: list[np.ndarray]) -> dict:
-    from pipeline.metrics import mmd_cov, nna_accuracy, pairwise_chamfer
-
     d_sr = pairwise_chamfer(samples, refs)
     mmd, cov = mmd_cov(d_sr)
     nna = nna_accuracy(pairwise_chamfer(samples), d_sr, pairwise_chamfer(refs))
@@ -44,12 +46,6 @@ def _scores(samples: list[np.ndarray], refs: list[np.ndarray]) -> dict:
 
 
 def test_brief_training_beats_the_untrained_model_on_1nna(tmp_path, prefect_harness):
-    from flows.build import build_dataset
-    from pipeline.dataset import consolidate, select_records
-    from diffusion import sample as sm
-    from diffusion import train as tr
-    from pipeline.toy import make_category
-
     src, data = tmp_path / "src", tmp_path / "data"
     make_category(src, "chair", 12, seed=0)
     s = build_dataset(source=str(src), out=str(data), preset="oracle", resolution=16,

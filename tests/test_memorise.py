@@ -13,6 +13,10 @@ import json
 
 import pytest
 
+from diffusion import sample as sm
+from diffusion import train as tr
+from diffusion.config import ModelConfig
+from diffusion.memorise import chamfer_to_training, training_shapes
 from fitting.config import FitConfig
 from fitting.fit import fit_shape
 from fitting.record import write_fit_record
@@ -20,9 +24,7 @@ from pipeline import manifest as mf
 from pipeline.dataset import consolidate
 from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
-from diffusion import sample as sm
-from diffusion import train as tr
-from diffusion.config import ModelConfig
+from pipeline.meshio import read_mesh
 from pipeline.toy import SYNSETS, make_toy_tree
 
 pytestmark = pytest.mark.slow
@@ -53,10 +55,10 @@ def one_shape(tmp_path_factory):
 
 def _ratios(run, dataset, meta, tmp):
     doc = sm.sample(run, tmp, count=2, steps=32, seed=0, preview=False)
-    meshes = [sm.read_mesh(e["ply"]) for e in doc["samples"]]
-    rows = sm.chamfer_to_training(meshes, sm.training_shapes(dataset),
-                                  n_samples=int(meta["config"]["metric_samples"]),
-                                  seed=int(meta["config"]["seed"]))
+    meshes = [read_mesh(e["ply"]) for e in doc["samples"]]
+    rows = chamfer_to_training(meshes, training_shapes(dataset),
+                               n_samples=int(meta["config"]["metric_samples"]),
+                               seed=int(meta["config"]["seed"]))
     return rows
 
 

@@ -1,5 +1,6 @@
-"""diffusion.sample (noise, slerp, mesh extraction and export, the sample call) and the
-evaluate flow's mesh collection and metrics (flows/evaluate.py)."""
+"""diffusion.sample (noise, slerp, the sample call and its preview function),
+diffusion.extract (mesh extraction), pipeline.meshio (mesh files), fitting.preview (the
+preview sheet) and the evaluate flow's mesh collection and metrics (flows/evaluate.py)."""
 from __future__ import annotations
 
 import io
@@ -11,12 +12,22 @@ import pytest
 import torch
 import trimesh
 from PIL import Image
+from scipy.optimize import linear_sum_assignment
+from test_train import R, TinyConfig, tiny_factory, write_dataset
+from typer.testing import CliRunner
 
-from pipeline.errors import ShapeError
-from pipeline.grid import make_grid
 from diffusion import sample as sm
 from diffusion import train as tr
-from test_train import R, TinyConfig, tiny_factory, write_dataset
+from diffusion.extract import extract_mesh
+from fitting.preview import preview_grid
+from flows import demo
+from flows.cli import app
+from flows.evaluate import evaluate_folders, mesh_files, point_clouds
+from pipeline import manifest as mf
+from pipeline import store
+from pipeline.errors import ShapeError
+from pipeline.grid import make_grid
+from pipeline.meshio import glb_bytes, read_mesh, write_mesh
 
 
 # ---------------------------------------------------------------------------- noise
@@ -68,7 +79,7 @@ def test_extract_mesh_puts_vertices_at_deformed_edge_midpoints_with_mean_colour(
     grid = make_grid(16)
     raw = _sphere_raw(grid)
     raw[:, 0] *= 0.3           # magnitude must not matter: extraction uses the sign
-    v, f, c = sm.extract_mesh(raw, grid)
+    v, f, c = extract_mesh(raw, grid)
     assert len(f) > 100 and f.max() < len(v)
     pos = grid.vertices + raw[:, 1:4] * grid.spacing
     e = grid.edges
@@ -88,15 +99,15 @@ def test_extract_mesh_puts_vertices_at_deformed_edge_midpoints_with_mean_colour(
 
 def test_ply_and_glb_keep_vertices_faces_and_colours(tmp_path):
     grid = make_grid(16)
-    v, f, c = sm.extract_mesh(_sphere_raw(grid), grid)
-    paths = sm.write_mesh(tmp_path / "m", v, f, c)
+    v, f, c = extract_mesh(_sphere_raw(grid), grid)
+    paths = write_mesh(tmp_path / "m", v, f, c)
     want = (np.clip(c, 0, 1) * 255 + 0.5).astype(np.uint8)
     for key in ("ply", "glb"):
         m = trimesh.load(paths[key], force="mesh", process=False)
         np.testing.assert_allclose(m.vertices, v, atol=1e-6)
         np.testing.assert_array_equal(m.faces, f)
         np.testing.assert_array_equal(np.asarray(m.visual.vertex_colors)[:, :3], want)
-        rv, rf = sm.read_mesh(paths[key])
+        rv, rf = read_mesh(paths[key])
         np.testing.assert_allclose(rv, v, atol=1e-6)
         np.testing.assert_array_equal(rf, f)
 
@@ -105,15 +116,15 @@ def test_read_mesh_names_the_bad_file(tmp_path):
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"ply\nformat nonsense\n\x00\x01")
     with pytest.raises(ShapeError) as e:
-        sm.read_mesh(bad)
+        read_mesh(bad)
     assert e.value.reason == "unreadable" and str(bad) in str(e.value)
 
 
 def test_preview_grid_tiles_one_render_per_mesh():
     grid = make_grid(16)
-    mesh = sm.extract_mesh(_sphere_raw(grid), grid)
+    mesh = extract_mesh(_sphere_raw(grid), grid)
     empty = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float32))
-    png = sm.preview_grid([mesh, empty, mesh], tile=48)
+    png = preview_grid([mesh, empty, mesh], tile=48)
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     assert img.shape == (96, 96, 3)                       # 2 x 2 tiles for 3 meshes
     tiles = [img[:48, :48], img[:48, 48:], img[48:, :48], img[48:, 48:]]
@@ -138,6 +149,7 @@ def trained_run(tmp_path_factory):
 def _sample(run_dir, out, **kw):
     kw.setdefault("steps", 4)
     kw.setdefault("preview_tile", 32)
+    kw.setdefault("preview", preview_grid)
     return sm.sample(run_dir, out, model_factory=tiny_factory, **kw)
 
 
@@ -153,7 +165,7 @@ def test_sample_writes_meshes_arrays_preview_and_index(trained_run, tmp_path):
             assert z["color"].min() >= 0 and z["color"].max() <= 1
             # deformation in units of h, within the dataset's bound (2 h: clipped x in [-1, 1])
             assert np.abs(z["deform"]).max() <= 2.0 + 1e-6
-        v, f = sm.read_mesh(e["ply"])
+        v, f = read_mesh(e["ply"])
         assert len(f) == e["faces"] and len(v) == e["vertices"]
     assert Image.open(tmp_path / "s" / "preview.png").size == (64, 64)
     assert json.loads((tmp_path / "s" / "samples.json").read_text())["seed"] == 10
@@ -188,6 +200,37 @@ def test_interpolation_frames_start_at_seed_a_and_move_smoothly(trained_run, tmp
         _sample(trained_run, tmp_path / "x", interpolate=(1, 2), frames=1)
 
 
+def test_sample_hands_its_meshes_to_the_preview_function_it_is_given(trained_run, tmp_path):
+    calls = []
+
+    def fake_preview(meshes, tile, columns, labels):
+        calls.append((meshes, tile, columns, labels))
+        return b"not really a png"
+
+    doc = _sample(trained_run, tmp_path / "s", count=2, seed=5, preview=fake_preview,
+                  preview_tile=40)
+    assert len(calls) == 1
+    meshes, tile, columns, labels = calls[0]
+    assert len(meshes) == 2 and tile == 40 and columns is None and labels == ["5", "6"]
+    for (v, f, c), e in zip(meshes, doc["samples"]):
+        # the meshes written to disk, with per-vertex colours in [0, 1]
+        assert v.shape == (e["vertices"], 3) and f.shape == (e["faces"], 3) and c.shape == v.shape
+        assert c.size == 0 or (c.min() >= 0 and c.max() <= 1)
+        rv, rf = read_mesh(e["ply"])
+        np.testing.assert_allclose(rv, v, atol=1e-6)
+        np.testing.assert_array_equal(rf, f)
+    assert (tmp_path / "s" / sm.PREVIEW_NAME).read_bytes() == b"not really a png"
+    assert doc["preview"] == str(tmp_path / "s" / sm.PREVIEW_NAME)
+    # no preview function: no file, and the key says so
+    doc = _sample(trained_run, tmp_path / "n", count=1, preview=None)
+    assert doc["preview"] is None and not (tmp_path / "n" / sm.PREVIEW_NAME).exists()
+    # the sampler has no renderer of its own: True (or any non-function) is refused up front
+    for bad in (True, "yes"):
+        with pytest.raises(TypeError, match="fitting.preview.preview_grid"):
+            _sample(trained_run, tmp_path / "t", count=1, preview=bad)
+    assert not (tmp_path / "t").exists()
+
+
 def test_sample_needs_a_trained_run(tmp_path):
     with pytest.raises(FileNotFoundError, match="train first"):
         sm.sample(tmp_path / "nothing", tmp_path / "out", 1)
@@ -208,15 +251,13 @@ def _write_meshes(folder, sizes, kind="box"):
 
 def test_mesh_files_one_per_stem_ply_first_hidden_skipped(tmp_path):
     grid = make_grid(16)
-    v, f, c = sm.extract_mesh(_sphere_raw(grid), grid)
-    sm.write_mesh(tmp_path / "s" / "sample_000", v, f, c)
-    sm.write_mesh(tmp_path / "s" / "sample_001", v, f, c)
-    (tmp_path / "s" / "only.glb").write_bytes(sm.glb_bytes(v, f, c))
+    v, f, c = extract_mesh(_sphere_raw(grid), grid)
+    write_mesh(tmp_path / "s" / "sample_000", v, f, c)
+    write_mesh(tmp_path / "s" / "sample_001", v, f, c)
+    (tmp_path / "s" / "only.glb").write_bytes(glb_bytes(v, f, c))
     (tmp_path / "s" / ".work").mkdir()
     (tmp_path / "s" / ".work" / "x.ply").write_bytes(b"")
     (tmp_path / "s" / "notes.txt").write_text("-")
-    from flows.evaluate import mesh_files
-
     got = [p.relative_to(tmp_path / "s").as_posix() for p in mesh_files(tmp_path / "s")]
     assert got == ["only.glb", "sample_000.ply", "sample_001.ply"]
     (tmp_path / "empty").mkdir()
@@ -227,10 +268,6 @@ def test_mesh_files_one_per_stem_ply_first_hidden_skipped(tmp_path):
 
 
 def test_mesh_files_of_a_built_dataset_are_its_records_meshes(tmp_path):
-    from flows.evaluate import mesh_files
-    from pipeline import manifest as mf
-    from pipeline import store
-
     grid = make_grid(R)
     out = write_dataset(tmp_path / "out", shapes=2)
     # give the records meshes (write_dataset's have none): the fitted mesh of each record
@@ -239,7 +276,7 @@ def test_mesh_files_of_a_built_dataset_are_its_records_meshes(tmp_path):
         rec = store.read_record(folder)
         raw = np.concatenate([rec.sdf[:, None], rec.deform, rec.color], 1)
         store.write_record(folder, sdf=rec.sdf, deform=rec.deform, color=rec.color, meta=rec.meta,
-                           mesh=sm.extract_mesh(raw, grid))
+                           mesh=extract_mesh(raw, grid))
     files = mesh_files(out)
     assert [p.parent.name for p in files] == ["m0", "m1"] and all(p.name == "mesh.ply" for p in files)
 
@@ -250,8 +287,6 @@ def _brute_cd(a, b):
 
 
 def test_evaluate_folders_matches_a_brute_force_reference(tmp_path):
-    from flows.evaluate import evaluate_folders, point_clouds
-
     s_files = _write_meshes(tmp_path / "s", [0.6, 0.9, 1.2])
     r_files = _write_meshes(tmp_path / "r", [0.3, 0.5], kind="sphere")
     doc = evaluate_folders(tmp_path / "s", tmp_path / "r", n_points=128, emd_max_pairs=100)
@@ -269,8 +304,6 @@ def test_evaluate_folders_matches_a_brute_force_reference(tmp_path):
     lab = np.r_[np.ones(3, bool), np.zeros(2, bool)]
     assert doc["cd"]["1-NNA"] == pytest.approx((lab[full.argmin(1)] == lab).mean())
     # EMD (exact, mean matched distance) by assignment on the same clouds
-    from scipy.optimize import linear_sum_assignment
-
     def brute_emd(a, b):
         cost = np.linalg.norm(a[:, None] - b[None], axis=2)
         r, c = linear_sum_assignment(cost)
@@ -281,8 +314,6 @@ def test_evaluate_folders_matches_a_brute_force_reference(tmp_path):
 
 
 def test_evaluating_copies_of_the_references(tmp_path):
-    from flows.evaluate import evaluate_folders
-
     _write_meshes(tmp_path / "r", [0.5, 1.0, 1.5])
     _write_meshes(tmp_path / "s", [0.5, 1.0, 1.5])
     (tmp_path / "s" / "empty.ply").write_bytes(
@@ -299,10 +330,6 @@ def test_evaluating_copies_of_the_references(tmp_path):
 
 @pytest.mark.slow
 def test_evaluate_cli_json_and_text(tmp_path, prefect_harness):
-    from typer.testing import CliRunner
-
-    from flows.cli import app
-
     _write_meshes(tmp_path / "r", [0.5, 1.0])
     _write_meshes(tmp_path / "s", [0.6, 1.1])
     res = CliRunner().invoke(app, ["evaluate", str(tmp_path / "s"), str(tmp_path / "r"),
@@ -324,10 +351,6 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     flow, with the paths printed; the build's exit status 3 is passed through; --no-train
     stops after the build. The build itself (real fits) is tests/test_build_flow.py's:
     here it is replaced by one that writes a small dataset and reports a failed entry."""
-    import flows.build
-    import flows.status
-    from flows import demo
-
     calls = []
 
     def fake_build(*, source, out, **kw):
@@ -335,9 +358,9 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
         write_dataset(out, shapes=2, resolution=16)
         return 3
 
-    monkeypatch.setattr(flows.build, "run_build_cli", fake_build)
-    monkeypatch.setattr(flows.status, "build_status", lambda out, src: {"out": str(out)})
-    monkeypatch.setattr(flows.status, "format_status", lambda doc: f"status of {doc['out']}")
+    monkeypatch.setattr(demo, "run_build_cli", fake_build)
+    monkeypatch.setattr(demo, "build_status", lambda out, src: {"out": str(out)})
+    monkeypatch.setattr(demo, "format_status", lambda doc: f"status of {doc['out']}")
     lines = []
     code = demo.run_demo(tmp_path / "d", preset="smoke", train_steps=3, samples=2,
                          sample_steps=2, category_count=6, echo=lines.append, err=lines.append)

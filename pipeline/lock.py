@@ -10,6 +10,14 @@ for the error message. Stale-lock rules:
 - flock free and the file names another host: refused, since liveness there cannot be
   checked and some shared filesystems do not propagate flock; the message says which file to
   delete once that build is known to be gone.
+
+Why hand-written: the lock library at hand, filelock (installed with torch, not a tetrapipe
+dependency), gives either an flock lock that records no holder (so a refusal cannot name the
+build or its host, and a flock-free file whose recorded holder still runs is simply taken), or
+a soft lock that records pid/host/start and takes over stale holders but holds no kernel lock
+(so liveness rests on the pid check alone). This module needs both at once: the flock for
+liveness, the record for the message and for the two refusals above. The file is also
+unlinked on release (an idle OUT has no `.lock`), which `flock_open` makes safe.
 """
 from __future__ import annotations
 
@@ -21,6 +29,7 @@ import os
 import socket
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 LOCK_NAME = ".lock"
 
@@ -131,26 +140,12 @@ class BuildLock:
         return self
 
     def _open_locked(self) -> int:
-        """Open the lock file and flock it; retry when the file was unlinked meanwhile
-        (a releasing holder unlinks it: a lock on the orphaned inode would guard nothing)."""
-        while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                text = _read_fd(fd)
-                os.close(fd)
-                if exc.errno not in (errno.EAGAIN, errno.EACCES):
-                    raise
-                raise BuildLocked(self.path, LockInfo.parse(text),
-                                  "a second build on the same output is refused") from None
-            try:
-                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                return fd
-            os.close(fd)
+        def busy(fd: int) -> None:
+            raise BuildLocked(self.path, LockInfo.parse(_read_fd(fd)),
+                              "a second build on the same output is refused") from None
+
+        return flock_open(self.path, os.O_RDWR | os.O_CREAT, 0o644, blocking=False,
+                          on_busy=busy)
 
     def release(self) -> None:
         if self._fd is None:
@@ -171,6 +166,37 @@ class BuildLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def flock_open(path: str | Path, flags: int, mode: int = 0o644, *, blocking: bool = True,
+               on_busy: Callable[[int], None] | None = None) -> int:
+    """os.open(path, flags, mode) and take an exclusive flock on it -> the fd, holding it.
+
+    Retries until the locked inode is still the one at `path`: a holder that unlinks the
+    file on release (BuildLock) or renames a new one over it (Manifest.rewrite) while we wait
+    would otherwise leave us holding a lock on an orphaned inode, which guards nothing.
+    blocking=False: when another process holds the flock, `on_busy(fd)` runs (it may read the
+    file, or raise instead), the fd is closed and the flock's OSError (EAGAIN / EACCES) is
+    raised; any other error closes the fd and propagates.
+    """
+    while True:
+        fd = os.open(path, flags, mode)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except OSError as exc:
+            try:
+                if on_busy is not None and exc.errno in (errno.EAGAIN, errno.EACCES):
+                    on_busy(fd)
+            finally:
+                os.close(fd)
+            raise
+        try:
+            same = os.path.samestat(os.stat(path), os.fstat(fd))
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)
 
 
 def read_lock(out: str | Path) -> LockInfo | None:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import fcntl
 import hashlib
 import json
 import os
@@ -39,6 +38,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from pipeline import atomic, store
+from pipeline.lock import flock_open
 from pipeline.statcache import CACHE_NAME, StatCache
 
 STATUSES = ("done", "failed", "stale", "pending")
@@ -99,7 +99,7 @@ def stat_cache(out: str | Path, verify: bool = False) -> Iterator[StatCache]:
             pass            # a cache that cannot be written only costs a re-hash next time
 
 
-def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
+def hash_file(path: str | Path) -> str:
     """sha256 hex of a regular file's bytes (store.hash_source_file: never blocks).
 
     With a stat cache active (`stat_cache`), from it: re-hashed only when the file's stat
@@ -114,7 +114,7 @@ def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
     if hit is not None:
         return hit
     # regular files only: a FIFO or device raises store.NotRegularFile (an OSError) at once
-    _HASH_MEMO[memo_key] = digest = store.hash_source_file(path, chunk)
+    _HASH_MEMO[memo_key] = digest = store.hash_source_file(path)
     return digest
 
 
@@ -463,6 +463,10 @@ def read_build_info(out: str | Path) -> dict | None:
 
 
 # ---------------------------------------------------------------------------- manifest
+#: os.open flags of the modes Manifest opens its file in (what open() would use)
+_OPEN_FLAGS = {"a+b": os.O_RDWR | os.O_CREAT | os.O_APPEND, "a": os.O_WRONLY | os.O_CREAT | os.O_APPEND}
+
+
 class Manifest:
     """OUT/manifest.jsonl: append-only per-shape lines, last line per shape wins.
 
@@ -475,17 +479,15 @@ class Manifest:
         self.path = Path(out) / MANIFEST_NAME
 
     def _locked(self, mode: str):
+        """The manifest opened in `mode` ("a+b" or "a"), flocked (lock.flock_open: the inode
+        locked is the one at the path, not one a rewrite just replaced)."""
         atomic.makedirs(self.path.parent)      # a new OUT is fsynced in its parent
-        while True:
-            fh = open(self.path, mode)
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-            try:
-                same = os.stat(self.path).st_ino == os.fstat(fh.fileno()).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                return fh
-            fh.close()
+        fd = flock_open(self.path, _OPEN_FLAGS[mode], 0o666)
+        try:
+            return os.fdopen(fd, mode)
+        except BaseException:
+            os.close(fd)
+            raise
 
     def append(self, entry: dict) -> None:
         """Append one entry (needs "synset" and "model_id") as one fsynced line."""

@@ -85,14 +85,11 @@ def read_regular(path: str | Path, max_bytes: int | None = None) -> bytes:
     return data
 
 
-def hash_source_file(path: str | Path, chunk: int = 1 << 20) -> str:
+def hash_source_file(path: str | Path) -> str:
     """sha256 hex of a regular file's bytes; a FIFO, device, socket or folder raises
     NotRegularFile (an OSError) instead of blocking or reading forever."""
-    h = hashlib.sha256()
     with os.fdopen(open_regular(path), "rb", closefd=True) as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def code_version() -> str:
@@ -117,6 +114,8 @@ def quantize_colors(colors) -> np.ndarray:
 
 def ply_bytes(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> bytes:
     """Binary PLY with optional uint8 vertex colours. vertices (M,3), faces (F,3), colors (M,3)."""
+    # deferred, not optional: status imports this module (through pipeline.manifest) and
+    # stays trimesh-free, about 1 s less at start-up; only record writers pay for it
     import trimesh
 
     kw = {}
@@ -163,7 +162,7 @@ def write_record(folder: str | Path, *, sdf: np.ndarray, deform: np.ndarray, col
     meta.setdefault("code_version", code_version())
     meta.setdefault("computed_at", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     meta["num_vertices"] = int(sdf.shape[0])
-    meta["sample_sha256"] = hashlib.sha256((folder / SAMPLE_NAME).read_bytes()).hexdigest()
+    meta["sample_sha256"] = hash_source_file(folder / SAMPLE_NAME)
     atomic.write_json(folder / META_NAME, meta)
     return meta
 
@@ -234,7 +233,7 @@ def validate_record(folder: str | Path, key: str | None = None,
     except Exception as exc:
         return [f"unreadable record: {exc}"]
     problems = validate_arrays(rec.sdf, rec.deform, rec.color, num_vertices)
-    digest = hashlib.sha256((folder / SAMPLE_NAME).read_bytes()).hexdigest()
+    digest = hash_source_file(folder / SAMPLE_NAME)
     if rec.meta.get("sample_sha256") != digest:
         problems.append("sample.npz does not match meta.json's checksum")
     elif cache is not None and not problems:
@@ -243,12 +242,3 @@ def validate_record(folder: str | Path, key: str | None = None,
         problems.append("stale: key differs (source, config, grid or format changed)")
     return problems
 
-
-def __getattr__(name: str):
-    # pipeline.store.TetDataset (the issue's name) lives in pipeline.dataset, which imports
-    # this module: resolve it lazily to avoid the cycle
-    if name == "TetDataset":
-        from pipeline.dataset import TetDataset
-
-        return TetDataset
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,18 +1,28 @@
 """OUT/.lock: one build per output folder, stale locks taken over."""
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
 
-from pipeline.lock import (LOCK_NAME, BuildLock, BuildLocked, LockInfo, holder_alive,
-                           process_start_time, read_lock)
+from pipeline.lock import (
+    LOCK_NAME,
+    BuildLock,
+    BuildLocked,
+    LockInfo,
+    flock_open,
+    holder_alive,
+    process_start_time,
+    read_lock,
+)
 
 
 def _dead_pid() -> int:
@@ -118,3 +128,41 @@ def test_process_start_time_distinguishes_processes():
     me = process_start_time(os.getpid())
     assert me is not None and me > 0
     assert process_start_time(_dead_pid()) is None
+
+
+def test_flock_open_follows_a_file_replaced_while_waiting(tmp_path):
+    """A waiter whose flock is granted on an inode that was renamed away meanwhile retries on
+    the file now at the path (Manifest.rewrite's case; BuildLock's unlink is the same)."""
+    path = tmp_path / "f"
+    path.write_text("old")
+    holder = os.open(path, os.O_RDWR)
+    fcntl.flock(holder, fcntl.LOCK_EX)
+    got = []
+    waiter = threading.Thread(target=lambda: got.append(flock_open(path, os.O_RDWR | os.O_CREAT)))
+    waiter.start()
+    time.sleep(0.2)   # let the waiter block on the old inode (if it is late, it opens the
+    #                   new file directly: the same result, the retry unexercised)
+    (tmp_path / "new").write_text("new")
+    os.replace(tmp_path / "new", path)
+    os.close(holder)                         # grants the old inode's flock to the waiter
+    waiter.join(10)
+    assert not waiter.is_alive() and len(got) == 1
+    try:
+        assert os.path.samestat(os.fstat(got[0]), os.stat(path))
+        assert os.pread(got[0], 3, 0) == b"new"
+    finally:
+        os.close(got[0])
+
+
+def test_flock_open_nonblocking_reports_busy_and_closes(tmp_path):
+    path = tmp_path / "f"
+    holder = flock_open(path, os.O_RDWR | os.O_CREAT)
+    seen = []
+    try:
+        with pytest.raises(BlockingIOError):
+            flock_open(path, os.O_RDWR, blocking=False, on_busy=seen.append)
+        assert len(seen) == 1
+        with pytest.raises(OSError):
+            os.fstat(seen[0])                # closed after on_busy
+    finally:
+        os.close(holder)

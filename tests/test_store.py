@@ -1,3 +1,4 @@
+import hashlib
 import json
 
 import numpy as np
@@ -93,3 +94,42 @@ def test_atomic_write_leaves_no_temp_on_error_and_sweep_removes_only_temps(tmp_p
         p.write_bytes(b"user")
     assert sorted(atomic.sweep_temps(tmp_path)) == sorted(stale)
     assert not any(p.exists() for p in stale) and all(p.exists() for p in kept)
+
+
+def _chunked_sha256(path, chunk=1 << 20) -> str:
+    """hash_source_file as it was before hashlib.file_digest: 1 MiB reads into sha256."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("size", [0, 1, (1 << 18) - 1, 1 << 18, (1 << 20) + 1, 3 * (1 << 20) + 7])
+def test_hash_source_file_digest_is_unchanged(tmp_path, size):
+    """Record keys hash the source digests: the file_digest version must give the very same
+    hex as the chunked loop it replaced, at and across buffer boundaries."""
+    p = tmp_path / "mesh.obj"
+    p.write_bytes(np.random.default_rng(size).integers(0, 256, size, dtype=np.uint8).tobytes())
+    assert store.hash_source_file(p) == _chunked_sha256(p)
+
+
+def test_hash_source_file_known_vectors(tmp_path):
+    (tmp_path / "abc").write_bytes(b"abc")
+    (tmp_path / "empty").write_bytes(b"")
+    assert store.hash_source_file(tmp_path / "abc") == \
+        "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+    assert store.hash_source_file(tmp_path / "empty") == \
+        "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
+
+
+def test_hash_source_file_refuses_a_folder(tmp_path):
+    with pytest.raises(store.NotRegularFile):
+        store.hash_source_file(tmp_path)
+
+
+def test_record_checksum_is_the_sample_file_sha256(tmp_path):
+    sdf, deform, color = _arrays()
+    meta = store.write_record(tmp_path / "r", sdf=sdf, deform=deform, color=color, meta={})
+    data = (tmp_path / "r" / store.SAMPLE_NAME).read_bytes()
+    assert meta["sample_sha256"] == hashlib.sha256(data).hexdigest()

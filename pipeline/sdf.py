@@ -19,25 +19,20 @@ Back ends (`method`):
   bunny, far below the 0.5 threshold; ~25x faster than "exact" at R=128 against 160k faces);
   the distance is the same exact AABB query.
 - "numpy": brute force in numpy chunks, O(points x faces): the Van Oosterom-Strackee solid
-  angle and an exact point-triangle distance. Exact, slow, no libigl; used when libigl is
-  missing and as the independent reference in the tests.
+  angle and an exact point-triangle distance. Exact, slow, no libigl: the independent
+  reference in the tests.
 
 libigl parallelises over std::threads; set IGL_NUM_THREADS=1 before the first call for
 one process per core (it is read once per process).
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
+import igl as _igl
 import numpy as np
 
 from pipeline.errors import ShapeError
-
-try:  # libigl is a declared dependency; the numpy back end keeps the module usable without it
-    import igl as _igl
-except ImportError:  # pragma: no cover - exercised only on installs without libigl
-    _igl = None
 
 METHODS = ("exact", "fast", "numpy")
 
@@ -79,9 +74,6 @@ def _as_points(points) -> np.ndarray:
 def _backend(method: str) -> str:
     if method not in METHODS:
         raise ValueError(f"method {method!r} not in {METHODS}")
-    if method != "numpy" and _igl is None:  # pragma: no cover - only without libigl
-        warnings.warn("libigl is not installed: using the slow exact numpy back end", stacklevel=3)
-        return "numpy"
     return method
 
 

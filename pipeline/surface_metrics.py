@@ -37,17 +37,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import igl as _igl
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from pipeline.errors import ShapeError
-
-try:  # libigl is a declared dependency (pipeline/sdf.py too); brute force keeps tests honest without it
-    import igl as _igl
-except ImportError:  # pragma: no cover - only on installs without libigl
-    _igl = None
 
 #: Bumped whenever a metric's definition changes; records scored with an older version are
 #: re-scored from their mesh.ply (`tetrapipe rescore`, and automatically by `build`).
@@ -138,17 +134,13 @@ def point_mesh_distance(points, vertices, faces) -> tuple[np.ndarray, np.ndarray
     """Exact distance from each point to the nearest triangle, and that triangle's index.
 
     points (P, 3), vertices (V, 3), faces (F, 3) int (F >= 1) -> d (P,) float64, face (P,)
-    int64 (an index into `faces`). libigl's AABB tree; brute force (P x F) without libigl.
+    int64 (an index into `faces`). libigl's AABB tree.
     """
     p = np.ascontiguousarray(points, np.float64)
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    if _igl is not None:
-        d2, idx, _ = _igl.point_mesh_squared_distance(p, v, f)
-        return np.sqrt(np.maximum(np.asarray(d2, np.float64), 0.0)), np.asarray(idx, np.int64)
-    from pipeline.sdf import _sq_distance_numpy  # pragma: no cover - only without libigl
-    d2, idx = _sq_distance_numpy(v, f, p)
-    return np.sqrt(np.maximum(d2, 0.0)), np.asarray(idx, np.int64)
+    d2, idx, _ = _igl.point_mesh_squared_distance(p, v, f)
+    return np.sqrt(np.maximum(np.asarray(d2, np.float64), 0.0)), np.asarray(idx, np.int64)
 
 
 class TriangleIndex:
@@ -158,18 +150,12 @@ class TriangleIndex:
     def __init__(self, vertices, faces):
         self.vertices = np.ascontiguousarray(vertices, np.float64)
         self.faces = np.ascontiguousarray(faces, np.int64)
-        self._tree = None
-        if _igl is not None:
-            self._tree = _igl.AABB()
-            self._tree.init(self.vertices, self.faces)
+        self._tree = _igl.AABB()
+        self._tree.init(self.vertices, self.faces)
 
     def query(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """points (P, 3) -> distance (P,) float64, face (P,) int64, closest point (P, 3)."""
         p = np.ascontiguousarray(points, np.float64)
-        if self._tree is None:  # pragma: no cover - only without libigl
-            d, fid = point_mesh_distance(p, self.vertices, self.faces)
-            from pipeline.texture import _closest_point_on_triangles
-            return d, fid, _closest_point_on_triangles(self.vertices[self.faces[fid]], p)
         d2, fid, cp = self._tree.squared_distance(self.vertices, self.faces, p)
         return (np.sqrt(np.maximum(np.asarray(d2, np.float64), 0.0)),
                 np.asarray(fid, np.int64), np.asarray(cp, np.float64))

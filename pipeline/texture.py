@@ -13,15 +13,14 @@ import re
 import warnings
 from pathlib import Path
 
+import igl
 import numpy as np
 from PIL import Image
-from scipy.spatial import cKDTree
-from trimesh.triangles import closest_point as _closest_point_on_triangles
 
-try:  # optional fast path for closest points (pipeline/sdf.py uses it too)
-    import igl as _igl
-except ImportError:  # pragma: no cover - depends on the install
-    _igl = None
+# re-exported under this name: fitting.presolve and fitting.losses use it
+from trimesh.triangles import closest_point as _closest_point_on_triangles  # noqa: F401
+
+from pipeline.store import read_regular
 
 #: Images above this many pixels (width x height from the header) are refused before
 #: decoding. Below Pillow's own guard (Image.MAX_IMAGE_PIXELS, about 89.5M, which only warns
@@ -115,8 +114,6 @@ def load_texture(path: str | Path, max_side: int | None = None) -> np.ndarray:
     callers turn those into warnings. Regular files only (never blocks on a FIFO).
     Ingestion itself uses open_image + decode_uint8 (uint8, never float32 as a whole).
     """
-    from pipeline.store import read_regular
-
     with open_image(read_regular(path)) as img:
         if img.size[0] * img.size[1] > MAX_DECODE_PIXELS:
             raise TextureTooLarge(f"image of {img.size[0]}x{img.size[1]} pixels over the "
@@ -179,94 +176,22 @@ def barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 class SurfaceIndex:
-    """Exact closest-point queries on a triangle mesh.
+    """Exact closest-point queries on a triangle mesh (libigl's AABB tree)."""
 
-    method "igl": libigl's AABB tree (about 15x faster; used by "auto" when libigl imports).
-    method "kdtree": scipy only. Triangles are grouped by bounding radius r (powers of two),
-    one KD-tree of centroids per group. A triangle with centroid c cannot be closer to p than
-    |p - c| - r, so per group only centroids within (best distance so far + the group's
-    largest r) get an exact test; k doubles only for points whose candidates are not exhausted.
-    """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, method: str = "auto"):
-        """vertices (V, 3) float, faces (F, 3) int (F >= 1); method "auto" | "igl" | "kdtree"."""
-        if method not in ("auto", "igl", "kdtree"):
-            raise ValueError(f"unknown method {method!r}")
-        if method == "igl" and _igl is None:
-            raise ValueError("libigl is not installed")
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        """vertices (V, 3) float, faces (F, 3) int (F >= 1)."""
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
         self.triangles = self.vertices[self.faces]
         if len(self.triangles) == 0:
             raise ValueError("SurfaceIndex needs at least one face")
-        self.method = "igl" if method == "auto" and _igl is not None else method
-        if self.method == "igl":
-            return
-        self.centroids = self.triangles.mean(axis=1)
-        radius = np.linalg.norm(self.triangles - self.centroids[:, None], axis=2).max(axis=1)
-        self.radius = radius
-        self.tree = cKDTree(self.centroids)
-        # group id = exponent of the radius; tiny/zero radii join the smallest group
-        rmax = max(float(radius.max()), 1e-300)
-        level = np.ceil(np.log2(np.maximum(radius, rmax * 2.0**-40) / rmax)).astype(np.int64)
-        self.groups = []
-        for lv in np.unique(level):
-            ids = np.flatnonzero(level == lv)
-            self.groups.append((ids, float(radius[ids].max()), cKDTree(self.centroids[ids])))
 
-    def _exact(self, points: np.ndarray, tri_ids: np.ndarray):
-        """Closest point and squared distance for (point, triangle) pairs."""
-        cp = _closest_point_on_triangles(self.triangles[tri_ids], points)
-        d2 = np.einsum("ij,ij->i", cp - points, cp - points)
-        return cp, d2
-
-    def query(self, points: np.ndarray, k0: int = 8):
+    def query(self, points: np.ndarray):
         """points (M, 3) -> (closest (M, 3), face_ids (M,) int64, distance (M,) float64)."""
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         m = len(pts)
         if m == 0:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
-        if self.method == "igl":
-            d2, fid, cp = _igl.point_mesh_squared_distance(pts, self.vertices, self.faces)
-            return (np.asarray(cp, np.float64), np.asarray(fid, np.int64).reshape(m),
-                    np.sqrt(np.maximum(np.asarray(d2, np.float64).reshape(m), 0.0)))
-        # the triangle of the nearest centroid gives an upper bound on the true distance
-        _, best_face = self.tree.query(pts, k=1)
-        best_face = np.asarray(best_face, dtype=np.int64).reshape(m)
-        best_cp, best_d2 = self._exact(pts, best_face)
-
-        for ids, rgroup, tree in self.groups:
-            active = np.arange(m)
-            kk = min(k0, len(ids))
-            done = 0  # columns already tested for the active rows
-            while len(active):
-                dist, loc = tree.query(pts[active], k=kk)
-                dist = np.asarray(dist).reshape(len(active), kk)
-                loc = np.asarray(loc).reshape(len(active), kk)
-                tri = ids[loc]
-                # exact test only where the triangle could still beat the best so far
-                lower = dist - self.radius[tri]
-                test = lower < np.sqrt(best_d2[active])[:, None]
-                test[:, :done] = False  # tested in the previous round
-                r, c = np.nonzero(test)
-                if len(r):
-                    prow = active[r]
-                    cpp, dd = self._exact(pts[prow], tri[r, c])
-                    # keep the minimum per point: sort by distance, first occurrence wins
-                    order = np.lexsort((dd, prow))
-                    prow, dd, cpp, tsel = prow[order], dd[order], cpp[order], tri[r, c][order]
-                    first = np.ones(len(prow), dtype=bool)
-                    first[1:] = prow[1:] != prow[:-1]
-                    prow, dd, cpp, tsel = prow[first], dd[first], cpp[first], tsel[first]
-                    better = dd < best_d2[prow]
-                    best_d2[prow[better]] = dd[better]
-                    best_face[prow[better]] = tsel[better]
-                    best_cp[prow[better]] = cpp[better]
-                if kk >= len(ids):
-                    break
-                # rows whose farthest returned centroid is still inside the bound may have more
-                more = dist[:, -1] <= np.sqrt(best_d2[active]) + rgroup
-                active = active[more]
-                done = kk
-                kk = min(2 * kk, len(ids))
-        return best_cp, best_face.astype(np.int64), np.sqrt(best_d2)
+        d2, fid, cp = igl.point_mesh_squared_distance(pts, self.vertices, self.faces)
+        return (np.asarray(cp, np.float64), np.asarray(fid, np.int64).reshape(m),
+                np.sqrt(np.maximum(np.asarray(d2, np.float64).reshape(m), 0.0)))

@@ -484,11 +484,10 @@ def test_surface_index_is_exact_against_brute_force():
     tri = mesh.triangles
     brute = np.array([np.linalg.norm(trimesh.triangles.closest_point(
         tri, np.repeat(p[None], len(tri), 0)) - p, axis=1).min() for p in pts])
-    for method in ("kdtree", "auto"):
-        cp, fid, dist = SurfaceIndex(mesh.vertices, mesh.faces, method).query(pts)
-        np.testing.assert_allclose(dist, brute, atol=1e-12)
-        np.testing.assert_allclose(np.linalg.norm(cp - pts, axis=1), dist, atol=1e-12)
-        np.testing.assert_allclose(barycentric(tri[fid], cp) @ np.ones(3), 1.0)
+    cp, fid, dist = SurfaceIndex(mesh.vertices, mesh.faces).query(pts)
+    np.testing.assert_allclose(dist, brute, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(cp - pts, axis=1), dist, atol=1e-12)
+    np.testing.assert_allclose(barycentric(tri[fid], cp) @ np.ones(3), 1.0)
 
 
 def test_sample_bilinear_wraps_and_hits_texel_centres():

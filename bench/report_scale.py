@@ -32,9 +32,17 @@ import time
 import urllib.request
 from pathlib import Path
 
+from PIL import Image, ImageDraw
+from websockets.sync.client import connect
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+# after the path set-up, so the script runs from a checkout without an install
+from flows.report import write_report  # noqa: E402
+from pipeline import manifest as mf  # noqa: E402
+from pipeline.store import PREVIEW_NAME  # noqa: E402
 
 #: ShapeNetCore v2 synsets and their model counts (the eight largest)
 SYNSETS = {"04379243": 8436, "03001627": 6778, "02691156": 4045, "02958343": 3514,
@@ -113,11 +121,6 @@ def synthetic_status(n: int, seed: int = 0) -> tuple[dict, dict]:
 def write_previews(out: Path, status: dict, count: int) -> int:
     """Real preview.png files (a 4x2 grid of coloured tiles, 512x256) for the first `count`
     done records; returns how many were written."""
-    from PIL import Image, ImageDraw
-
-    from pipeline import manifest as mf
-    from pipeline.store import PREVIEW_NAME
-
     written = 0
     for i, st in enumerate(s for s in status["shapes"] if s["status"] == "done"):
         if written >= count:
@@ -178,8 +181,6 @@ class Browser:
         the shape-table row count, the values of `expressions` (name -> JS expression,
         evaluated in order after the screenshot), optionally interaction timings, and writes
         a screenshot."""
-        from websockets.sync.client import connect
-
         tab = self._json("/json/new?about:blank", method="PUT")
         try:
             with connect(tab["webSocketDebuggerUrl"], max_size=None, open_timeout=10) as ws:
@@ -270,8 +271,6 @@ class Browser:
 
 def run(n: int, out: Path, previews: int, runs: int, screenshot: Path | None,
         browser: Browser | None) -> dict:
-    from flows.report import write_report
-
     t = time.perf_counter()
     status, info = synthetic_status(n)
     gen_s = time.perf_counter() - t

@@ -29,6 +29,7 @@ from urllib.parse import quote
 import jinja2
 from markupsafe import Markup
 
+from flows.artifacts import md_escape
 from pipeline import atomic
 from pipeline import manifest as mf
 from pipeline.store import PREVIEW_NAME
@@ -132,8 +133,6 @@ def synset_summary(shapes) -> list[dict]:
 def synset_table_markdown(states) -> str:
     """The per-synset table as GitHub markdown (names escaped with md_escape): counts and
     median metrics over done records. `states`: ShapeStates or status-document dicts."""
-    from flows.artifacts import md_escape
-
     rows = synset_summary(states)
     head = ["synset", "shapes", "done", "low quality", "failed", "stale", "pending",
             "skipped (no mesh)", *[f"median {_HEAD[k]}" for k in SYNSET_METRICS]]

@@ -55,11 +55,10 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import torch
 
-from pipeline import atomic
+from pipeline import atomic, store, td
 from pipeline import manifest as mf
-from pipeline import store
-from pipeline import td
 from pipeline.grid import GRID_FILE_NAME, copy_grid_file, grid_from_doc, make_grid
 
 CHANNELS = ("sdf", "deform_x", "deform_y", "deform_z", "r", "g", "b")
@@ -476,8 +475,6 @@ class TetDataset:
         return x
 
     def __getitem__(self, i: int):
-        import torch
-
         x = self.raw(i)
         if x.dtype != np.float32:
             x = x.astype(np.float32)

@@ -190,6 +190,8 @@ def a15_tile() -> np.ndarray:
     Taken from qhull's Delaunay of the sites in [-8, 12]^3: the A15 Delaunay is unique
     (no five cospherical sites on an empty sphere), so the result does not depend on qhull.
     """
+    # deferred, not optional: status imports this module (grid_from_doc) and stays
+    # scipy-free; only a grid built anew (no cache file) needs qhull, once per process
     from scipy.spatial import Delaunay
 
     p = a15_sites(-8, 12)

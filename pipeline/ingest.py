@@ -30,6 +30,7 @@ vertex colours carry the colour).
 from __future__ import annotations
 
 import errno
+import io
 import json
 import math
 import os
@@ -38,16 +39,26 @@ import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from urllib.parse import unquote
 
 import numpy as np
+import trimesh
+from trimesh.visual.material import PBRMaterial, SimpleMaterial
 
 from pipeline.errors import ShapeError
 from pipeline.formats import MESH_SUFFIXES
 from pipeline.obj import ObjSyntaxError, decode_text, parse_mtl, parse_obj, parse_off, quote_ref
 from pipeline.shapenet import ShapeRecord, mesh_refusal
 from pipeline.store import NotRegularFile, file_kind, hash_source_file, read_regular
-from pipeline.texture import MAX_DECODE_PIXELS, SurfaceIndex, barycentric, decode_uint8, \
-    open_image, safe_message, sample_bilinear
+from pipeline.texture import (
+    MAX_DECODE_PIXELS,
+    SurfaceIndex,
+    barycentric,
+    decode_uint8,
+    open_image,
+    safe_message,
+    sample_bilinear,
+)
 
 #: file suffixes load_shape reads
 
@@ -122,8 +133,6 @@ class Shape:
     @property
     def mesh(self):
         """trimesh.Trimesh of the normalised geometry (no processing, no colour)."""
-        import trimesh
-
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
     @property
@@ -531,8 +540,6 @@ class _TrimeshResolver:
         self.assets, self.base = assets, base
 
     def get(self, name: str) -> bytes:
-        from urllib.parse import unquote
-
         p = self.assets.resolve(unquote(str(name)), self.base, "asset")
         data = self.assets.read_bytes(p, "asset") if p is not None else None
         if data is None:
@@ -575,8 +582,6 @@ def _check_stl(path: Path, data: bytes) -> None:
 def _material_from_trimesh(mat, name: str, cfg: IngestConfig):
     """trimesh material -> (kd (3,) float32, lazily opened PIL image or None, factor (3,) or
     None). PBR: the texture is multiplied by the factor at lookup time."""
-    from trimesh.visual.material import PBRMaterial, SimpleMaterial
-
     kd, img, multiply = None, None, False
     if isinstance(mat, PBRMaterial):
         f = mat.baseColorFactor
@@ -606,10 +611,6 @@ def _unit_colors(colors) -> np.ndarray:
 
 def _read_trimesh(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
                   warnings: list[str]) -> _Raw:
-    import io
-
-    import trimesh
-
     suffix = path.suffix.lower()
     if suffix == ".stl":
         _check_stl(path, data)
@@ -943,8 +944,6 @@ def _check_limits(path: Path, nv: int | None, nf: int | None, limits: IngestLimi
 def _check_gltf_buffers(path: Path, tree: dict, assets: AssetResolver) -> None:
     """A glTF buffer URI that would be refused -> ShapeError('refused'); it is never opened.
     (A missing buffer is left to the reader: `unreadable`.)"""
-    from urllib.parse import unquote
-
     buffers = tree.get("buffers")
     for i, b in enumerate(buffers if isinstance(buffers, list) else []):
         uri = b.get("uri") if isinstance(b, dict) else None

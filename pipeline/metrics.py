@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from pipeline.errors import ShapeError
+
 # the same face validation surface_metrics applies (one rule for both)
 from pipeline.surface_metrics import clean_faces, sample_surface
 

@@ -31,11 +31,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from pipeline import atomic
+from pipeline import atomic, store
 from pipeline import manifest as mf
-from pipeline import store
 from pipeline.grid import TetGrid, copy_grid_file, grid_meta, load_grid
+from pipeline.ingest import load_shape
+from pipeline.marching import marching_tets
+from pipeline.shapenet import discover
+from pipeline.surface_metrics import METRICS_VERSION, surface_metrics
+
+try:
+    from numpy._core.multiarray import _reconstruct
+except ImportError:                                   # numpy < 2
+    from numpy.core.multiarray import _reconstruct
 
 log = logging.getLogger(__name__)
 
@@ -99,8 +108,6 @@ def grid_path(dest: str | Path, resolution: int) -> Path:
 
 def write_sample(path: str | Path, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray) -> None:
     """``torch.save([sdf, deform, color])`` of float32 CPU tensors, atomically."""
-    import torch
-
     buf = io.BytesIO()
     torch.save([torch.from_numpy(np.ascontiguousarray(a, np.float32)) for a in (sdf, deform, color)],
                buf)
@@ -110,10 +117,6 @@ def write_sample(path: str | Path, sdf: np.ndarray, deform: np.ndarray, color: n
 def _numpy_globals() -> list:
     """What unpickling a plain numpy array needs (TD's own files hold numpy arrays):
     allow-listed for torch.load(weights_only=True), nothing else."""
-    try:
-        from numpy._core.multiarray import _reconstruct
-    except ImportError:                                   # numpy < 2
-        from numpy.core.multiarray import _reconstruct
     kinds = [type(np.dtype(t)) for t in (np.float16, np.float32, np.float64, np.int32, np.int64)]
     return [_reconstruct, np.ndarray, np.dtype, *kinds]
 
@@ -125,8 +128,6 @@ def read_sample(path: str | Path, num_vertices: int | None = None
     Loaded with ``weights_only=True`` (tensors, numpy arrays and lists only: a pickle that
     would run code is refused). Raises TDError naming the file for anything else.
     """
-    import torch
-
     path = Path(path)
     try:
         with torch.serialization.safe_globals(_numpy_globals()):
@@ -259,10 +260,6 @@ def find_samples(src: str | Path) -> list[tuple[str, str, Path]]:
 def _mesh_of(grid: TetGrid, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray):
     """The record's mesh as TD extracts it: marched on sign(sdf) at the deformed grid
     (vertices at the crossing edges' midpoints), colours interpolated alike."""
-    import torch
-
-    from pipeline.marching import marching_tets
-
     v = torch.from_numpy(grid.vertices + deform * np.float32(grid.spacing))
     s = torch.from_numpy(np.where(sdf < 0, -1.0, 1.0).astype(np.float32))
     with torch.no_grad():
@@ -273,8 +270,6 @@ def _mesh_of(grid: TetGrid, sdf: np.ndarray, deform: np.ndarray, color: np.ndarr
 def _source_meshes(meshes: str | Path | None) -> dict[tuple[str, str], Path]:
     if meshes is None:
         return {}
-    from pipeline.shapenet import discover
-
     return {(r.synset or NO_SYNSET, r.model_id): r.path for r in discover(meshes)
             if r.path is not None}
 
@@ -293,9 +288,6 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     ``unreadable``). Writes OUT/grid.npz, build.json and the manifest, so status,
     consolidate, train and export work on OUT. Returns an ImportSummary.
     """
-    from pipeline.ingest import load_shape
-    from pipeline.surface_metrics import METRICS_VERSION, surface_metrics
-
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise TDError(f"{src}: not a folder")

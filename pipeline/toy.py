@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pymeshlab
 import trimesh
 from PIL import Image
 
@@ -535,7 +536,6 @@ def _write_if_changed(path: Path, data: bytes) -> None:
 
 def sample_mesh_dir() -> Path:
     """Folder of pymeshlab's shipped sample meshes."""
-    import pymeshlab
     return Path(pymeshlab.__file__).parent / "tests" / "sample_meshes"
 
 

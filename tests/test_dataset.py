@@ -10,8 +10,7 @@ import torch
 
 from pipeline import dataset as ds
 from pipeline import manifest as mf
-from pipeline import store
-from pipeline import td
+from pipeline import store, td
 from pipeline.grid import make_grid
 
 R = 8

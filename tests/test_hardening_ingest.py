@@ -20,8 +20,7 @@ import trimesh
 
 from pipeline import store
 from pipeline.errors import REASONS, ShapeError
-from pipeline.ingest import IngestConfig, IngestLimits, load_shape
-from pipeline.ingest import load_record
+from pipeline.ingest import IngestConfig, IngestLimits, load_record, load_shape
 from pipeline.shapenet import ShapeRecord, discover, read_split_csv
 from pipeline.texture import MAX_DECODE_PIXELS, sample_bilinear
 

@@ -10,8 +10,15 @@ import trimesh
 
 from pipeline.errors import ShapeError
 from pipeline.metrics import (
-    chamfer_distance, emd, evaluate_sets, mmd_cov, nna_accuracy, normalize_cloud,
-    pairwise_chamfer, pairwise_emd, sample_point_cloud,
+    chamfer_distance,
+    emd,
+    evaluate_sets,
+    mmd_cov,
+    nna_accuracy,
+    normalize_cloud,
+    pairwise_chamfer,
+    pairwise_emd,
+    sample_point_cloud,
 )
 
 

@@ -17,9 +17,19 @@ from urllib.parse import unquote
 
 import pytest
 
-from flows.report import (EXAMPLES, HIST_BINS, HIST_METRICS, PAGE_SIZE, ROW_FIELDS, ROW_STATUSES,
-                          SYNSET_METRICS, render_report, synset_summary, synset_table_markdown,
-                          write_report)
+from flows.report import (
+    EXAMPLES,
+    HIST_BINS,
+    HIST_METRICS,
+    PAGE_SIZE,
+    ROW_FIELDS,
+    ROW_STATUSES,
+    SYNSET_METRICS,
+    render_report,
+    synset_summary,
+    synset_table_markdown,
+    write_report,
+)
 from pipeline import manifest as mf
 
 ROOT = Path(__file__).resolve().parents[1]

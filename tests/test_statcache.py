@@ -4,11 +4,9 @@ from __future__ import annotations
 import json
 import os
 import time
-
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pipeline import manifest as mf
 from pipeline import statcache as sc

@@ -11,10 +11,24 @@ from PIL import Image
 
 from pipeline import toy
 from pipeline.errors import REASONS
-from pipeline.toy import (BAD_CASES, BAD_SYNSET, MIN_THICKNESS, NORMALISED_EXTENT,
-                          SAMPLE_MESHES, SAMPLE_SYNSET, SPLIT_COLUMNS, SYNSETS, TILES,
-                          TOY_SHAPES, assign_splits, box_uv, make_split_csv, make_toy_tree,
-                          sample_mesh_dir, toy_parts)
+from pipeline.toy import (
+    BAD_CASES,
+    BAD_SYNSET,
+    MIN_THICKNESS,
+    NORMALISED_EXTENT,
+    SAMPLE_MESHES,
+    SAMPLE_SYNSET,
+    SPLIT_COLUMNS,
+    SYNSETS,
+    TILES,
+    TOY_SHAPES,
+    assign_splits,
+    box_uv,
+    make_split_csv,
+    make_toy_tree,
+    sample_mesh_dir,
+    toy_parts,
+)
 
 H = 2.0 / 32  # lattice spacing at R=32 in [-1, 1]^3
 

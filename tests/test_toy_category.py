@@ -18,10 +18,22 @@ from typer.testing import CliRunner
 from pipeline import toy
 from pipeline.ingest import load_shape
 from pipeline.shapenet import discover
-from pipeline.toy import (CATEGORY_SPLIT, COLOUR_RANGES, MIN_THICKNESS, NORMALISED_EXTENT,
-                          SPLIT_COLUMNS, SYNSETS, TILES, WOOD_HSV, category_member,
-                          category_splits, make_category, make_split_csv, make_toy_tree,
-                          texture_atlas)
+from pipeline.toy import (
+    CATEGORY_SPLIT,
+    COLOUR_RANGES,
+    MIN_THICKNESS,
+    NORMALISED_EXTENT,
+    SPLIT_COLUMNS,
+    SYNSETS,
+    TILES,
+    WOOD_HSV,
+    category_member,
+    category_splits,
+    make_category,
+    make_split_csv,
+    make_toy_tree,
+    texture_atlas,
+)
 
 H = 2.0 / 32  # lattice spacing at R=32 in [-1, 1]^3
 BUILDER_DOCS = {"chair": toy._chair_member.__doc__, "airplane": toy._airplane_member.__doc__,

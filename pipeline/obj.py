@@ -10,6 +10,18 @@ few C-level passes over the text rather than a Python loop per vertex or face.
 Malformed content raises `ObjSyntaxError` (a ValueError); the caller names the file.
 Messages never quote the file's bytes: they give a record number or byte offset and what
 was expected (a file may be anything a symlink points at).
+
+Why hand-written rather than trimesh's OBJ loader (trimesh.exchange.obj.load_obj, 5.x):
+- materials: it reads the first `mtllib` record only (`text.find("mtllib")`) and takes that
+  whole line as one file name; ShapeNet models reference several MTL files (several records,
+  or several names on one line), and materials defined in the others would be lost.
+  `ObjData.mtllibs` keeps every argument, and pipeline.ingest resolves each one.
+- warnings as data: it reports a missing MTL, an undefined material, out-of-range UV indices
+  or faces with fewer than 3 corners only through `log.debug`, so nothing reaches the caller;
+  here they are `ObjData` counts and `warnings`, which ingest writes into the shape's (and
+  the record's) warnings.
+The geometry is the same as trimesh's (tests/test_obj_vs_trimesh.py holds the two together
+on pymeshlab's sample meshes).
 """
 from __future__ import annotations
 

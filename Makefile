@@ -1,7 +1,7 @@
 PY := .venv/bin/python
 OUT ?= demo-out
 
-.PHONY: setup demo test bench
+.PHONY: setup demo test test-fast lint bench
 
 setup:
 	bash scripts/setup.sh
@@ -13,6 +13,15 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# for development: everything but the tests marked slow (CI runs the whole suite)
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow"
+
+# the layer contracts (pyproject [tool.importlinter]) and ruff
+lint: setup
+	.venv/bin/lint-imports
+	.venv/bin/ruff check .
 
 bench: setup
 	$(PY) bench/marching.py

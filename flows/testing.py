@@ -5,12 +5,14 @@ Fixtures:
   chair, motorbike + pymeshlab's samples) in a temporary folder. Treat it as read-only.
 - `toy_tree_bad`: the same with the malformed entries (missing mesh, garbage, no faces, NaN).
 - `procedural_tree`: the procedural shapes only (no pymeshlab samples: quicker fits).
+- `procedural_meshes`: {category: mesh path} of `procedural_tree`.
 - `prefect_harness`: a session-wide Prefect test harness (temporary SQLite database and
   API server), with result storage in a temporary folder and analytics off.
-- `smoke_config`: fitting.config.FitConfig.smoke() (seconds per shape, R=16).
+- `smoke_config`: the "smoke" fit preset (seconds per shape, R=16).
 
-Prefect and the fitting code are imported inside the fixtures, so loading the plugin costs
-nothing for test runs that do not use them.
+Prefect and the fitting code are imported inside the fixtures (the one place in the project
+where imports stay in functions on purpose): the plugin loads in every pytest run of an
+environment with tetrapipe installed, and must cost nothing where its fixtures go unused.
 """
 from __future__ import annotations
 
@@ -51,6 +53,13 @@ def procedural_tree(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def procedural_meshes(procedural_tree) -> dict[str, Path]:
+    """{"airplane" | "car" | "chair" | "motorbike": mesh path} of `procedural_tree`."""
+    return {p.parts[-3].removeprefix("toy_").rsplit("_", 1)[0]: p
+            for p in sorted(procedural_tree.glob("*/*/models/model_normalized.obj"))}
+
+
+@pytest.fixture(scope="session")
 def prefect_harness(tmp_path_factory):
     """Run flows against a throwaway Prefect server and storage for the whole session."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -68,6 +77,6 @@ def prefect_harness(tmp_path_factory):
 @pytest.fixture
 def smoke_config():
     """The smoke fitting preset (a few seconds per shape on one core)."""
-    from fitting.config import FitConfig
+    from flows.presets import fit_config
 
-    return FitConfig.smoke()
+    return fit_config("smoke")

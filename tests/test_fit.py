@@ -10,16 +10,13 @@ from fitting.fit import ShapeFitter, fit_shape
 from pipeline.errors import ShapeError
 from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
-from pipeline.toy import make_toy_tree
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def chair(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    paths = make_toy_tree(root, samples=False)
-    return load_shape(next(p for p in paths if "chair" in str(p)))
+def chair(procedural_meshes):
+    return load_shape(procedural_meshes["chair"])
 
 
 @pytest.fixture(scope="module")
@@ -57,18 +54,19 @@ def test_outside_the_hull_stays_outside(baseline, chair, grid):
     assert outside.any() and (res.sdf[outside] > 0).all()
 
 
-def test_same_seed_same_result(baseline, chair, grid):
+def test_same_seed_same_result(baseline, chair, grid, smoke_config):
     res, _ = baseline
-    again = fit_shape(chair, grid, FitConfig.smoke())     # no workdir: nothing cached
+    again = fit_shape(chair, grid, smoke_config)     # no workdir: nothing cached
     np.testing.assert_array_equal(res.sdf, again.sdf)
     np.testing.assert_array_equal(res.deform, again.deform)
     np.testing.assert_array_equal(res.color, again.color)
 
 
 
-def test_interrupted_fit_resumes_from_checkpoint(baseline, chair, grid, tmp_path, monkeypatch):
+def test_interrupted_fit_resumes_from_checkpoint(baseline, chair, grid, tmp_path, monkeypatch,
+                                                 smoke_config):
     res, _ = baseline
-    cfg = FitConfig.smoke()
+    cfg = smoke_config
     _interrupt_at(chair, grid, cfg, tmp_path, cfg.checkpoint_every + 5)  # past a checkpoint
     assert (tmp_path / fit_mod.CKPT_NAME).exists()
     # the resumed fit must not render the targets again: they are cached in the workdir

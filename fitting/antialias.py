@@ -37,6 +37,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import drjit as dr
+import mitsuba as mi
 import torch
 
 
@@ -222,14 +224,7 @@ def _find_edges(A, B, lay, hor, prim_f, depth_f, pix, faces, adj, V, H, W, max_w
 
 def _jit_module():
     """Dr.Jit array namespace matching the active Mitsuba variant (llvm unless cuda)."""
-    import drjit as dr
-    try:
-        import mitsuba as mi
-        if (mi.variant() or "").startswith("cuda"):
-            return dr.cuda
-    except ImportError:
-        pass
-    return dr.llvm
+    return dr.cuda if (mi.variant() or "").startswith("cuda") else dr.llvm
 
 
 def walk_to_silhouette(base: torch.Tensor, start: torch.Tensor, seg: torch.Tensor,
@@ -250,7 +245,6 @@ def walk_to_silhouette(base: torch.Tensor, start: torch.Tensor, seg: torch.Tenso
     A data-dependent walk of a few steps per query: run as one compiled Dr.Jit loop (the
     torch equivalent costs ~40 small ops per step and dominated the render time).
     """
-    import drjit as dr
     m = _jit_module()
     dev = base.device
     M = base.shape[0]

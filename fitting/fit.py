@@ -34,12 +34,19 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import ConvexHull, cKDTree
 
+from fitting import presolve
 from fitting.camera import fixed_cameras, sample_cameras
 from fitting.config import FitConfig
+from fitting.losses import (
+    chamfer_loss,
+    image_losses,
+    sample_mesh_points,
+    sdf_reg_loss,
+    surface_loss,
+    umbrella_laplacian,
+    weighted_sum,
+)
 from fitting.oracle import oracle_mesh, oracle_sdf
-from fitting import presolve
-from fitting.losses import (chamfer_loss, image_losses, sample_mesh_points, sdf_reg_loss,
-                            surface_loss, umbrella_laplacian, weighted_sum)
 from fitting.render import Renderer, RenderOutput, setup_mitsuba
 from fitting.targets import TargetViews, load_or_render_targets
 from pipeline import atomic

@@ -5,15 +5,15 @@ views, per layer; depth is metric (distance from the eye), never normalised per 
 """
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
+from trimesh.triangles import closest_point
 
 from fitting.config import LossWeights  # noqa: F401  (the component's config lives with the others)
-
-
+from pipeline.surface_metrics import TriangleIndex, point_mesh_distance
+from pipeline.texture import barycentric
 
 
 def sdf_reg_loss(sdf: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
@@ -101,9 +101,6 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
     out (parts the grid cannot carry: enclosed inner parts, caps over holes). gt_index: the
     GT's pipeline.surface_metrics.TriangleIndex, so a fit builds its tree once, not per call.
     """
-    from pipeline.surface_metrics import TriangleIndex, point_mesh_distance
-    from pipeline.texture import _closest_point_on_triangles, barycentric
-
     if faces.shape[0] == 0:
         return verts.sum() * 0.0
     dev = verts.device
@@ -118,7 +115,7 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
     keep2 = d2 <= trim
     g = np.asarray(gt_points, np.float64)[keep2]
     tri = f_np[fid2[keep2]]
-    b = np.clip(barycentric(v_np[tri], _closest_point_on_triangles(v_np[tri], g)), 0, 1)
+    b = np.clip(barycentric(v_np[tri], closest_point(v_np[tri], g)), 0, 1)
     b = torch.as_tensor(b / np.maximum(b.sum(1, keepdims=True), 1e-12), dtype=verts.dtype,
                         device=dev)
     tri_t = torch.from_numpy(tri).to(dev)

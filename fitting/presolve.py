@@ -22,9 +22,11 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
+from trimesh.triangles import closest_point
 
-from pipeline.sdf import winding_number
+from pipeline.sdf import unsigned_distance, winding_number
 from pipeline.surface_metrics import point_mesh_distance
+from pipeline.texture import barycentric
 
 
 def parity_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -34,7 +36,6 @@ def parity_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> n
     instead of vanishing inside the outer solid. Those surfaces are real GT faces, seen in
     the second depth layer; the threshold sign erases them, the rendered fit has to carve them
     back out over thousands of iterations."""
-    from pipeline.sdf import unsigned_distance
 
     w = np.abs(winding_number(vertices, faces, points))
     d = unsigned_distance(vertices, faces, points)
@@ -155,7 +156,6 @@ def _sample_rows(mid, faces, cross, loc, gt_points, mid_g, trim):
     fixed barycentric mix of three midpoints, i.e. of six grid vertices (weights b_k / 2).
     Samples farther than `trim` from the surface (parts it does not carry, e.g. enclosed in a
     solid) are left out: pulling towards them would dent the surface that is there."""
-    from pipeline.texture import barycentric
 
     d, fid = point_mesh_distance(gt_points, mid, faces)
     if trim is not None:
@@ -175,10 +175,8 @@ def _sample_rows(mid, faces, cross, loc, gt_points, mid_g, trim):
 
 def _closest_on(vertices, faces, points, fid) -> np.ndarray:
     """Closest points (P, 3) on the given faces (P,) of a mesh (exact point-triangle)."""
-    from pipeline.texture import _closest_point_on_triangles
-
     tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)[fid]]
-    return _closest_point_on_triangles(tri, np.asarray(points, np.float64))
+    return closest_point(tri, np.asarray(points, np.float64))
 
 
 def solve_colors(surface_vertices: np.ndarray, surface_faces: np.ndarray, vert_edges: np.ndarray,
@@ -194,7 +192,6 @@ def solve_colors(surface_vertices: np.ndarray, surface_faces: np.ndarray, vert_e
     samples; color0 (N, 3): the prior (kept off the surface, weight `reg` on it). Each sample's
     colour is matched at its closest surface point (barycentric in the closest triangle).
     """
-    from pipeline.texture import barycentric
 
     _, fid = point_mesh_distance(sample_points, surface_vertices, surface_faces)
     cp = _closest_on(surface_vertices, surface_faces, sample_points, fid)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+import drjit as dr
+import mitsuba as mi
 import torch
 
 from pipeline.errors import ShapeError
@@ -34,7 +36,6 @@ def resolve_variant(requested: str = "auto", env: str | None = None,
     else 'llvm_ad_rgb'. Raises ValueError for a variant Mitsuba does not have.
     """
     if available is None:
-        import mitsuba as mi
         available = list(mi.variants())
     if requested == "auto":
         if env is None:
@@ -60,8 +61,6 @@ def init_mitsuba(variant: str = "auto", threads: int | None = 1,
     fight otherwise (1.5-30x slower). Setting a variant different from one already active
     raises RuntimeError: objects made under the first would silently break.
     """
-    import drjit as dr
-    import mitsuba as mi
     want = resolve_variant(variant)
     cur = mi.variant()
     if cur is None:
@@ -79,14 +78,12 @@ def init_mitsuba(variant: str = "auto", threads: int | None = 1,
 def _ensure_variant() -> None:
     """Set a variant if nobody did (Dr.Jit's pool to 1 thread; torch's is left alone:
     call fitting.render.setup_mitsuba for the full per-process setting)."""
-    import mitsuba as mi
     if mi.variant() is None:
         init_mitsuba(torch_threads=False)
 
 
 def mi_device() -> torch.device:
     """The torch device Mitsuba's arrays live on for the active variant."""
-    import mitsuba as mi
     return torch.device("cuda") if (mi.variant() or "").startswith("cuda") else torch.device("cpu")
 
 
@@ -140,7 +137,6 @@ class RayCaster:
             self.update(vertices, faces, name)
 
     def _build(self, V: int, F: int) -> None:
-        import mitsuba as mi
         mesh = mi.Mesh("mesh", vertex_count=V, face_count=F,
                        has_vertex_normals=False, has_vertex_texcoords=False)
         self._scene = mi.load_dict({"type": "scene", "mesh": mesh})
@@ -151,7 +147,6 @@ class RayCaster:
         """vertices (V, 3) float, faces (F, 3) int: replace the mesh (no grad kept).
         Bad input raises ShapeError labelled `name` (skip with check=False if the caller
         has checked)."""
-        import mitsuba as mi
         vertices = torch.as_tensor(vertices).detach()
         faces = torch.as_tensor(faces)
         if check:
@@ -179,8 +174,6 @@ class RayCaster:
             return Hits(torch.full((P, 2), -1, dtype=torch.long, device=out_dev),
                         torch.full((P, 2), float("inf"), device=out_dev),
                         torch.zeros((P, 2, 3), device=out_dev))
-        import drjit as dr
-        import mitsuba as mi
         dev = mi_device()
         with dr.suspend_grad():
             o = mi.Point3f(origins.to(dev, torch.float32).T.contiguous())
@@ -218,7 +211,6 @@ def kernel_stats(fn, *args, **kwargs):
     Returns (result, list of dicts with 'hash' and 'cache_hit' for each JIT kernel launched):
     a kernel with cache_hit False was compiled (or loaded from disk) during this call.
     """
-    import drjit as dr
     prev = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()                       # drain what earlier calls left

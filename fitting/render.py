@@ -25,17 +25,23 @@ from collections import OrderedDict
 from dataclasses import dataclass, fields
 from typing import Callable, Sequence
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import torch
 
 from fitting.antialias import antialias, edge_adjacency
 from fitting.camera import Camera, rays
 from fitting.config import BACKENDS, RenderConfig  # noqa: F401  (the component's config lives with the others)
-from fitting.raycast import (LAYER2_EPS, Hits, RayCaster, check_mesh, init_mitsuba,
-                             mi_device, resolve_variant)
-
-
-
+from fitting.raycast import (
+    LAYER2_EPS,
+    Hits,
+    RayCaster,
+    check_mesh,
+    init_mitsuba,
+    mi_device,
+    resolve_variant,
+)
 
 
 def setup_mitsuba(config: RenderConfig = RenderConfig()) -> str:
@@ -205,8 +211,6 @@ class _DrJitBridge(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, run, *inputs):
-        import drjit as dr
-        import mitsuba as mi
         xs = []
         needs = ctx.needs_input_grad[1:]
         for t, need in zip(inputs, needs):
@@ -228,8 +232,6 @@ class _DrJitBridge(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, *grads):
-        import drjit as dr
-        import mitsuba as mi
         xs, flt = ctx.held.xs, ctx.held.flt
         if xs is None:
             raise RuntimeError("drjit backend: graph released (interpreter shutting down)")
@@ -257,7 +259,6 @@ class _DrJitShader:
         _register_exit_hook()
 
     def _build(self, chunks: int):
-        import mitsuba as mi
         mesh = mi.Mesh("mesh", vertex_count=3, face_count=1, has_vertex_normals=False,
                        has_vertex_texcoords=False)
         for c in range(chunks):
@@ -269,8 +270,6 @@ class _DrJitShader:
 
     def _run(self, faces, o, d):
         """The Dr.Jit computation: (v, vn, *feature chunks) -> (img1, img2, pid1, pid2)."""
-        import drjit as dr
-        import mitsuba as mi
         sh = self
 
         def run(v, vn, *fch):
@@ -304,8 +303,6 @@ class _DrJitShader:
         return run
 
     def _channels(self, si, valid, depth):
-        import drjit as dr
-        import mitsuba as mi
         z = mi.Float(0.0)
         out = []
         for c in range(self.chunks):
@@ -319,7 +316,6 @@ class _DrJitShader:
 
     def __call__(self, verts, faces, feats, origins, dirs):
         """-> packed (2, P, C + 8) (same layout as shade_hits), prim (2, P) long."""
-        import mitsuba as mi
         C = feats.shape[1]
         chunks = (C + 2) // 3
         if chunks != self.chunks:

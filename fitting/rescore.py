@@ -22,8 +22,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
+from fitting.oracle import oracle_mesh
 from pipeline import atomic, store
+from pipeline.grid import grid_from_doc
+from pipeline.ingest import load_shape
 from pipeline.surface_metrics import METRICS_VERSION, SURFACE_METRIC_KEYS, surface_metrics
 
 
@@ -56,8 +60,6 @@ def read_meta(folder: str | Path) -> dict:
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (M,3) float64, faces (F,3) int64) of a record's mesh.ply, as written
     (no merging or cleaning: the values the fit scored, float32 widened exactly)."""
-    import trimesh
-
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -108,8 +110,6 @@ def rescore_metrics(meta: dict, shape, grid, mesh: tuple[np.ndarray, np.ndarray]
                     folder: str | Path = "") -> dict:
     """The record's new "metrics" ({... fit keys, "oracle": {...}}): surface keys
     recomputed for the fit mesh and the oracle, every other key kept."""
-    from fitting.oracle import oracle_mesh
-
     folder = Path(folder)
     check_grid(meta, grid, folder)
     n_samples = _config_value(meta, "metric_samples", folder)
@@ -158,8 +158,6 @@ def rescore_record(folder: str | Path, *, shape=None, grid=None, source: str | P
     if problems:
         raise RescoreError(f"{folder}: not a valid record: {'; '.join(problems)}")
     if grid is None:
-        from pipeline.grid import grid_from_doc
-
         gdoc = meta.get("grid") or {}
         if not isinstance(gdoc, dict) or "resolution" not in gdoc:
             raise RescoreError(f"{folder}: meta.json has no grid.resolution")
@@ -170,8 +168,6 @@ def rescore_record(folder: str | Path, *, shape=None, grid=None, source: str | P
     check_grid(meta, grid, folder)      # before the (slower) ingest
     mesh = read_mesh(folder / store.MESH_NAME)
     if shape is None:
-        from pipeline.ingest import load_shape
-
         src = source if source is not None else meta.get("source")
         if not src:
             raise RescoreError(f"{folder}: meta.json has no source")

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from fitting.camera import Camera, rays
-from fitting.render import Renderer, RenderConfig, RenderOutput
+from fitting.render import RenderConfig, Renderer, RenderOutput
 from pipeline import atomic
 
 _FIELDS16 = ("color", "normal", "flat_normal")

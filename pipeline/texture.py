@@ -17,9 +17,6 @@ import igl
 import numpy as np
 from PIL import Image
 
-# re-exported under this name: fitting.presolve and fitting.losses use it
-from trimesh.triangles import closest_point as _closest_point_on_triangles  # noqa: F401
-
 from pipeline.store import read_regular
 
 #: Images above this many pixels (width x height from the header) are refused before

@@ -504,17 +504,15 @@ def test_manifest_hash_file_never_blocks_on_a_fifo(tmp_path):
         mf.hash_file(fifo)
 
 
-def test_cli_follow_symlinks_flag_reaches_discovery(tmp_path):
+def test_cli_follow_symlinks_flag_reaches_discovery(tmp_path, procedural_tree):
     # a synset folder linked from outside SOURCE: refused (no path) unless --follow-symlinks
     import json as _json
 
     from typer.testing import CliRunner
 
     from flows.cli import app
-    from pipeline.toy import make_toy_tree
 
-    elsewhere = tmp_path / "elsewhere"
-    make_toy_tree(elsewhere, samples=False)
+    elsewhere = procedural_tree        # read-only: only linked to
     src = tmp_path / "src"
     src.mkdir()
     synset = sorted(p for p in elsewhere.iterdir() if p.is_dir())[0]

@@ -25,7 +25,7 @@ from pipeline.dataset import consolidate
 from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
 from pipeline.meshio import read_mesh
-from pipeline.toy import SYNSETS, make_toy_tree
+from pipeline.toy import SYNSETS
 
 pytestmark = pytest.mark.slow
 
@@ -35,11 +35,10 @@ STEPS = 1000
 
 
 @pytest.fixture(scope="module")
-def one_shape(tmp_path_factory):
+def one_shape(tmp_path_factory, procedural_meshes):
     """A build-output folder with one done record: the chair fitted with the smoke preset."""
     root = tmp_path_factory.mktemp("mem")
-    paths = make_toy_tree(root / "src", samples=False)
-    shape = load_shape(next(p for p in paths if "chair" in str(p)))
+    shape = load_shape(procedural_meshes["chair"])
     cfg = FitConfig.smoke()
     grid = make_grid(cfg.resolution)
     res = fit_shape(shape, grid, cfg)

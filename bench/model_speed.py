@@ -8,8 +8,9 @@ Variants (the toy ModelConfig at the dataset's resolution, the toy TrainConfig's
 - rings-R:  the core dilated by R rings of level-0 edges (the paper's practice; lossless
             for the data, not for the network)
 
-Training: each timed call is one optimiser step of `diffusion.train`'s loop (batch
-from the dataset, v-prediction loss, backward, clip, AdamW, EMA update). Variants are
+Training: each variant is a `diffusion.train.Trainer` (set up in a scratch run folder) and
+each timed call is its `train_step`, one optimiser step of the training loop (batch from the
+dataset, v-prediction loss, backward, clip, AdamW, EMA update). Variants are
 timed round-robin, one step of each per round, so the shared machine's load hits them
 alike; the median is reported with the speed-up against `full`. Sampling: one 32-step
 ancestral sample (EMA weights not needed for speed) per variant and round, plus the mesh
@@ -32,12 +33,18 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from machine import cpu_name  # bench/machine.py (the script's folder is on sys.path)
+
+from diffusion.config import ModelConfig, TrainConfig
+from diffusion.extract import extract_mesh
+from diffusion.train import Trainer, dataset_folder, load_training_set
+from pipeline.dataset import denormalize
+from pipeline.grid import make_grid
 
 
 def peak_rss_mb() -> float:
@@ -59,55 +66,31 @@ def rss_mb() -> float:
 
 
 class Variant:
-    """One model variant with its optimiser, EMA, batches and noise generator."""
+    """One model variant: a set-up `diffusion.train.Trainer` (the toy TrainConfig with this
+    batch and pruning, seed 0, the caller's threads) in a scratch run folder."""
 
-    def __init__(self, name: str, dataset: str, batch: int, prune):
-        from diffusion.process import EMA, Diffusion
-        from diffusion.train import (BatchSource, TrainConfig, default_model_factory,
-                                          diffusion_config, load_training_set, make_pruning)
-        from diffusion.config import ModelConfig
-
+    def __init__(self, name: str, dataset: str, batch: int, prune, run_dir: Path):
         self.name = name
-        cfg = TrainConfig.toy(batch_size=batch, prune=prune)
-        ds, _ = load_training_set(dataset)
-        self.resolution = int(ds.info["resolution"])
-        mcfg = ModelConfig.toy().at_resolution(self.resolution)
-        self.pruning = None
-        t0 = time.perf_counter()
-        if prune is not None:
-            self.pruning = make_pruning(mcfg, self.resolution, prune, sdf=np.asarray(ds.array[..., 0]))
-        torch.manual_seed(0)
-        self.model = default_model_factory(mcfg, self.resolution, self.pruning)
-        self.setup_seconds = time.perf_counter() - t0
-        self.model.train()
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=cfg.betas)
-        self.ema = EMA(self.model, cfg.ema_decay)
-        self.cfg = cfg
-        self.diffusion = Diffusion(diffusion_config(self.resolution))
-        self.batches = BatchSource(ds, batch, 0, keep=None if self.pruning is None else self.pruning.index)
-        self.gen = torch.Generator().manual_seed(0)
-        self.step_no = 0
-        self.num_vertices = int(ds.info["num_vertices"])
+        self.resolution = int(load_training_set(dataset)[0].info["resolution"])
+        cfg = TrainConfig.toy(batch_size=batch, prune=prune, seed=0, threads=None)
+        self.trainer = Trainer(dataset, run_dir, cfg,
+                               ModelConfig.toy().at_resolution(self.resolution)).setup()
+        t = self.trainer
+        self.setup_seconds = t.timings["pruning"] + t.timings["model"]
+        self.model, self.pruning, self.diffusion = t.model, t.pruning, t.diffusion
+        self.batches = t.batches
+        self.num_vertices = int(t.data_facts["num_vertices"])
         self.model_vertices = self.num_vertices if self.pruning is None else len(self.pruning.index)
-        self.deform_bound = float(ds.info["deform_bound"])
+        self.deform_bound = float(t.data_facts["deform_bound"])
 
     def step(self) -> float:
+        """Seconds of one `Trainer.train_step`."""
         t0 = time.perf_counter()
-        x0 = self.batches.batch(self.step_no)
-        loss = self.diffusion.loss(self.model, x0, generator=self.gen)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
-        self.opt.step()
-        self.ema.update()
-        self.step_no += 1
+        self.trainer.train_step()
         return time.perf_counter() - t0
 
     def sample(self, steps: int, grid) -> tuple[float, int]:
         """Seconds of one `steps`-step sample + marching tets; its face count."""
-        from pipeline.dataset import denormalize
-        from diffusion.sample import extract_mesh
-
         self.model.eval()
         t0 = time.perf_counter()
         g = torch.Generator().manual_seed(0)
@@ -131,20 +114,15 @@ def parse_prune(name: str):
 def child(dataset: str, name: str, batch: int, steps: int, sample_steps: int, threads: int) -> dict:
     """Peak RSS of one variant alone (run in a fresh process by `main`)."""
     torch.set_num_threads(threads)
-    from pipeline.grid import make_grid
-
-    from pipeline.dataset import denormalize  # noqa: F401  (imports before the baseline)
-    from diffusion.sample import extract_mesh  # noqa: F401
-    from diffusion.unet import TetUNet  # noqa: F401
-
-    base, base_peak = rss_mb(), peak_rss_mb()
-    v = Variant(name, dataset, batch, parse_prune(name))
-    grid = make_grid(v.resolution)
-    after_build = rss_mb()
-    for _ in range(steps):
-        v.step()
-    after_train = rss_mb()
-    v.sample(sample_steps, grid)
+    base, base_peak = rss_mb(), peak_rss_mb()      # the module's imports are all done
+    with tempfile.TemporaryDirectory(prefix="model_speed_") as tmp:
+        v = Variant(name, dataset, batch, parse_prune(name), Path(tmp))
+        grid = make_grid(v.resolution)
+        after_build = rss_mb()
+        for _ in range(steps):
+            v.step()
+        after_train = rss_mb()
+        v.sample(sample_steps, grid)
     return {"variant": name, "rss_imports_mb": base, "peak_imports_mb": base_peak,
             "rss_model_mb": after_build, "rss_train_mb": after_train,
             "rss_peak_mb": peak_rss_mb()}
@@ -164,20 +142,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true", help="also print the results as JSON")
     args = ap.parse_args(argv)
-
-    from diffusion.train import TrainConfig, dataset_folder
-
     batch = args.batch or TrainConfig.toy().batch_size
     if args.child:
         print(json.dumps(child(args.dataset, args.child, batch, args.warmup, args.sample_steps,
                                args.threads)))
         return 0
     torch.set_num_threads(args.threads)
-    from pipeline.grid import make_grid
-
     dataset_folder(args.dataset)          # consolidate once, before any variant reads it
     names = ["full"] + ([] if args.no_exact else ["exact"]) + [f"rings-{r}" for r in args.rings]
-    variants = [Variant(n, args.dataset, batch, parse_prune(n)) for n in names]
+    scratch = tempfile.TemporaryDirectory(prefix="model_speed_")     # the variants' run folders
+    variants = [Variant(n, args.dataset, batch, parse_prune(n), Path(scratch.name) / n)
+                for n in names]
     v0 = variants[0]
     grid = make_grid(v0.resolution)
     n_params = sum(p.numel() for p in v0.model.parameters())
@@ -208,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                      "step_s": st, "steps_per_s": 1.0 / st, "train_speedup": base_step / st,
                      "sample_s": ss, "sample_speedup": base_sample / ss,
                      "setup_s": v.setup_seconds})
+    scratch.cleanup()
     # peak memory: each variant alone in a fresh process
     for r in rows:
         cmd = [sys.executable, __file__, args.dataset, "--child", r["variant"], "--batch", str(batch),

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 
 @dataclass(frozen=True)
@@ -248,10 +249,15 @@ class Diffusion:
 
 
 class EMA:
-    """Exponential moving average of a model's parameters: shadow <- d shadow + (1 - d) param.
+    """Exponential moving average of a model's weights, on torch's `AveragedModel`:
+    shadow_0 = param_0 (at construction), then shadow <- d shadow + (1 - d) param at each
+    `update` (constant decay d, no warm-up; `get_ema_multi_avg_fn`, one foreach lerp).
 
     Buffers (e.g. normalisation statistics) are copied as they are at each update, not
-    averaged. The shadow lives on the parameters' devices.
+    averaged (`use_buffers=False`). The averaged copy (`module`, a deep copy of the model)
+    lives on the model's devices. `state_dict` is the checkpoint's "ema" entry, unchanged
+    from the hand-written EMA this replaces: {"decay", "num_updates", "shadow": {parameter
+    name: tensor}, "buffers": {buffer name: tensor}}, so old checkpoints load.
     """
 
     def __init__(self, model: nn.Module, decay: float = 0.995):
@@ -259,28 +265,45 @@ class EMA:
             raise ValueError(f"decay must be in [0, 1], got {decay}")
         self.model = model
         self.decay = float(decay)
-        self.num_updates = 0
-        self.shadow = {k: p.detach().clone() for k, p in model.named_parameters()}
-        self.buffers = {k: b.detach().clone() for k, b in model.named_buffers()}
+        self.averaged = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(self.decay),
+                                      use_buffers=False)
+        self.averaged.requires_grad_(False)
+        # AveragedModel's first update copies instead of averaging: spend it on the start
+        # weights, so the k-th `update` gives d^k param_0 + sum_i (1 - d) d^(k-i) param_i
+        self.averaged.update_parameters(model)
 
-    @torch.no_grad()
+    @property
+    def module(self) -> nn.Module:
+        """The averaged model (the tracked model's class and keys), e.g. to sample with."""
+        return self.averaged.module
+
+    @property
+    def num_updates(self) -> int:
+        return int(self.averaged.n_averaged) - 1
+
+    @property
+    def shadow(self) -> dict[str, torch.Tensor]:
+        """{parameter name: averaged tensor} (live views, not copies)."""
+        return {k: p.detach() for k, p in self.module.named_parameters()}
+
+    @property
+    def buffers(self) -> dict[str, torch.Tensor]:
+        """{buffer name: the tracked model's buffer at the last update} (live views)."""
+        return {k: b.detach() for k, b in self.module.named_buffers()}
+
     def update(self, model: nn.Module | None = None) -> None:
         """Fold the current parameters of `model` (default: the one given at construction) in."""
-        model = self.model if model is None else model
-        for k, p in model.named_parameters():
-            self.shadow[k].lerp_(p.detach(), 1.0 - self.decay)
-        for k, b in model.named_buffers():
-            self.buffers[k].copy_(b)
-        self.num_updates += 1
+        self.averaged.update_parameters(self.model if model is None else model)
 
     @torch.no_grad()
     def copy_to(self, model: nn.Module | None = None) -> nn.Module:
         """Write the averaged weights into `model` (default: the tracked one); returns it."""
         model = self.model if model is None else model
+        shadow, buffers = self.shadow, self.buffers
         for k, p in model.named_parameters():
-            p.copy_(self.shadow[k])
+            p.copy_(shadow[k])
         for k, b in model.named_buffers():
-            b.copy_(self.buffers[k])
+            b.copy_(buffers[k])
         return model
 
     def state_dict(self) -> dict:
@@ -290,12 +313,14 @@ class EMA:
 
     @torch.no_grad()
     def load_state_dict(self, state: dict) -> None:
-        missing = set(self.shadow) ^ set(state["shadow"])
+        shadow, buffers = self.shadow, self.buffers
+        missing = set(shadow) ^ set(state["shadow"])
         if missing:
             raise KeyError(f"EMA state does not match the model: {sorted(missing)[:5]}")
         self.decay = float(state["decay"])
-        self.num_updates = int(state["num_updates"])
+        self.averaged.multi_avg_fn = get_ema_multi_avg_fn(self.decay)
+        self.averaged.n_averaged.fill_(int(state["num_updates"]) + 1)
         for k, v in state["shadow"].items():
-            self.shadow[k].copy_(v)
+            shadow[k].copy_(v)
         for k, v in state.get("buffers", {}).items():
-            self.buffers[k].copy_(v)
+            buffers[k].copy_(v)

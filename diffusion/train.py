@@ -1,6 +1,7 @@
 """Train the TetraDiffusion model on a consolidated dataset, resumably.
 
-`train(dataset_root, run_dir, config, model_config)` reads OUT/consolidated (running
+`train(dataset_root, run_dir, config, model_config)` (a `Trainer`: `setup`, then `train`,
+one `train_step` per optimiser step, with `TrainerCallback`s) reads OUT/consolidated (running
 `pipeline.dataset.consolidate` first when it is missing), normalises the split to [-1, 1]
 with non-surface masking (`pipeline.dataset.TetDataset`), builds the grid hierarchy for the
 dataset's resolution and the TetUNet, and minimises the v-prediction diffusion loss
@@ -17,6 +18,7 @@ Run folder (everything written atomically except the appended loss log):
   matches the weights.
 - `loss.png`: the loss curve (raw and moving average, log scale), drawn with Pillow.
 - `config.json`, `summary.json`: the configs and the last run's summary.
+The log and the plot are the `LossLog` and `LossPlot` callbacks; `progress` is `ProgressEvents`.
 """
 from __future__ import annotations
 
@@ -27,15 +29,31 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
+from PIL import Image, ImageDraw, ImageFont
 
-from diffusion.config import (AMP_MODES, LR_SCHEDULES, TrainConfig,  # noqa: F401  (re-exported)
-                              scaled_resolutions)
+from diffusion.config import AMP_MODES as AMP_MODES  # `X as X`: re-exported here
+from diffusion.config import LR_SCHEDULES as LR_SCHEDULES
+from diffusion.config import ModelConfig, TrainConfig
+from diffusion.config import scaled_resolutions as scaled_resolutions
+from diffusion.hierarchy import build_hierarchy
+from diffusion.process import EMA, Diffusion, DiffusionConfig
+from diffusion.prune import prune as prune_hierarchy
+from diffusion.unet import TetUNet
 from pipeline import atomic
+from pipeline.dataset import (
+    CONSOLIDATED_DIR,
+    SPLITS_NAME,
+    TetDataset,
+    consolidate,
+    dataset_grid,
+    normalize,
+)
 from pipeline.devices import resolve_device
+from pipeline.grid import copy_grid_file
 
 CHECKPOINT_NAME = "checkpoint.pt"
 LOSS_CSV_NAME = "loss.csv"
@@ -54,14 +72,12 @@ AMP_DTYPES = {None: None, "bf16": torch.bfloat16}
 def dataset_folder(root: str | Path) -> Path:
     """OUT/consolidated for a build output OUT (consolidating it first if needed), or
     `root` itself when it already is a consolidated folder."""
-    from pipeline import dataset as ds
-
     root = Path(root)
-    if (root / ds.SPLITS_NAME).is_file():
+    if (root / SPLITS_NAME).is_file():
         return root
-    folder = root / ds.CONSOLIDATED_DIR
-    if not (folder / ds.SPLITS_NAME).is_file():
-        ds.consolidate(root)
+    folder = root / CONSOLIDATED_DIR
+    if not (folder / SPLITS_NAME).is_file():
+        consolidate(root)
     return folder
 
 
@@ -79,10 +95,8 @@ def pick_split(info: dict, split: str | None) -> str:
 
 def load_training_set(root: str | Path, split: str | None = None):
     """(TetDataset over the chosen split (normalised, non-surface masked), consolidated folder)."""
-    from pipeline.dataset import TetDataset
-
     folder = dataset_folder(root)
-    info = json.loads((folder / "splits.json").read_text())
+    info = json.loads((folder / SPLITS_NAME).read_text())
     ds = TetDataset(folder, pick_split(info, split), normalize=True, mask_non_surface=True)
     if len(ds) == 0:
         raise ValueError(f"{folder}: split {ds.split!r} is empty")
@@ -102,8 +116,6 @@ class BatchSource:
 
     def __init__(self, dataset, batch_size: int, seed: int, keep: np.ndarray | None = None,
                  preload_max_bytes: int = 2 << 30):
-        from pipeline.dataset import normalize
-
         self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
         self.keep = None if keep is None else torch.as_tensor(keep, dtype=torch.long)
         self.size = len(dataset)
@@ -141,16 +153,12 @@ class BatchSource:
 def default_model_factory(model_config, resolution: int, pruning=None, grid=None) -> torch.nn.Module:
     """TetUNet on the hierarchy of `model_config.resolutions` (level 0 must be the data's),
     or on `pruning.hierarchy` when given (see `make_pruning`)."""
-    from diffusion.unet import TetUNet
-
     if pruning is not None:
         return TetUNet(model_config, pruning.hierarchy)
     return TetUNet(model_config, _hierarchy(model_config, resolution, grid))
 
 
 def _hierarchy(model_config, resolution: int, grid=None):
-    from diffusion.hierarchy import build_hierarchy
-
     res = list(model_config.resolutions)
     if res[0] != resolution:
         raise ValueError(f"model level 0 is R={res[0]} but the dataset is R={resolution}: "
@@ -164,10 +172,8 @@ def make_pruning(model_config, resolution: int, mode: str | int, sdf=None,
     """diffusion.prune.Pruning for the training shapes' sdf (S, N) (or an iterable of
     (B, N) blocks of it, `TetDataset.channel(0)`) or a level-0 core mask (N,) bool (a checkpoint keeps it, so sampling rebuilds the same pruning).
     mode: "exact" (receptive field) or rings (int)."""
-    from diffusion.prune import prune
-
-    return prune(_hierarchy(model_config, resolution, grid), model_config, sdf=sdf, core0=core0,
-                 rings=None if mode == "exact" else int(mode))
+    return prune_hierarchy(_hierarchy(model_config, resolution, grid), model_config, sdf=sdf,
+                           core0=core0, rings=None if mode == "exact" else int(mode))
 
 
 def config_to_dict(cfg) -> dict:
@@ -176,8 +182,6 @@ def config_to_dict(cfg) -> dict:
 
 def model_config_from_dict(d: dict):
     """ModelConfig from its checkpointed dict."""
-    from diffusion.config import ModelConfig
-
     return ModelConfig.from_dict(d)
 
 
@@ -185,8 +189,6 @@ def diffusion_config(resolution: int, overrides: dict | None = None):
     """DiffusionConfig for data at `resolution`: the schedule's shift follows the grid
     (`DiffusionConfig.for_resolution`: noise_d / image_d = 32 / R, the paper's 32/128 at
     R=128, no shift at the toy's R=32), `overrides` (field: value) on top."""
-    from diffusion.process import DiffusionConfig
-
     base = dataclasses.asdict(DiffusionConfig.for_resolution(resolution))
     base.update(overrides or {})
     return DiffusionConfig(**base)
@@ -269,8 +271,6 @@ def plot_loss_png(steps: np.ndarray, losses: np.ndarray, title: str = "training 
                   size: tuple[int, int] = (720, 420)) -> bytes:
     """PNG bytes of a loss curve: raw values (light) and a moving average (dark) against
     the step, log10 y axis with decade grid lines and labelled axes (Pillow only)."""
-    from PIL import Image, ImageDraw, ImageFont
-
     w, h = size
     img = Image.new("RGB", size, "white")
     d = ImageDraw.Draw(img)
@@ -331,16 +331,381 @@ def write_loss_png(run_dir: str | Path) -> Path:
     return out
 
 
+# ---------------------------------------------------------------------------- callbacks
+class StepRow(NamedTuple):
+    """One optimiser step's loss-log row (the columns of LOSS_COLUMNS)."""
+
+    step: int               # steps done (1-based)
+    loss: float
+    grad_norm: float        # before clipping
+    lr: float
+    seconds: float          # training time of the run so far
+
+
+class TrainerCallback:
+    """Hooks of `Trainer.train` (nerfstudio's training callbacks, one method per place in
+    the loop); each default does nothing. The trainer calls them in its `callbacks` order."""
+
+    def on_start(self, trainer: "Trainer") -> None:
+        """After set-up and resume (trainer.step: the steps done), before the first step."""
+
+    def on_rows(self, trainer: "Trainer", rows: list[StepRow]) -> None:
+        """The rows of the steps since the last flush: at each log point, before each
+        checkpoint and at the time limit (never empty)."""
+
+    def on_log(self, trainer: "Trainer", loss: float) -> None:
+        """Every `log_every` steps, at the last step and at the time limit; loss: the mean
+        of the rows flushed just before."""
+
+    def on_checkpoint(self, trainer: "Trainer") -> None:
+        """After the loop wrote RUN/checkpoint.pt."""
+
+    def on_end(self, trainer: "Trainer", summary: dict) -> None:
+        """After RUN/summary.json; summary: what `Trainer.train` returns."""
+
+
+class LossLog(TrainerCallback):
+    """RUN/loss.csv: rows past the resumed step (written before a crash) are dropped at the
+    start, so the log matches the weights; each flush appends its rows."""
+
+    def on_start(self, trainer: "Trainer") -> None:
+        _truncate_loss_log(trainer.run_dir / LOSS_CSV_NAME, trainer.step)
+
+    def on_rows(self, trainer: "Trainer", rows: list[StepRow]) -> None:
+        _append_rows(trainer.run_dir / LOSS_CSV_NAME, rows)
+
+
+class LossPlot(TrainerCallback):
+    """RUN/loss.png, redrawn at every checkpoint and at the end of a call that ran no step
+    (a fresh steps=0 run, or a finished one called again)."""
+
+    def on_checkpoint(self, trainer: "Trainer") -> None:
+        write_loss_png(trainer.run_dir)
+
+    def on_end(self, trainer: "Trainer", summary: dict) -> None:
+        if summary["steps_done"] == 0:
+            write_loss_png(trainer.run_dir)
+
+
+class ProgressEvents(TrainerCallback):
+    """`train`'s `progress` hook: fn(event dict) with event "start" (step, steps,
+    parameters), "progress" (step, steps, loss: mean since the last flush, seconds),
+    "checkpoint" (step, steps) and "end" (the summary's keys)."""
+
+    def __init__(self, fn: Callable[[dict], None]):
+        self.fn = fn
+
+    def on_start(self, trainer: "Trainer") -> None:
+        self.fn({"event": "start", "step": trainer.step, "steps": trainer.config.steps,
+                 "parameters": trainer.num_parameters})
+
+    def on_log(self, trainer: "Trainer", loss: float) -> None:
+        self.fn({"event": "progress", "step": trainer.step, "steps": trainer.config.steps,
+                 "loss": loss, "seconds": trainer.train_seconds})
+
+    def on_checkpoint(self, trainer: "Trainer") -> None:
+        self.fn({"event": "checkpoint", "step": trainer.step, "steps": trainer.config.steps})
+
+    def on_end(self, trainer: "Trainer", summary: dict) -> None:
+        self.fn({"event": "end", **summary})
+
+
 # ---------------------------------------------------------------------------- training
 def _same_model(saved: dict, now: dict) -> bool:
     return json.dumps(saved, sort_keys=True, default=str) == json.dumps(now, sort_keys=True,
                                                                       default=str)
 
 
+class Trainer:
+    """One training run in RUN (the shape of nerfstudio's engine/trainer.py).
+
+    `setup()` opens the data (`setup_data`), the diffusion (`setup_diffusion`), reads and
+    checks RUN/checkpoint.pt, builds the pruning (`setup_pruning`), the model
+    (`setup_model`), the optimiser (`setup_optimizer`), the EMA (`setup_ema`), resumes
+    (`load_checkpoint`), writes RUN/config.json and opens the batches; `train()` runs
+    `train_step` up to config.steps, flushing the loss rows, checkpointing
+    (`save_checkpoint`) and calling the callbacks, and returns the summary (`summary`).
+    A bench may call `setup()` and then `train_step()` alone.
+
+    Callbacks: `LossLog` and `LossPlot` always come first, then `callbacks`. Arguments as
+    for `train`. `timings` holds each set-up phase's seconds.
+    """
+
+    def __init__(self, dataset_root: str | Path, run_dir: str | Path,
+                 config: TrainConfig | None = None, model_config=None, *,
+                 model_factory: Callable | None = None,
+                 callbacks: Sequence[TrainerCallback] = (),
+                 log: Callable[[str], None] | None = None):
+        self.dataset_root = dataset_root
+        self.run_dir = Path(run_dir)
+        self.config = config or TrainConfig.toy()
+        self.model_config = ModelConfig.toy() if model_config is None else model_config
+        self.model_factory = model_factory
+        self.callbacks: list[TrainerCallback] = [LossLog(), LossPlot(), *callbacks]
+        self.log = log or (lambda _m: None)
+        self.timings: dict[str, float] = {}
+        self.pruning = None
+        self.step, self.train_seconds, self.resumed_from = 0, 0.0, None
+        self.start_step, self.stopped_early = 0, False
+        self._t_call = time.perf_counter()
+        self._rows: list[StepRow] = []
+        self._set_up = False
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / CHECKPOINT_NAME
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self) -> "Trainer":
+        """Everything before the first step (see the class); returns self."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.config.threads:
+            torch.set_num_threads(self.config.threads)
+        self._timed("data", self.setup_data)
+        self.setup_diffusion()
+        saved = self.read_checkpoint()       # refuse another run's folder before the work
+        self._timed("pruning", self.setup_pruning)
+        self._timed("model", self.setup_model)
+        self.setup_optimizer()
+        self._timed("ema", self.setup_ema)
+        self.generator = torch.Generator().manual_seed(self.config.seed)   # the noise
+        if saved is not None:
+            self.load_checkpoint(saved)
+        self.write_config()
+        self._timed("batches", self.setup_batches)
+        self._set_up = True
+        return self
+
+    def _timed(self, name: str, fn: Callable[[], None]) -> None:
+        t0 = time.perf_counter()
+        fn()
+        self.timings[name] = time.perf_counter() - t0
+
+    def setup_data(self) -> None:
+        """The split (`dataset`, normalised, non-surface masked), its folder, resolution
+        and facts; a grid file is copied into RUN (sampling needs no dataset)."""
+        self.dataset, self.folder = load_training_set(self.dataset_root, self.config.split)
+        info = self.dataset.info
+        self.resolution = int(info["resolution"])
+        self.data_facts = {
+            "folder": str(self.folder.resolve()), "split": self.dataset.split,
+            "keys": list(self.dataset.keys), "resolution": self.resolution,
+            "grid_hash": info["grid_hash"], "num_vertices": int(info["num_vertices"]),
+            "deform_bound": float(info["deform_bound"]), "channels": info["channels"]}
+        self.grid0 = None        # level 0: the data's grid file, when not the generated grid
+        if info.get("grid_file"):
+            self.grid0 = dataset_grid(self.folder)
+            copy_grid_file(self.folder / info["grid_file"], self.run_dir)
+            self.data_facts["grid_file"] = info["grid_file"]
+
+    def setup_diffusion(self) -> None:
+        self.diffusion_config = diffusion_config(self.resolution, self.config.diffusion)
+        self.diffusion = Diffusion(self.diffusion_config)
+
+    def read_checkpoint(self) -> dict | None:
+        """RUN/checkpoint.pt (None when missing), checked against this run: a checkpoint
+        of another model config, grid or pruning mode raises ValueError."""
+        path = self.checkpoint_path
+        if not path.is_file():
+            return None
+        ckpt = load_checkpoint(path)
+        if not _same_model(ckpt["model_config"], config_to_dict(self.model_config)):
+            raise ValueError(f"{path}: trained with another model config; use a new run folder")
+        if ckpt["data"]["grid_hash"] != self.data_facts["grid_hash"]:
+            raise ValueError(f"{path}: trained on another grid; use a new run folder")
+        mode = (ckpt.get("pruning") or {}).get("mode")
+        if mode != self.config.prune:
+            raise ValueError(f"{path}: trained with prune={mode!r}; "
+                             f"use the same or a new run folder")
+        return ckpt
+
+    def setup_pruning(self) -> None:
+        """config.prune: the pruning of the hierarchy for the split's sdf (streamed)."""
+        if self.config.prune is None:
+            return
+        if self.model_factory is not None:
+            raise ValueError("prune needs the TetUNet (no custom model_factory)")
+        p = make_pruning(self.model_config, self.resolution, self.config.prune,
+                         sdf=self.dataset.channel(0, max_rows=16), grid=self.grid0)
+        self.pruning = p
+        self.log(f"pruning ({p.stats['mode']}): kept {p.stats['kept_fraction']:.1%} of the "
+                 f"vertices over all levels, {len(p.index)}/{self.data_facts['num_vertices']} "
+                 f"at level 0")
+
+    def setup_model(self) -> None:
+        """The model, its initial weights (and dropout) from config.seed, on config.device
+        in train mode."""
+        torch.manual_seed(self.config.seed)
+        if self.pruning is not None:
+            model = default_model_factory(self.model_config, self.resolution, self.pruning)
+        elif self.model_factory is None:
+            model = default_model_factory(self.model_config, self.resolution, grid=self.grid0)
+        else:
+            model = self.model_factory(self.model_config, self.resolution)
+        self.device = resolve_device(self.config.device)
+        self.model = model.to(self.device).train()
+        self.num_parameters = int(sum(p.numel() for p in model.parameters()))
+
+    def setup_optimizer(self) -> None:
+        c = self.config
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=c.lr, betas=c.betas,
+                                           weight_decay=c.weight_decay)
+
+    def setup_ema(self) -> None:
+        self.ema = EMA(self.model, decay=self.config.ema_decay)
+
+    def setup_batches(self) -> None:
+        self.batches = BatchSource(self.dataset, self.config.batch_size, self.config.seed,
+                                   keep=None if self.pruning is None else self.pruning.index,
+                                   preload_max_bytes=self.config.preload_max_bytes)
+
+    def write_config(self) -> None:
+        atomic.write_json(self.run_dir / CONFIG_NAME, {
+            "train": self.config.to_dict(), "model": config_to_dict(self.model_config),
+            "diffusion": config_to_dict(self.diffusion_config), "data": self.data_facts,
+            "parameters": self.num_parameters})
+
+    # ------------------------------------------------------------------ checkpoints
+    def pruning_state(self) -> dict | None:
+        """The checkpoint's "pruning" entry (its level-0 core lets sampling rebuild it)."""
+        p = self.pruning
+        if p is None:
+            return None
+        return {"mode": self.config.prune, "core0": torch.from_numpy(p.core[0].copy()),
+                "stats": p.stats, "kept0": int(len(p.index))}
+
+    def checkpoint_state(self) -> dict:
+        """What RUN/checkpoint.pt holds (format CHECKPOINT_FORMAT)."""
+        return {
+            "format": CHECKPOINT_FORMAT, "step": self.step, "train_seconds": self.train_seconds,
+            "model": self.model.state_dict(), "ema": self.ema.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
+                    "numpy": _numpy_rng_state()},
+            "train_config": self.config.to_dict(),
+            "model_config": config_to_dict(self.model_config),
+            "diffusion_config": config_to_dict(self.diffusion_config), "data": self.data_facts,
+            "parameters": self.num_parameters, "pruning": self.pruning_state()}
+
+    def save_checkpoint(self) -> None:
+        save_checkpoint(self.checkpoint_path, self.checkpoint_state())
+
+    def load_checkpoint(self, ckpt: dict) -> None:
+        """Resume from a checkpoint dict: weights, optimiser, EMA, the three RNG states and
+        the step, so the next steps are those of the uninterrupted run."""
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.ema.load_state_dict(ckpt["ema"])
+        self.generator.set_state(ckpt["rng"]["generator"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        _set_numpy_rng_state(ckpt["rng"]["numpy"])
+        self.step = int(ckpt["step"])
+        self.train_seconds = float(ckpt.get("train_seconds", 0.0))
+        self.resumed_from = self.step
+        self.log(f"resumed {self.run_dir} at step {self.step}")
+
+    # ------------------------------------------------------------------ the loop
+    def train_step(self) -> StepRow:
+        """One optimiser step: the batch of `step`, the v-prediction loss (under the
+        config.amp autocast), backward, gradient clipping, AdamW at lr_at(step), the EMA."""
+        t0 = time.perf_counter()
+        c = self.config
+        lr = c.lr_at(self.step)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        x0 = self.batches.batch(self.step).to(self.device, non_blocking=True)
+        amp_dtype = AMP_DTYPES[c.amp]
+        with torch.autocast(self.device.type, dtype=amp_dtype or torch.bfloat16,
+                            enabled=amp_dtype is not None):
+            loss = self.diffusion.loss(self.model, x0, generator=self.generator).float()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
+        self.optimizer.step()
+        self.ema.update()
+        self.step += 1
+        self.train_seconds += time.perf_counter() - t0
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise FloatingPointError(f"loss is {value} at step {self.step} ({self.run_dir})")
+        return StepRow(self.step, value, float(gnorm), lr, self.train_seconds)
+
+    def train(self) -> dict:
+        """Set up (unless done), run the steps left, return the summary (also RUN/summary.json).
+
+        Rows are flushed every `log_every` steps and before each checkpoint (every
+        `checkpoint_every` steps); the last step and the time limit (config.max_seconds of
+        this call) do both."""
+        if not self._set_up:
+            self.setup()
+        c = self.config
+        self.start_step, self._t_call, self.stopped_early = self.step, time.perf_counter(), False
+        self._call("on_start")
+        while self.step < c.steps:
+            self._rows.append(self.train_step())
+            timed_out = (c.max_seconds is not None
+                         and time.perf_counter() - self._t_call >= c.max_seconds)
+            last = self.step == c.steps
+            if self.step % c.log_every == 0 or last or timed_out:
+                recent = float(np.mean([r.loss for r in self._rows]))
+                self._flush()
+                self._call("on_log", recent)
+                self.log(f"step {self.step}/{c.steps} loss {recent:.4f}")
+            if self.step % c.checkpoint_every == 0 or last or timed_out:
+                self._flush()
+                self.save_checkpoint()
+                self._call("on_checkpoint")
+            if timed_out:
+                self.stopped_early = self.step < c.steps
+                break
+        if self.resumed_from is None and self.step == 0:
+            self.save_checkpoint()               # steps=0: still leave a loadable run
+        summary = self.summary()
+        atomic.write_json(self.run_dir / SUMMARY_NAME, summary)
+        self._call("on_end", summary)
+        return summary
+
+    def _flush(self) -> None:
+        if self._rows:
+            rows, self._rows = self._rows, []
+            self._call("on_rows", rows)
+
+    def _call(self, hook: str, *args) -> None:
+        for cb in self.callbacks:
+            getattr(cb, hook)(self, *args)
+
+    def summary(self) -> dict:
+        """The run's summary (RUN/summary.json): steps, times, final loss (mean of the last
+        100 logged steps), files, data, pruning, device."""
+        c, run_dir = self.config, self.run_dir
+        done = self.step - self.start_step
+        losses = read_loss_log(run_dir / LOSS_CSV_NAME)["loss"]
+        tail = losses[-min(100, len(losses)):] if len(losses) else []
+        elapsed = time.perf_counter() - self._t_call
+        return {
+            "run_dir": str(run_dir), "checkpoint": str(self.checkpoint_path),
+            "loss_csv": str(run_dir / LOSS_CSV_NAME), "loss_png": str(run_dir / LOSS_PNG_NAME),
+            "step": self.step, "steps": c.steps, "start_step": self.start_step,
+            "steps_done": done, "resumed_from": self.resumed_from,
+            "stopped_early": self.stopped_early, "seconds": elapsed,
+            "train_seconds": self.train_seconds,
+            "steps_per_second": done / max(elapsed, 1e-9) if done else None,
+            "final_loss": float(np.mean(tail)) if len(tail) else None,
+            "parameters": self.num_parameters, "dataset": self.data_facts["folder"],
+            "split": self.dataset.split, "shapes": len(self.dataset),
+            "resolution": self.resolution,
+            "pruning": None if self.pruning is None else {"mode": c.prune, **self.pruning.stats},
+            "device": str(self.device),
+            "peak_device_memory_mb": (torch.cuda.max_memory_allocated(self.device) / 2**20
+                                      if self.device.type == "cuda" else None),
+        }
+
+
 def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | None = None,
           model_config=None, *, model_factory: Callable | None = None,
           progress: Callable[[dict], None] | None = None,
-          log: Callable[[str], None] | None = None) -> dict:
+          log: Callable[[str], None] | None = None,
+          callbacks: Sequence[TrainerCallback] = ()) -> dict:
     """Train (or resume) a run; returns the summary (also written to RUN/summary.json).
 
     dataset_root: a build output OUT (consolidated first when OUT/consolidated is missing)
@@ -348,172 +713,10 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
     model_config: ModelConfig (default `ModelConfig.toy()`). model_factory(model_config,
     resolution) -> nn.Module with forward(x (B, N, 7), logsnr (B,)) -> (B, N, 7); default
     `default_model_factory` (TetUNet). progress(event dict) is called every `log_every`
-    steps, at every checkpoint and at the end. A run folder holding a checkpoint of a
-    different model config or dataset raises ValueError (use a new folder).
+    steps, at every checkpoint and at the end (`ProgressEvents`); callbacks: more
+    `TrainerCallback`s. A run folder holding a checkpoint of a different model config or
+    dataset raises ValueError (use a new folder).
     """
-    from diffusion.process import EMA, Diffusion
-
-    config = config or TrainConfig.toy()
-    if model_config is None:
-        from diffusion.config import ModelConfig
-
-        model_config = ModelConfig.toy()
-    factory = model_factory or default_model_factory
-    log = log or (lambda _m: None)
-    emit = progress or (lambda _e: None)
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if config.threads:
-        torch.set_num_threads(config.threads)
-
-    ds, folder = load_training_set(dataset_root, config.split)
-    info = ds.info
-    resolution = int(info["resolution"])
-    data_facts = {"folder": str(folder.resolve()), "split": ds.split, "keys": list(ds.keys),
-                  "resolution": resolution, "grid_hash": info["grid_hash"],
-                  "num_vertices": int(info["num_vertices"]),
-                  "deform_bound": float(info["deform_bound"]), "channels": info["channels"]}
-    grid0 = None                 # level 0: the data's grid file, when not the generated grid
-    if info.get("grid_file"):
-        from pipeline.dataset import dataset_grid
-        from pipeline.grid import copy_grid_file
-
-        grid0 = dataset_grid(folder)
-        copy_grid_file(folder / info["grid_file"], run_dir)   # sampling needs no dataset
-        data_facts["grid_file"] = info["grid_file"]
-    mcfg = config_to_dict(model_config)
-    diff_cfg = diffusion_config(resolution, config.diffusion)
-    diffusion = Diffusion(diff_cfg)
-
-    ckpt_path = run_dir / CHECKPOINT_NAME
-    ckpt = load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
-    if ckpt is not None:
-        if not _same_model(ckpt["model_config"], mcfg):
-            raise ValueError(f"{ckpt_path}: trained with another model config; use a new run folder")
-        if ckpt["data"]["grid_hash"] != data_facts["grid_hash"]:
-            raise ValueError(f"{ckpt_path}: trained on another grid; use a new run folder")
-        if (ckpt.get("pruning") or {}).get("mode") != config.prune:
-            raise ValueError(f"{ckpt_path}: trained with prune={(ckpt.get('pruning') or {}).get('mode')!r}; "
-                             f"use the same or a new run folder")
-
-    pruning = None
-    if config.prune is not None:
-        if model_factory is not None:
-            raise ValueError("prune needs the TetUNet (no custom model_factory)")
-        pruning = make_pruning(model_config, resolution, config.prune,
-                               sdf=ds.channel(0, max_rows=16), grid=grid0)   # streamed
-        log(f"pruning ({pruning.stats['mode']}): kept {pruning.stats['kept_fraction']:.1%} of "
-            f"the vertices over all levels, {len(pruning.index)}/{data_facts['num_vertices']} at level 0")
-    torch.manual_seed(config.seed)       # initial weights (and dropout) from the seed
-    if pruning is not None:
-        model = default_model_factory(model_config, resolution, pruning)
-    elif model_factory is None:
-        model = default_model_factory(model_config, resolution, grid=grid0)
-    else:
-        model = factory(model_config, resolution)
-    device = resolve_device(config.device)
-    model.to(device).train()
-    n_params = int(sum(p.numel() for p in model.parameters()))
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, betas=config.betas,
-                            weight_decay=config.weight_decay)
-    ema = EMA(model, decay=config.ema_decay)
-    gen = torch.Generator().manual_seed(config.seed)
-    step, train_seconds, resumed_from = 0, 0.0, None
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        ema.load_state_dict(ckpt["ema"])
-        gen.set_state(ckpt["rng"]["generator"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        _set_numpy_rng_state(ckpt["rng"]["numpy"])
-        step, train_seconds = int(ckpt["step"]), float(ckpt.get("train_seconds", 0.0))
-        resumed_from = step
-        log(f"resumed {run_dir} at step {step}")
-    _truncate_loss_log(run_dir / LOSS_CSV_NAME, step)
-    atomic.write_json(run_dir / CONFIG_NAME, {"train": config.to_dict(), "model": mcfg,
-                                              "diffusion": config_to_dict(diff_cfg),
-                                              "data": data_facts, "parameters": n_params})
-    batches = BatchSource(ds, config.batch_size, config.seed,
-                          keep=None if pruning is None else pruning.index,
-                          preload_max_bytes=config.preload_max_bytes)
-    prune_state = None if pruning is None else {
-        "mode": config.prune, "core0": torch.from_numpy(pruning.core[0].copy()),
-        "stats": pruning.stats, "kept0": int(len(pruning.index))}
-
-    def checkpoint() -> None:
-        save_checkpoint(ckpt_path, {
-            "format": CHECKPOINT_FORMAT, "step": step, "train_seconds": train_seconds,
-            "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "generator": gen.get_state(),
-                    "numpy": _numpy_rng_state()},
-            "train_config": config.to_dict(), "model_config": mcfg,
-            "diffusion_config": config_to_dict(diff_cfg), "data": data_facts,
-            "parameters": n_params, "pruning": prune_state})
-        write_loss_png(run_dir)
-
-    amp_dtype = AMP_DTYPES[config.amp]
-    start_step, t_call = step, time.perf_counter()
-    rows: list[tuple] = []
-    stopped_early = False
-    emit({"event": "start", "step": step, "steps": config.steps, "parameters": n_params})
-    while step < config.steps:
-        t0 = time.perf_counter()
-        lr = config.lr_at(step)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        x0 = batches.batch(step).to(device, non_blocking=True)
-        with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
-            loss = diffusion.loss(model, x0, generator=gen).float()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-        opt.step()
-        ema.update()
-        step += 1
-        train_seconds += time.perf_counter() - t0
-        value = float(loss.detach())
-        if not math.isfinite(value):
-            raise FloatingPointError(f"loss is {value} at step {step} ({run_dir})")
-        rows.append((step, value, float(gnorm), lr, train_seconds))
-        timed_out = (config.max_seconds is not None
-                     and time.perf_counter() - t_call >= config.max_seconds)
-        if step % config.log_every == 0 or step == config.steps or timed_out:
-            _append_rows(run_dir / LOSS_CSV_NAME, rows)
-            recent = float(np.mean([r[1] for r in rows]))
-            rows.clear()
-            emit({"event": "progress", "step": step, "steps": config.steps, "loss": recent,
-                  "seconds": train_seconds})
-            log(f"step {step}/{config.steps} loss {recent:.4f}")
-        if step % config.checkpoint_every == 0 or step == config.steps or timed_out:
-            _append_rows(run_dir / LOSS_CSV_NAME, rows)
-            rows.clear()
-            checkpoint()
-            emit({"event": "checkpoint", "step": step, "steps": config.steps})
-        if timed_out:
-            stopped_early = step < config.steps
-            break
-    if ckpt is None and step == 0:
-        checkpoint()                         # steps=0: still leave a loadable run
-    elif start_step == step:
-        write_loss_png(run_dir)
-    done = step - start_step
-    loss_log = read_loss_log(run_dir / LOSS_CSV_NAME)
-    tail = loss_log["loss"][-max(1, min(100, len(loss_log["loss"]))):] if len(loss_log["loss"]) else []
-    summary = {
-        "run_dir": str(run_dir), "checkpoint": str(ckpt_path),
-        "loss_csv": str(run_dir / LOSS_CSV_NAME), "loss_png": str(run_dir / LOSS_PNG_NAME),
-        "step": step, "steps": config.steps, "start_step": start_step, "steps_done": done,
-        "resumed_from": resumed_from, "stopped_early": stopped_early,
-        "seconds": time.perf_counter() - t_call, "train_seconds": train_seconds,
-        "steps_per_second": done / max(time.perf_counter() - t_call, 1e-9) if done else None,
-        "final_loss": float(np.mean(tail)) if len(tail) else None,
-        "parameters": n_params, "dataset": data_facts["folder"], "split": ds.split,
-        "shapes": len(ds), "resolution": resolution,
-        "pruning": None if pruning is None else {"mode": config.prune, **pruning.stats},
-        "device": str(device),
-        "peak_device_memory_mb": (torch.cuda.max_memory_allocated(device) / 2**20
-                                  if device.type == "cuda" else None),
-    }
-    atomic.write_json(run_dir / SUMMARY_NAME, summary)
-    emit({"event": "end", **summary})
-    return summary
+    extra = [*callbacks, *([ProgressEvents(progress)] if progress is not None else [])]
+    return Trainer(dataset_root, run_dir, config, model_config, model_factory=model_factory,
+                   callbacks=extra, log=log).train()

@@ -1,4 +1,5 @@
-"""The `train` Prefect flow: diffusion.train.train with progress and loss artifacts.
+"""The `train` Prefect flow: diffusion.train.train with progress and loss artifacts
+(the `TrainArtifacts` callback of the Trainer).
 
 `tetrapipe train DATASET RUN [--preset toy] [--steps N] [--batch B]` runs it. DATASET is a
 build output (consolidated first when it is not yet) or a consolidated folder; RUN the run
@@ -13,10 +14,25 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from prefect import flow, get_run_logger
-from prefect.artifacts import (create_markdown_artifact, create_progress_artifact,
-                               create_table_artifact, update_progress_artifact)
+from prefect.artifacts import (
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
 
+from diffusion.train import (
+    LOSS_CSV_NAME,
+    Trainer,
+    TrainerCallback,
+    dataset_folder,
+    load_training_set,
+    moving_average,
+    read_loss_log,
+)
+from diffusion.train import train as _train
 from flows.artifacts import safe_artifact
 from flows.presets import TRAIN_PRESETS, train_configs
 
@@ -37,10 +53,6 @@ def configs(preset: str = "toy", steps: int | None = None, batch: int | None = N
 
 def loss_table(run_dir: str | Path, rows: int = LOSS_TABLE_ROWS) -> list[dict]:
     """The loss log thinned to at most `rows` evenly spaced rows (the last one included)."""
-    import numpy as np
-
-    from diffusion.train import LOSS_CSV_NAME, moving_average, read_loss_log
-
     log = read_loss_log(Path(run_dir) / LOSS_CSV_NAME)
     n = len(log["step"])
     if n == 0:
@@ -65,37 +77,45 @@ def summary_markdown(s: dict) -> str:
         f"- files: `{s['checkpoint']}`, `{s['loss_csv']}`, `{s['loss_png']}`", ""])
 
 
+class TrainArtifacts(TrainerCallback):
+    """The flow's view of a run: the "train-progress" artifact (at the start and every log
+    interval) with a log line each time, then "train-loss" and "train-summary" at the end."""
+
+    def __init__(self, run: str, logger):
+        self.run, self.logger = run, logger
+        self.progress = safe_artifact(create_progress_artifact, progress=0.0, key="train-progress",
+                                      description=f"training steps of {run}")
+
+    def _update(self, step: int, steps: int) -> None:
+        if self.progress is not None:
+            safe_artifact(update_progress_artifact, self.progress,
+                          progress=100.0 * step / max(steps, 1))
+
+    def on_start(self, trainer: Trainer) -> None:
+        self._update(trainer.step, trainer.config.steps)
+        self.logger.info(f"{self.run}: {trainer.num_parameters:,} parameters, from step "
+                         f"{trainer.step} to {trainer.config.steps}")
+
+    def on_log(self, trainer: Trainer, loss: float) -> None:
+        self._update(trainer.step, trainer.config.steps)
+        self.logger.info(f"step {trainer.step}/{trainer.config.steps} loss {loss:.5f} "
+                         f"({trainer.train_seconds:.0f} s)")
+
+    def on_end(self, trainer: Trainer, summary: dict) -> None:
+        self._update(summary["step"], summary["steps"])
+        safe_artifact(create_table_artifact, table=loss_table(self.run), key="train-loss",
+                      description=f"loss log of {self.run} (thinned)")
+        safe_artifact(create_markdown_artifact, summary_markdown(summary), key="train-summary",
+                      description=f"training summary of {self.run}")
+
+
 @flow(name=FLOW_NAME, log_prints=True)
 def train(dataset: str, run: str, preset: str = "toy", steps: int | None = None,
           batch: int | None = None, max_seconds: float | None = None,
           seed: int | None = None, device: str | None = None, amp: str | None = None) -> dict:
     """Train (or resume) the model of `preset` on `dataset` into `run`; returns the summary
     of diffusion.train.train."""
-    from diffusion.train import dataset_folder, load_training_set, train as _train
-
-    log = get_run_logger()
     ds, _ = load_training_set(dataset_folder(dataset))
     cfg, mcfg = configs(preset, steps, batch, max_seconds, seed, int(ds.info["resolution"]),
                         device, amp)
-    art = safe_artifact(create_progress_artifact, progress=0.0, key="train-progress",
-                description=f"training steps of {run}")
-
-    def on_event(ev: dict) -> None:
-        if ev["event"] in ("progress", "start") and art is not None:
-            safe_artifact(update_progress_artifact, art,
-                  progress=100.0 * ev["step"] / max(ev["steps"], 1))
-        if ev["event"] == "start":
-            log.info(f"{run}: {ev['parameters']:,} parameters, from step {ev['step']} "
-                     f"to {ev['steps']}")
-        elif ev["event"] == "progress":
-            log.info(f"step {ev['step']}/{ev['steps']} loss {ev['loss']:.5f} "
-                     f"({ev['seconds']:.0f} s)")
-
-    summary = _train(dataset, run, cfg, mcfg, progress=on_event)
-    if art is not None:
-        safe_artifact(update_progress_artifact, art, progress=100.0 * summary["step"] / max(summary["steps"], 1))
-    safe_artifact(create_table_artifact, table=loss_table(run), key="train-loss",
-          description=f"loss log of {run} (thinned)")
-    safe_artifact(create_markdown_artifact, summary_markdown(summary), key="train-summary",
-          description=f"training summary of {run}")
-    return summary
+    return _train(dataset, run, cfg, mcfg, callbacks=[TrainArtifacts(run, get_run_logger())])

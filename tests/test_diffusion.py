@@ -11,9 +11,15 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from torch.optim.swa_utils import AveragedModel
 
 from diffusion.process import (
-    EMA, Diffusion, DiffusionConfig, alpha_sigma, logsnr_schedule, loss_weight,
+    EMA,
+    Diffusion,
+    DiffusionConfig,
+    alpha_sigma,
+    logsnr_schedule,
+    loss_weight,
 )
 
 
@@ -378,3 +384,43 @@ def test_ema_matches_closed_form_and_round_trips():
 
 def test_ema_default_decay():
     assert EMA(nn.Linear(2, 2)).decay == 0.995
+
+
+def test_ema_is_torchs_averaged_model_with_the_hand_written_numerics():
+    """The library EMA equals, bit for bit, the hand-written one it replaced (shadow from the
+    start weights, then shadow.lerp_(param, 1 - d) per update; buffers copied, integer ones
+    too), and a checkpoint "ema" entry in that EMA's format loads and copies out."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(4, 8), nn.BatchNorm1d(8), nn.Linear(8, 2))
+    d = 0.97
+    ema = EMA(model, decay=d)
+    assert isinstance(ema.averaged, AveragedModel) and ema.num_updates == 0
+    ref = {k: p.detach().clone() for k, p in model.named_parameters()}
+    for _ in range(6):
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(torch.randn_like(p))
+            model(torch.randn(5, 4))           # train mode: moves the BatchNorm statistics
+        ema.update()
+        for k, p in model.named_parameters():
+            ref[k].lerp_(p.detach(), 1.0 - d)
+    assert ema.num_updates == 6
+    for k, p in model.named_parameters():
+        assert torch.equal(ema.shadow[k], ref[k]) and not torch.equal(ref[k], p.detach()), k
+    for k, b in model.named_buffers():
+        assert torch.equal(ema.buffers[k], b), k
+    assert int(ema.buffers["1.num_batches_tracked"]) == 6
+
+    old = {"decay": d, "num_updates": 6, "shadow": {k: v.clone() for k, v in ref.items()},
+           "buffers": {k: b.clone() for k, b in model.named_buffers()}}
+    assert ema.state_dict().keys() == old.keys()
+    plain = nn.Sequential(nn.Linear(4, 8), nn.BatchNorm1d(8), nn.Linear(8, 2))
+    loaded = EMA(plain, decay=0.5)
+    loaded.load_state_dict(old)
+    assert loaded.decay == d and loaded.num_updates == 6
+    loaded.copy_to(plain)
+    for k, p in plain.named_parameters():
+        assert torch.equal(p.detach(), ref[k]), k
+    # the averaged copy holds no graph and the tracked model's weights stay its own
+    assert not any(p.requires_grad for p in ema.module.parameters())
+    assert all(p.requires_grad for p in model.parameters())

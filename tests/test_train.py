@@ -16,12 +16,15 @@ import torch
 from PIL import Image
 from torch import nn
 
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.grid import make_grid
+from diffusion import sample as sm
 from diffusion import train as tr
 from diffusion.config import ModelConfig, TrainConfig
+from diffusion.process import Diffusion, DiffusionConfig
 from flows.presets import train_configs
+from pipeline import manifest as mf
+from pipeline import store
+from pipeline.dataset import TetDataset
+from pipeline.grid import make_grid
 
 R = 8
 
@@ -174,10 +177,68 @@ def test_progress_events(dataset, tmp_path):
     assert ("checkpoint", 3) in kinds and ("checkpoint", 4) in kinds
 
 
+class Recorder(tr.TrainerCallback):
+    """Every hook call as (hook, step, payload)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def on_start(self, trainer):
+        self.calls.append(("start", trainer.step, None))
+
+    def on_rows(self, trainer, rows):
+        self.calls.append(("rows", trainer.step, [r.step for r in rows]))
+        self.rows = getattr(self, "rows", []) + list(rows)
+
+    def on_log(self, trainer, loss):
+        self.calls.append(("log", trainer.step, loss))
+
+    def on_checkpoint(self, trainer):
+        assert tr.load_checkpoint(trainer.checkpoint_path)["step"] == trainer.step
+        self.calls.append(("checkpoint", trainer.step, None))
+
+    def on_end(self, trainer, summary):
+        assert json.loads((trainer.run_dir / tr.SUMMARY_NAME).read_text())["step"] == summary["step"]
+        self.calls.append(("end", trainer.step, None))
+
+
+def test_callbacks_see_each_row_once_in_loop_order(dataset, tmp_path):
+    rec = Recorder()
+    s = tr.train(dataset, tmp_path / "r", cfg(steps=7, log_every=3, checkpoint_every=5),
+                 TinyConfig(), model_factory=tiny_factory, callbacks=[rec])
+    hooks = [(h, st, p) for h, st, p in rec.calls if h != "log"]
+    assert hooks == [("start", 0, None), ("rows", 3, [1, 2, 3]), ("rows", 5, [4, 5]),
+                     ("checkpoint", 5, None), ("rows", 6, [6]), ("rows", 7, [7]),
+                     ("checkpoint", 7, None), ("end", 7, None)]
+    logs = [(st, p) for h, st, p in rec.calls if h == "log"]
+    assert [st for st, _ in logs] == [3, 6, 7]
+    # the loss log holds exactly the rows the callbacks saw; a log's loss is the mean of the
+    # rows flushed since the previous flush (a checkpoint flushes too: step 6 is alone)
+    log = tr.read_loss_log(tmp_path / "r" / tr.LOSS_CSV_NAME)
+    np.testing.assert_array_equal(log["loss"], [r.loss for r in rec.rows])
+    assert logs[0][1] == pytest.approx(log["loss"][:3].mean())
+    assert logs[1][1] == pytest.approx(log["loss"][5])
+    assert s["steps_done"] == 7
+
+
+def test_trainer_steps_alone_are_the_loops_steps(dataset, tmp_path):
+    """What the benches time: `setup()` then `train_step()` gives the loop's rows."""
+    t = tr.Trainer(dataset, tmp_path / "a", cfg(steps=4), TinyConfig(),
+                   model_factory=tiny_factory).setup()
+    rows = [t.train_step() for _ in range(4)]
+    assert [r.step for r in rows] == [1, 2, 3, 4] and t.step == 4
+    assert set(t.timings) >= {"data", "pruning", "model", "ema", "batches"}
+    run(dataset, tmp_path / "b", steps=4)
+    log = tr.read_loss_log(tmp_path / "b" / tr.LOSS_CSV_NAME)
+    np.testing.assert_array_equal(log["loss"], [r.loss for r in rows])
+    np.testing.assert_array_equal(log["grad_norm"], [r.grad_norm for r in rows])
+    ck = tr.load_checkpoint(tmp_path / "b" / tr.CHECKPOINT_NAME)
+    for k, v in t.model.state_dict().items():
+        assert torch.equal(ck["model"][k], v), k
+
+
 def _fixed_loss(model, x0):
     """Diffusion loss at pinned times and noise (the training loss is too noisy to compare)."""
-    from diffusion.process import Diffusion, DiffusionConfig
-
     d = Diffusion(DiffusionConfig.for_resolution(R))
     g = torch.Generator().manual_seed(0)
     ts = torch.linspace(0.05, 0.95, 8)
@@ -204,8 +265,6 @@ def test_loss_falls_when_memorising(dataset, tmp_path):
 
 
 def test_batches_cover_each_epoch_once(dataset):
-    from pipeline.dataset import TetDataset
-
     ds = TetDataset(dataset / "consolidated" if (dataset / "consolidated").exists()
                     else tr.dataset_folder(dataset), "train")
     src = tr.BatchSource(ds, batch_size=2, seed=5)
@@ -271,8 +330,6 @@ def test_training_presets_scale_the_model_to_the_data_resolution():
 
 
 def test_tetunet_trains_pruned_and_samples_on_the_full_grid(tmp_path):
-    from diffusion import sample as sm
-
     out = write_dataset(tmp_path / "out", shapes=2, resolution=16)
     mcfg = ModelConfig.toy().at_resolution(16)
     s = tr.train(out, tmp_path / "run", cfg(steps=2, batch_size=2, prune=1), mcfg)

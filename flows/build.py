@@ -1,11 +1,17 @@
 """The `build-dataset` Prefect flow: a folder of meshes -> a validated dataset of fitted grids.
 
 discover -> one `fit-shape` task per shape (ingest -> target views -> fit -> validate ->
-write, in flows.tasks.process_shape) -> manifest -> report. The output folder is the source
-of truth (pipeline.manifest): done shapes are skipped without a fit (a done record with older
-metrics is re-scored from its mesh.ply in a worker, fitting.rescore: still "skipped", counted
-in the summary's "rescored"), interrupted fits resume from their checkpoint, failures are
-recorded per shape and never stop the batch.
+write, in flows.shape_job.process_shape) -> manifest -> report. The output folder is the
+source of truth (pipeline.manifest): done shapes are skipped without a fit (a done record with
+older metrics is re-scored from its mesh.ply in a worker, fitting.rescore: still "skipped",
+counted in the summary's "rescored"), interrupted fits resume from their checkpoint, failures
+are recorded per shape and never stop the batch.
+
+This module holds the flow and its tasks only: the parameters are checked by
+flows.build_config.BuildConfig, the per-shape work is flows.shape_job, the markdown and table
+artifacts are flows.build_summary, the command-line driver (progress bar, SIGTERM, exit
+status) is flows.build_cli. The tasks carry their retries in their decorators; the flow
+orchestrates.
 
 Runners (`runner`):
 - "process" (default): the tasks run in a ThreadPoolTaskRunner of `workers` threads, each
@@ -27,9 +33,7 @@ import importlib
 import os
 import queue
 import shutil
-import signal
 import socket
-import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -38,34 +42,55 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from prefect import Flow, get_run_logger, task
-from prefect.artifacts import (create_link_artifact, create_markdown_artifact,
-                               create_progress_artifact, create_table_artifact,
-                               update_progress_artifact)
+from prefect.artifacts import (
+    create_link_artifact,
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
+from prefect.client.orchestration import get_client
+from prefect.context import FlowRunContext
+from prefect.runtime import flow_run
+from prefect.states import Completed, Failed
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
+from prefect_dask import DaskTaskRunner
 
 from flows.artifacts import safe_artifact
-from flows.presets import FIT_PRESETS
-from flows.tasks import grid_for, make_config, needs_rescore_at, process_shape, skip_if_done
-from pipeline import atomic, manifest as mf
-from pipeline.grid import BOUNDARIES, copy_grid_file, grid_meta, resolve_grid
-from pipeline.lock import BuildLock, BuildLocked
+from flows.build_config import (  # noqa: F401  (re-exported: the names tests and callers use)
+    DASK_ALLOW_ENV,
+    PRESETS,
+    RUNNERS,
+    TASK_TIMEOUTS,
+    BuildArgumentError,
+    BuildConfig,
+    check_dask_address,
+    check_max_failed,
+    check_out_path,
+    check_out_writable,
+    check_shapes_per_task,
+    dask_allow_list,
+    default_task_timeout,
+    grid_for,
+    make_config,
+)
+from flows.build_summary import METRICS_TABLE_ROWS, metrics_table, summary_markdown
+from flows.report import write_report
+from flows.shape_job import ShapeJob, needs_rescore_at, process_shape, skip_if_done
+from flows.worker_init import WORKER_INITIALIZERS
+from pipeline import atomic
+from pipeline import manifest as mf
+from pipeline.grid import copy_grid_file, grid_meta
+from pipeline.lock import BuildLock, BuildLocked  # noqa: F401  (re-exported)
+from pipeline.shapenet import discover
+from pipeline.surface_metrics import METRICS_VERSION
 from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 FLOW_NAME = "build-dataset"
-RUNNERS = ("thread", "process", "dask")
-PRESETS = tuple(FIT_PRESETS)
 TRANSIENT = (WorkerDied, OSError, TimeoutError, MemoryError)
 #: retried at most once, then recorded as a deterministic failure (reason timeout / too_large)
 RETRY_ONCE = (TimeoutError, MemoryError)
-#: comma-separated host:port list of the Dask schedulers a build may use (the deployment's
-#: environment sets it); a deployment run refuses any other `dask_address`
-DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"
-#: default wall-clock limit of one shape task per preset, s (generous: about 10x the measured
-#: time per shape on one CPU core: smoke seconds, toy about a minute, fast 81-360 s, paper
-#: 6.8 h), scaled by (R / the preset's R)^3 for a larger --resolution
-TASK_TIMEOUTS = {"oracle": 600.0, "smoke": 900.0, "toy": 3600.0, "fast": 3 * 3600.0,
-                 "paper": 72 * 3600.0}
 #: exit status of a build stopped by SIGTERM (128 + 15)
 EXIT_TERMINATED = 143
 #: exit status of a build that ended Partial: some shapes failed, at most max_failed of them
@@ -78,38 +103,24 @@ EXIT_FAILED = 4
 PARTIAL_STATE = "Partial"
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
-WORKER_PRELOAD = ("flows.tasks", "fitting.fit", "fitting.record")
+WORKER_PRELOAD = ("flows.shape_job", "fitting.fit", "fitting.record")
 
-__all__ = ["build_dataset", "BuildArgumentError", "BuildLocked", "validate_build_args",
-           "progress_listener", "FLOW_NAME", "RUNNERS"]
+__all__ = ["build_dataset", "BuildArgumentError", "BuildConfig", "BuildLocked",
+           "BuildInterrupted", "progress_listener", "FLOW_NAME", "RUNNERS"]
 
 
-class BuildArgumentError(ValueError):
-    """Bad build parameters (the CLI exits 2)."""
+def __getattr__(name: str):
+    # flows.demo (and its test) still take run_build_cli from here; flows.build_cli imports
+    # this module, so the name is resolved on first use instead of at import (a cycle)
+    if name == "run_build_cli":
+        from flows.build_cli import run_build_cli
+
+        return run_build_cli
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class BuildInterrupted(BaseException):
     """The build was stopped by SIGTERM (the CLI exits EXIT_TERMINATED)."""
-
-
-def check_max_failed(max_failed) -> float:
-    """max_failed as a float fraction in [0, 1] (BuildArgumentError otherwise)."""
-    try:
-        v = float(max_failed)
-    except (TypeError, ValueError):
-        v = float("nan")
-    if isinstance(max_failed, bool) or not 0.0 <= v <= 1.0:
-        raise BuildArgumentError(f"max_failed must be a fraction in [0, 1] of the shapes, "
-                                 f"got {max_failed!r}")
-    return v
-
-
-def check_shapes_per_task(k) -> int:
-    """shapes_per_task as an int >= 1 (BuildArgumentError otherwise)."""
-    if isinstance(k, bool) or not isinstance(k, (int, str)) or not str(k).strip().isdigit() \
-            or int(k) < 1:
-        raise BuildArgumentError(f"shapes_per_task must be an integer >= 1, got {k!r}")
-    return int(k)
 
 
 def build_verdict(done: int, failed: int, counted: int, max_failed: float) -> tuple[str, int, str]:
@@ -135,8 +146,6 @@ def build_verdict(done: int, failed: int, counted: int, max_failed: float) -> tu
 def _final_state(summary: dict):
     """The flow run's final state for a summary: Completed, Completed named Partial, or
     Failed, each with the summary as its data (the result) and a one-line message."""
-    from prefect.states import Completed, Failed
-
     msg = summary["state_message"]
     if summary["state"] == "Failed":
         return Failed(message=msg, data=summary)
@@ -166,185 +175,8 @@ def _deployment_run() -> bool:
     as for prefect.runtime.deployment)."""
     if os.environ.get("PREFECT__RUNTIME__DEPLOYMENT__ID"):
         return True
-    from prefect.context import FlowRunContext
-
     ctx = FlowRunContext.get()
     return bool(ctx is not None and ctx.flow_run is not None and ctx.flow_run.deployment_id)
-
-
-def default_task_timeout(preset: str, resolution: int | None = None) -> float:
-    """The default wall-clock limit (s) of one shape task of a build (TASK_TIMEOUTS)."""
-    base = TASK_TIMEOUTS.get(preset, max(TASK_TIMEOUTS.values()))
-    if resolution:
-        own = make_config(preset).resolution
-        base *= max(1.0, (int(resolution) / own) ** 3)
-    return float(base)
-
-
-def _dask_key(addr: str) -> tuple[str, str, int] | None:
-    """(scheme, host, port) of a scheduler address: tcp://h:p, tls://h:p or h:p (port
-    8786 by default), None when unparseable."""
-    from urllib.parse import urlsplit
-
-    addr = addr.strip()
-    if not addr:
-        return None
-    if "://" not in addr:
-        addr = "tcp://" + addr
-    try:
-        u = urlsplit(addr)
-        port = u.port or 8786
-    except ValueError:
-        return None
-    if not u.hostname or u.path not in ("", "/"):
-        return None
-    return u.scheme.lower(), u.hostname.lower(), port
-
-
-def dask_allow_list(value: str | None = None) -> list[str]:
-    """The allowed scheduler addresses: value, else env TETRAPIPE_DASK_ALLOW."""
-    value = os.environ.get(DASK_ALLOW_ENV, "") if value is None else value
-    return [a.strip() for a in value.split(",") if a.strip()]
-
-
-def check_dask_address(address: str | None, deployed: bool = False,
-                       allow: str | None = None) -> None:
-    """Refuse (BuildArgumentError) a Dask scheduler address that is not on the allow-list
-    (`allow`, else env TETRAPIPE_DASK_ALLOW): a Dask scheduler runs whatever pickled code it
-    is sent, so a parameter must not point a build at an arbitrary one. Without an
-    allow-list, a deployment run (deployed=True) takes no address at all (a local cluster
-    only); a build started from the command line takes the address its user gives."""
-    if not address:
-        return
-    allowed = dask_allow_list(allow)
-    key = _dask_key(address)
-    if key is None:
-        raise BuildArgumentError(f"dask_address {address!r} is not a scheduler address "
-                                 "(tcp://HOST:PORT)")
-    if not allowed:
-        if deployed:
-            raise BuildArgumentError(
-                f"dask_address {address!r} refused: the deployment allows no Dask scheduler "
-                f"(set {DASK_ALLOW_ENV}=host:port on its workers)")
-        return
-    if key not in {_dask_key(a) for a in allowed}:
-        raise BuildArgumentError(f"dask_address {address!r} is not on the allow-list "
-                                 f"{DASK_ALLOW_ENV}={','.join(allowed)}")
-
-
-def _is_within(path: Path, root: Path) -> bool:
-    return path == root or root in path.parents
-
-
-def check_out_path(source, out, nested_builds: bool = True) -> None:
-    """Refuse (BuildArgumentError) an OUT that overlaps SOURCE or another build's output,
-    after resolving real paths: OUT inside SOURCE (discovery would pick up the build's own
-    mesh.ply files), OUT containing SOURCE, and (nested_builds: checks the filesystem) OUT
-    inside or around another build's output folder (the sweep of leftover temp files at
-    the start of a build would delete the other build's in-flight ones)."""
-    src, o = Path(source).expanduser().resolve(), Path(out).expanduser().resolve()
-    if o == src:
-        raise BuildArgumentError("out must differ from source")
-    if _is_within(o, src):
-        raise BuildArgumentError(f"out {out} is inside source {source} (real path {o}): "
-                                 "discovery would read the build's own records as shapes")
-    if _is_within(src, o):
-        raise BuildArgumentError(f"out {out} contains source {source} (real path {src}): "
-                                 "pick an output folder outside the source tree")
-    if not nested_builds:
-        return
-    from pipeline.lock import LOCK_NAME, read_lock
-
-    def is_build(folder: Path, files=None) -> bool:
-        # build.json, or a build lock in its JSON form (a bare ".lock" is anybody's)
-        has = (lambda n: n in files) if files is not None else (lambda n: (folder / n).is_file())
-        return has(mf.BUILD_INFO_NAME) or (has(LOCK_NAME) and read_lock(folder) is not None)
-
-    for parent in o.parents:
-        if is_build(parent):
-            raise BuildArgumentError(f"out {out} is inside another build's output {parent}: "
-                                     "builds must not nest")
-    if o.is_dir():
-        for folder, _dirs, files in os.walk(o):
-            if folder != str(o) and is_build(Path(folder), set(files)):
-                raise BuildArgumentError(f"out {out} contains another build's output "
-                                         f"{folder}: builds must not nest")
-
-
-def check_out_writable(out) -> None:
-    """Refuse (BuildArgumentError) an OUT the build could not create or write: checked
-    before anything starts (no Prefect server, no lock), so the error is a message."""
-    o = Path(out).expanduser().absolute()
-    probe = o
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        raise BuildArgumentError(f"out {out}: {probe} is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        what = f"out {out} is not writable" if probe == o else \
-            f"out {out} cannot be created: {probe} is not writable"
-        raise BuildArgumentError(what)
-
-
-# ------------------------------------------------------------------------- arguments
-def validate_build_args(source, out, resolution=None, preset="toy", split_csv=None, split=None,
-                        limit=None, workers=1, runner="process", dask_address=None,
-                        quality=None, seed=None, *, task_timeout=None, worker_memory_mb=None,
-                        deployed=False, grid=None, boundary="cube") -> tuple[dict, "mf.QualityGate"]:
-    """Check a build's parameters; returns (FitConfig overrides, quality gate).
-
-    grid: an external grid file; its R becomes the resolution (a different `resolution`
-    is refused). boundary: "cube" (default) or "quartet" (make_grid's Quartet cube, the
-    vertex set of TetraDiffusion's grid files; not with `grid`).
-
-    deployed: the build runs from a deployment (a dask_address must be on the allow-list,
-    check_dask_address). Raises BuildArgumentError with a message naming the bad parameter.
-    """
-    if not Path(source).is_dir():
-        raise BuildArgumentError(f"source {source} is not a folder")
-    if Path(out).exists() and not Path(out).is_dir():
-        raise BuildArgumentError(f"out {out} exists and is not a folder")
-    check_out_path(source, out)
-    check_out_writable(out)
-    if preset not in PRESETS:
-        raise BuildArgumentError(f"unknown preset {preset!r} ({', '.join(PRESETS)})")
-    if resolution is not None and (resolution < 4 or resolution % 4):
-        raise BuildArgumentError(f"resolution must be a positive multiple of 4, got {resolution}")
-    if runner not in RUNNERS:
-        raise BuildArgumentError(f"unknown runner {runner!r} ({', '.join(RUNNERS)})")
-    if workers < 1:
-        raise BuildArgumentError(f"workers must be >= 1, got {workers}")
-    if limit is not None and limit < 1:
-        raise BuildArgumentError(f"limit must be >= 1, got {limit}")
-    if dask_address and runner != "dask":
-        raise BuildArgumentError("--dask-address needs --runner dask")
-    check_dask_address(dask_address, deployed=deployed)
-    if task_timeout is not None and not (task_timeout >= 0):
-        raise BuildArgumentError(f"task timeout must be >= 0 s (0: no limit), got {task_timeout}")
-    if worker_memory_mb is not None and not (worker_memory_mb >= 0):
-        raise BuildArgumentError(f"worker memory must be >= 0 MiB (0: no limit), got "
-                                 f"{worker_memory_mb}")
-    if split is not None and split_csv is None:
-        raise BuildArgumentError("--split needs --split-csv")
-    if split_csv is not None and not Path(split_csv).is_file():
-        raise BuildArgumentError(f"split CSV {split_csv} not found")
-    try:
-        gate = mf.QualityGate.parse(quality) if quality else mf.QualityGate()
-    except ValueError as exc:
-        raise BuildArgumentError(str(exc)) from None
-    overrides = {}
-    if resolution is not None:
-        overrides["resolution"] = int(resolution)
-    if boundary not in BOUNDARIES:
-        raise BuildArgumentError(f"unknown boundary {boundary!r} ({', '.join(BOUNDARIES)})")
-    if grid is not None:
-        try:
-            overrides["resolution"] = resolve_grid(resolution, grid, boundary=boundary).resolution
-        except ValueError as exc:
-            raise BuildArgumentError(f"grid: {exc}") from None
-    if seed is not None:
-        overrides["seed"] = int(seed)
-    return overrides, gate
 
 
 # ------------------------------------------------------------------------- progress hooks
@@ -370,31 +202,39 @@ def _emit(event: dict) -> None:
             pass
 
 
-# ------------------------------------------------------------------------- the task
+# ------------------------------------------------------------------------- stopping
 _POOLS: dict[str, WorkerPool] = {}      # pool id -> a running build's worker pool (process runner)
 #: set while a build of this process is stopping (SIGTERM): nothing is retried
 _INTERRUPTED = threading.Event()
 
 
-def _set_interrupted(on: bool = True) -> None:
-    """Set or clear _INTERRUPTED. The flow calls this instead of naming the Event: Prefect
-    pickles the flow function by value for the dask runner, and an Event does not pickle."""
+def set_interrupted(on: bool = True) -> None:
+    """Mark the builds of this process as stopping (or not): nothing is retried. The flow
+    calls this instead of naming the Event: Prefect pickles the flow function by value for
+    the dask runner, and an Event does not pickle."""
     _INTERRUPTED.set() if on else _INTERRUPTED.clear()
 
 
+def terminate_pools() -> None:
+    """Kill the worker processes of every running build of this process (the last resort of
+    a SIGTERM that the flow did not honour in time)."""
+    for pool in list(_POOLS.values()):
+        try:
+            pool.terminate()
+        except BaseException:
+            pass
+
+
+# ------------------------------------------------------------------------- the tasks
 def _record_cache_key(context, inputs: dict) -> str | None:
     """Prefect cache key: a hash of the record key when the record is done and its metrics
     are current, else None (a record to re-score must reach the task body)."""
-    from pipeline.surface_metrics import METRICS_VERSION
-
-    job = inputs["job"]
-    folder = mf.record_folder(job["out"], job["synset"], job["model_id"])
-    key = mf.is_done(folder, job["path"], job["config_hash"], job["grid_hash"],
-                     job.get("num_vertices"))
-    if key is None or needs_rescore_at(folder):
+    job: ShapeJob = inputs["job"]
+    key = job.done_key()
+    if key is None or needs_rescore_at(job.folder):
         return None
     # used as a file name by Prefect's result storage: hash it (paths hold slashes)
-    return hashlib.sha256(f"tetrapipe-record\0{key}\0{folder.resolve()}\0metrics-v"
+    return hashlib.sha256(f"tetrapipe-record\0{key}\0{job.folder.resolve()}\0metrics-v"
                           f"{METRICS_VERSION}".encode()).hexdigest()
 
 
@@ -420,11 +260,11 @@ def _retry_transient(task, task_run, state) -> bool:
     return False
 
 
-@task(name="fit-shape", task_run_name="fit {job[synset]}/{job[model_id]}", retries=3,
+@task(name="fit-shape", task_run_name="fit {job.synset}/{job.model_id}", retries=3,
       retry_delay_seconds=exponential_backoff(backoff_factor=1),
       retry_condition_fn=_retry_transient, cache_key_fn=_record_cache_key,
       result_serializer="json", persist_result=True)
-def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = None,
+def fit_shape_task(job: ShapeJob, runner: str = "process", pool_id: str | None = None,
                    timeout: float | None = None) -> dict:
     """One shape: skip when done, else fit it (or re-score a done record with older
     metrics) where the runner says (see module docstring). timeout: the wall-clock limit
@@ -432,7 +272,7 @@ def fit_shape_task(job: dict, runner: str = "process", pool_id: str | None = Non
     return _fit_one(job, runner, pool_id, timeout)
 
 
-def _fit_one(job: dict, runner: str, pool_id: str | None, timeout: float | None) -> dict:
+def _fit_one(job: ShapeJob, runner: str, pool_id: str | None, timeout: float | None) -> dict:
     done = skip_if_done(job, rescore=False)
     if done is not None:
         return done
@@ -449,15 +289,20 @@ def _fit_one(job: dict, runner: str, pool_id: str | None, timeout: float | None)
 RETRY_ALONE = "retry-alone"
 
 
-@task(name="fit-shapes", task_run_name="fit {n} shapes from {first}", retries=0,
+def _chunk_run_name(parameters: dict) -> str:
+    jobs = parameters["jobs"]
+    return f"fit {len(jobs)} shapes from {jobs[0].key}"
+
+
+@task(name="fit-shapes", task_run_name=_chunk_run_name, retries=0,
       result_serializer="json", persist_result=False)
-def fit_shapes_task(jobs: list[dict], n: int, first: str, runner: str = "process",
-                    pool_id: str | None = None, timeout: float | None = None) -> list[dict]:
+def fit_shapes_task(jobs: list[ShapeJob], runner: str = "process", pool_id: str | None = None,
+                    timeout: float | None = None) -> list[dict]:
     """Several shapes in one task run (`--shapes-per-task`): each as fit-shape would, one
     after the other (each with its own worker call and timeout). A shape whose fit raises is
     returned as {"status": RETRY_ALONE, "error": ...}: the flow hands it to a fit-shape task
     of its own, so its retries and final failure follow the one-shape rules and the other
-    shapes of the chunk are not run again. n / first: for the task-run name."""
+    shapes of the chunk are not run again."""
     out = []
     for job in jobs:
         if _INTERRUPTED.is_set():
@@ -465,8 +310,8 @@ def fit_shapes_task(jobs: list[dict], n: int, first: str, runner: str = "process
         try:
             out.append(_fit_one(job, runner, pool_id, timeout))
         except Exception as exc:
-            out.append({"status": RETRY_ALONE, "synset": job["synset"],
-                        "model_id": job["model_id"], "error": f"{type(exc).__name__}: {exc}"})
+            out.append({"status": RETRY_ALONE, "synset": job.synset, "model_id": job.model_id,
+                        "error": f"{type(exc).__name__}: {exc}"})
     return out
 
 
@@ -481,15 +326,11 @@ def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: s
     the build is stopped (an exception, SIGTERM's included) the workers are killed, not
     waited for: their shapes are simply not done (a rerun resumes them)."""
     if runner == "dask":
-        from prefect_dask import DaskTaskRunner
-
         if dask_address:
             tr = DaskTaskRunner(address=dask_address)
         else:
             # Workers must report to this flow's API; without PREFECT_API_URL (ephemeral
             # mode) each worker process would otherwise start a server of its own.
-            from prefect.client.orchestration import get_client
-
             env = {"PREFECT_API_URL": str(get_client(sync_client=True).api_url).rstrip("/")}
             tr = DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1,
                                                 "processes": True, "dashboard_address": None,
@@ -509,7 +350,8 @@ def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: s
             return
         size = workers if to_fit is None else max(1, min(workers, to_fit))
         pool = WorkerPool(WorkerConfig(workers=size, preload=WORKER_PRELOAD,
-                                       memory_limit_mb=memory_limit_mb))
+                                       memory_limit_mb=memory_limit_mb,
+                                       initializers=WORKER_INITIALIZERS))
         if to_fit is None or to_fit > 0:
             pool.start()
         _POOLS[pool_id] = pool
@@ -524,24 +366,14 @@ def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: s
             pool.close()
 
 
-# ------------------------------------------------------------------------- the flow
-def _discover(source, synsets, split_csv, split, limit, follow_symlinks=False):
-    from pipeline.shapenet import discover
-
+# ------------------------------------------------------------------------- the flow's steps
+def _discover(cfg: BuildConfig, source: str):
     try:
-        return discover(source, synsets=synsets, split_csv=split_csv, split=split, limit=limit,
-                        follow_symlinks=follow_symlinks)
+        return discover(source, synsets=cfg.synsets and list(cfg.synsets),
+                        split_csv=cfg.split_csv, split=cfg.split, limit=cfg.limit,
+                        follow_symlinks=cfg.follow_symlinks)
     except (OSError, ValueError) as exc:
         raise BuildArgumentError(f"cannot discover shapes in {source}: {exc}") from None
-
-
-def _job(rec, out: Path, preset: str, overrides: dict, config_hash: str, grid_hash: str,
-         num_vertices: int) -> dict:
-    return {"out": str(out), "synset": rec.synset, "model_id": rec.model_id,
-            "path": str(rec.path) if rec.path is not None else None, "split": rec.split,
-            "record": rec.to_dict(), "preset": preset,
-            "overrides": dict(overrides), "config_hash": config_hash, "grid_hash": grid_hash,
-            "num_vertices": num_vertices}
 
 
 def _transient_reason(exc: BaseException) -> str:
@@ -573,63 +405,6 @@ def _final_failure(exc: BaseException, timeout: float | None,
     return reason, msg, True, 1 + fit_shape_task.retries
 
 
-#: rows of the per-shape metrics table artifact: beyond this the artifact (one API request,
-#: one DB row) holds the failed, stale and low-quality shapes first; report.html has them all
-METRICS_TABLE_ROWS = 2000
-
-
-def _metrics_table(states: list[mf.ShapeState], limit: int = METRICS_TABLE_ROWS) -> list[dict]:
-    cols = ("fscore_h", "fscore_half_h", "chamfer_l1", "normal_consistency", "silhouette_iou",
-            "color_psnr")
-    rows = []
-    if len(states) > limit:
-        states = sorted(states, key=lambda st: (st.status == "done" and not st.low_quality,
-                                                st.key))[:limit]
-    for st in states:
-        row = {"shape": st.key, "status": st.status, "low_quality": st.low_quality,
-               "reason": st.reason or "", "fit_seconds": round(st.fit_seconds or 0.0, 2)}
-        for c in cols:
-            v = st.metrics.get(c)
-            row[c] = round(v, 4) if isinstance(v, (int, float)) else None
-        rows.append(row)
-    return rows
-
-
-#: failed shapes listed in the markdown summary (the rest are counted; the report has all)
-MARKDOWN_FAILED_ROWS = 50
-
-
-def _summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) -> str:
-    from flows.artifacts import md_code, md_escape   # names and messages as literal text
-
-    lines = [f"# Dataset build: {md_escape(summary['out'])}", "",
-             f"- source: {md_code(summary['source'])}", f"- config: preset {md_code(summary['preset'])}, "
-             f"hash `{summary['config_hash']}`, grid R={summary['resolution']} `{summary['grid_hash'][:12]}`",
-             f"- shapes: {summary['shapes']} (done {summary['done']}, of which low quality "
-             f"{summary['low_quality']}; failed {summary['failed']}; skipped (no mesh) "
-             f"{summary.get('skipped_no_mesh', 0)}; stale {summary['stale']}; "
-             f"pending {summary['pending']})",
-             f"- final state: **{summary.get('state', '?')}** (exit {summary['exit_code']}): "
-             f"{md_escape(summary.get('state_message', ''))}",
-             f"- this run: fitted {summary['fitted']}, skipped (already done) {summary['skipped']} "
-             f"(of which re-scored, no refit: {summary['rescored']}), "
-             f"failed {summary['failed_now']}, in {summary['seconds']:.1f} s",
-             f"- report: {md_code(report)}", ""]
-    from flows.report import synset_table_markdown
-
-    lines += ["## Per synset", "", synset_table_markdown(states), ""]
-    failed = [st for st in states if st.status == "failed"]
-    if failed:
-        lines += ["| failed shape | reason | message |", "|---|---|---|"]
-        lines += [f"| {md_escape(st.key)} | {md_escape(st.reason)} | "
-                  f"{md_escape((st.message or '').splitlines()[0][:120] if st.message else '')} |"
-                  for st in failed[:MARKDOWN_FAILED_ROWS]]
-        if len(failed) > MARKDOWN_FAILED_ROWS:
-            lines += ["", f"... and {len(failed) - MARKDOWN_FAILED_ROWS} more failed shapes "
-                          f"(report.html groups them all by reason)"]
-    return "\n".join(lines) + "\n"
-
-
 def _prune_work(out: Path) -> None:
     """Remove empty folders left under OUT/.work (failed shapes keep theirs, for debugging)."""
     work = out / mf.WORK_DIR
@@ -646,13 +421,13 @@ def _prune_work(out: Path) -> None:
         pass
 
 
-def _failure_outcome(job: dict, reason: str, message: str, transient: bool = False) -> dict:
-    return {"synset": job["synset"], "model_id": job["model_id"], "status": "failed",
+def _failure_outcome(job: ShapeJob, reason: str, message: str, transient: bool = False) -> dict:
+    return {"synset": job.synset, "model_id": job.model_id, "status": "failed",
             "reason": reason, "message": message, "transient": transient}
 
 
-def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv: int,
-               retry_failed: bool) -> tuple[list[dict], list[dict], int, int]:
+def _partition(jobs: list[ShapeJob], retry_failed: bool
+               ) -> tuple[list[ShapeJob], list[dict], int, int]:
     """(jobs to run, outcomes of shapes whose deterministic failure for the same inputs is
     on record: not retried unless retry_failed, how many of the jobs to run need a worker:
     a fit, or a re-score of a done record with older metrics, how many shapes are done and
@@ -661,8 +436,8 @@ def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv
     rerun of 50,000 shapes; they are counted as skipped."""
     todo, known, to_fit, done = [], [], 0, 0
     for job in jobs:
-        folder = mf.record_folder(out, job["synset"], job["model_id"])
-        if mf.is_done(folder, job["path"], config_hash, grid_hash, nv) is not None:
+        folder = job.folder
+        if job.done_key() is not None:
             if needs_rescore_at(folder):      # re-scored in a worker (still "skipped")
                 todo.append(job)
                 to_fit += 1
@@ -670,16 +445,15 @@ def _partition(jobs: list[dict], out: Path, config_hash: str, grid_hash: str, nv
                 done += 1
             # a fit killed between writing its record and removing its work folder leaves
             # checkpoints of a finished shape: nothing will resume them
-            work = mf.work_folder(out, job["synset"], job["model_id"])
-            if os.path.isdir(work):
-                shutil.rmtree(work, ignore_errors=True)
+            if os.path.isdir(job.work):
+                shutil.rmtree(job.work, ignore_errors=True)
             continue
         failure = mf.read_failure(folder)
         repeat = (failure is not None and not failure.get("transient")
-                  and mf.failure_applies(failure, job["path"], config_hash, grid_hash))
+                  and mf.failure_applies(failure, job.path, job.config_hash, job.grid_hash))
         if repeat and retry_failed:
             # start over: resuming the checkpoint of a diverged fit would diverge again
-            shutil.rmtree(mf.work_folder(out, job["synset"], job["model_id"]), ignore_errors=True)
+            shutil.rmtree(job.work, ignore_errors=True)
         if repeat and not retry_failed:
             known.append(_failure_outcome(job, failure.get("reason"),
                                           f"failed before with the same inputs (not retried): "
@@ -751,10 +525,10 @@ class _Progress:
                "outcome": o, "counts": dict(self.counts)})
 
 
-def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, workers: int,
-              dask_address: str | None, fail_fast: bool, config_hash: str,
-              grid_hash: str, to_fit: int | None = None, timeout: float | None = None,
-              memory_limit_mb: int | None = None, shapes_per_task: int = 1) -> bool:
+
+def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, out: Path,
+              config_hash: str, grid_hash: str, to_fit: int | None = None,
+              timeout: float | None = None) -> bool:
     """Run the shapes as tasks, at most 2 x workers task runs in flight; returns True when
     fail_fast stopped the batch. shapes_per_task 1: a fit-shape task per shape; K > 1: a
     fit-shapes task per K shapes (K times fewer task runs, so less Prefect bookkeeping per
@@ -762,8 +536,8 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
     ran out are recorded as failures (transient, or for a timeout / out-of-memory death
     deterministic: _final_failure). progress.task_runs counts the task runs submitted."""
     pool_id = f"{os.getpid()}-{id(todo)}"
-    stop = fail_fast and progress.counts["failed"] > 0
-    k = check_shapes_per_task(shapes_per_task)
+    runner, workers, k = cfg.runner, cfg.workers, cfg.shapes_per_task
+    stop = cfg.fail_fast and progress.counts["failed"] > 0
     fit_task, chunk_task = fit_shape_task, fit_shapes_task
     if timeout and runner == "thread":
         # no worker process to kill here: Prefect's own task timeout (best effort). Not for
@@ -771,22 +545,20 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
         # limit (its own --lifetime / memory limits apply)
         fit_task = fit_shape_task.with_options(timeout_seconds=timeout)
         chunk_task = fit_shapes_task.with_options(timeout_seconds=timeout * k)
-    with _task_runner(runner, workers, dask_address, pool_id, to_fit, memory_limit_mb) as tr:
+    with _task_runner(runner, workers, cfg.dask_address, pool_id, to_fit,
+                      cfg.worker_memory_mb) as tr:
         done_q: queue.Queue = queue.Queue()
         chunks = iter([todo[i:i + k] for i in range(0, len(todo), k)] if k > 1 else [])
         singles = iter(todo) if k == 1 else iter(())
-        alone: list[dict] = []                 # shapes of a chunk that raised
+        alone: list[ShapeJob] = []              # shapes of a chunk that raised
         inflight: dict = {}
+        common = {"runner": runner, "pool_id": pool_id, "timeout": timeout}
 
         def submit(job=None, chunk=None) -> None:
             if chunk is not None:
-                fut = tr.submit(chunk_task, {"jobs": chunk, "n": len(chunk),
-                                             "first": f"{chunk[0]['synset']}/{chunk[0]['model_id']}",
-                                             "runner": runner, "pool_id": pool_id,
-                                             "timeout": timeout})
+                fut = tr.submit(chunk_task, {"jobs": chunk, **common})
             else:
-                fut = tr.submit(fit_task, {"job": job, "runner": runner, "pool_id": pool_id,
-                                           "timeout": timeout})
+                fut = tr.submit(fit_task, {"job": job, **common})
             progress.task_runs += 1
             inflight[fut] = (job, chunk)
             fut.add_done_callback(done_q.put)
@@ -805,12 +577,12 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
             submit(job=job)
             return True
 
-        def failed(job: dict, exc: BaseException) -> dict:
-            reason, msg, transient, attempts = _final_failure(exc, timeout, memory_limit_mb)
-            mf.write_failure(mf.record_folder(out, job["synset"], job["model_id"]),
-                             synset=job["synset"], model_id=job["model_id"], reason=reason,
-                             message=msg, source=job["path"], config_hash=config_hash,
-                             grid_hash=grid_hash, transient=transient, attempts=attempts)
+        def failed(job: ShapeJob, exc: BaseException) -> dict:
+            reason, msg, transient, attempts = _final_failure(exc, timeout, cfg.worker_memory_mb)
+            mf.write_failure(job.folder, synset=job.synset, model_id=job.model_id,
+                             reason=reason, message=msg, source=job.path,
+                             config_hash=config_hash, grid_hash=grid_hash,
+                             transient=transient, attempts=attempts)
             return _failure_outcome(job, reason, msg, transient=transient)
 
         while not stop and len(inflight) < max(2 * workers, 2) and submit_next():
@@ -831,11 +603,11 @@ def _run_jobs(todo: list[dict], progress: _Progress, *, out: Path, runner: str, 
             outcomes = res if chunk is not None else [res]
             for o in outcomes:
                 if o.get("status") == RETRY_ALONE:
-                    alone.append(next(j for j in chunk if j["synset"] == o["synset"]
-                                      and j["model_id"] == o["model_id"]))
+                    alone.append(next(j for j in chunk if j.synset == o["synset"]
+                                      and j.model_id == o["model_id"]))
                     continue
                 progress.add(o)
-                stop = stop or (fail_fast and o["status"] == "failed")
+                stop = stop or (cfg.fail_fast and o["status"] == "failed")
             while not stop and len(inflight) < max(2 * workers, 2) and submit_next():
                 pass
     return stop
@@ -857,8 +629,6 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
         scache.prune_states({st.key for st in every})
     _prune_work(out)
     doc = mf.summarize(states)
-    from prefect.runtime import flow_run
-
     summary = {k: doc[k] for k in ("done", "failed", "stale", "pending", "low_quality")}
     no_mesh = doc["skipped_no_mesh"]           # already out of doc["failed"]
     counted = len(records) - no_mesh
@@ -876,16 +646,14 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                    state=state, exit_code=exit_code,
                    state_message=why + (f"; {no_mesh} skipped (no mesh)" if no_mesh else ""),
                    flow_run_id=str(flow_run.id) if flow_run.id else None)
-    from flows.report import write_report
-
     write_report(out, doc, info={**info, "summary": summary})
-    safe_artifact(create_table_artifact, table=_metrics_table(states), key="build-metrics",
-                   description=f"per-shape metrics of {out}" + (
-                       f" ({METRICS_TABLE_ROWS} of {len(states)} shapes: failed, stale and "
-                       f"low quality first; report.html has all)"
-                       if len(states) > METRICS_TABLE_ROWS else ""))
-    safe_artifact(create_markdown_artifact, _summary_markdown(summary, states, out / REPORT_NAME),
-                   key="build-summary", description=f"build summary of {out}")
+    safe_artifact(create_table_artifact, table=metrics_table(states), key="build-metrics",
+                  description=f"per-shape metrics of {out}" + (
+                      f" ({METRICS_TABLE_ROWS} of {len(states)} shapes: failed, stale and "
+                      f"low quality first; report.html has all)"
+                      if len(states) > METRICS_TABLE_ROWS else ""))
+    safe_artifact(create_markdown_artifact, summary_markdown(summary, states, out / REPORT_NAME),
+                  key="build-summary", description=f"build summary of {out}")
     safe_artifact(create_link_artifact, link=(out / REPORT_NAME).resolve().as_uri(),
                   link_text=REPORT_NAME, key="build-report", description=f"dataset report of {out}")
     mf.write_build_info(out, {**info, "state": "finished", "finished_at": mf.now_iso(),
@@ -919,14 +687,14 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; grid: fit on this grid
     file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid, its R
     and vertex order kept (copied to OUT/grid.npz; its hash is part of every record key);
-    boundary: the generated grid's, "cube" or "quartet" (see validate_build_args); verify:
+    boundary: the generated grid's, "cube" or "quartet" (flows.build_config.BuildConfig); verify:
     re-hash every source file and re-validate every record in full, ignoring the stat cache
     (OUT/.statcache.json, pipeline.statcache; by default a file whose size, mtime, ctime
     and inode are unchanged is not read again); follow_symlinks: read through symlinks that
     lead outside SOURCE (default: such shapes fail with reason outside_source); max_failed:
     the largest fraction of failed shapes (of those with a mesh) that still ends Partial;
     shapes_per_task: shapes per task run (default 1; K > 1 cuts the task runs K-fold, for
-    presets of seconds per shape such as oracle: see _run_jobs).
+    presets of seconds per shape such as oracle: see _run_jobs). The parameters are checked by BuildConfig.
     The flow run's final state (build_verdict): Completed when every shape is done (low
     quality included); Completed named "Partial" (event prefect.flow-run.Partial) when some
     failed, at most max_failed of them; Failed when more failed, or none is done. A model
@@ -942,20 +710,21 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
     """
 
+
     log = get_run_logger()
     t0 = time.perf_counter()
-    _set_interrupted(False)
-    deployed = _deployment_run()           # a run of a deployment: dask_address allow-listed
-    overrides, gate = validate_build_args(source, out, resolution, preset, split_csv, split,
-                                          limit, workers, runner, dask_address, quality, seed,
-                                          task_timeout=task_timeout,
-                                          worker_memory_mb=worker_memory_mb, deployed=deployed,
-                                          grid=grid, boundary=boundary)
-    max_failed = check_max_failed(max_failed)
-    shapes_per_task = check_shapes_per_task(shapes_per_task)
-    grid_file = grid
-    if task_timeout is None:
-        task_timeout = default_task_timeout(preset, overrides.get("resolution"))
+    set_interrupted(False)
+    cfg = BuildConfig(source=source, out=out, resolution=resolution, preset=preset,
+                      synsets=synsets, split_csv=split_csv, split=split, limit=limit,
+                      workers=workers, runner=runner, dask_address=dask_address,
+                      fail_fast=fail_fast, retry_failed=retry_failed, quality=quality,
+                      seed=seed, task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
+                      grid=grid, boundary=boundary, verify=verify,
+                      follow_symlinks=follow_symlinks, max_failed=max_failed,
+                      shapes_per_task=shapes_per_task)
+    # a run of a deployment: dask_address allow-listed
+    overrides, gate = cfg.check(deployed=_deployment_run()), cfg.gate
+    task_timeout = cfg.timeout(overrides.get("resolution"))
     out_p = Path(out).absolute()
     source = str(Path(source).resolve())    # absolute paths in records survive a cwd change
     out_p.mkdir(parents=True, exist_ok=True)
@@ -967,46 +736,46 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
         if swept:
             log.warning(f"removed {len(swept)} temp file(s) left by an interrupted write, "
                         f"e.g. {swept[0]}")
-        cfg = make_config(preset, overrides)
-        grid_doc = None
-        if grid_file is not None:       # the dataset keeps its own copy of the grid file
-            copied = copy_grid_file(grid_file, out_p)
-            grid = grid_for(cfg.resolution, copied)
-            grid_doc = {**grid_meta(grid), "file": copied.name,
-                        "origin": str(Path(grid_file).resolve())}
+        fit_cfg = make_config(preset, overrides)
+        grid_file, grid_doc = None, None
+        if grid is not None:            # the dataset keeps its own copy of the grid file
+            copied = copy_grid_file(grid, out_p)
+            tet_grid = grid_for(fit_cfg.resolution, copied)
+            grid_doc = {**grid_meta(tet_grid), "file": copied.name,
+                        "origin": str(Path(grid).resolve())}
             grid_file = str(copied)
         else:
-            grid = grid_for(cfg.resolution, boundary=boundary)
-        config_hash, grid_hash, nv = cfg.hash(), grid.hash, int(len(grid.vertices))
-        records = _discover(source, synsets, split_csv, split, limit, follow_symlinks)
+            tet_grid = grid_for(fit_cfg.resolution, boundary=boundary)
+        config_hash, grid_hash, nv = fit_cfg.hash(), tet_grid.hash, int(len(tet_grid.vertices))
+        records = _discover(cfg, source)
         info = {"source": source, "out": str(out_p), "synsets": synsets,
                 "follow_symlinks": follow_symlinks,
                 "split_csv": str(Path(split_csv).resolve()) if split_csv else None,
                 "split": split, "limit": limit, "preset": preset, "overrides": overrides,
-                "resolution": cfg.resolution, "config": cfg.to_dict(), "config_hash": config_hash,
-                "grid_hash": grid_hash, "num_vertices": nv, "quality": gate.to_dict(),
-                "grid": grid_doc or grid_meta(grid), "runner": runner, "workers": workers, "started_at": mf.now_iso(),
+                "resolution": fit_cfg.resolution, "config": fit_cfg.to_dict(),
+                "config_hash": config_hash, "grid_hash": grid_hash, "num_vertices": nv,
+                "quality": gate.to_dict(), "grid": grid_doc or grid_meta(tet_grid),
+                "runner": runner, "workers": workers, "started_at": mf.now_iso(),
                 "hostname": socket.gethostname(), "state": "running",
                 "task_timeout": task_timeout, "worker_memory_mb": worker_memory_mb}
         mf.write_build_info(out_p, info)
-        jobs = [{**_job(r, out_p, preset, overrides, config_hash, grid_hash, nv),
-                 "grid_file": grid_file, "boundary": boundary} for r in records]
-        log.info(f"{len(jobs)} shapes from {source}: preset {preset}, R={cfg.resolution}, "
+        jobs = [ShapeJob(out=str(out_p), synset=r.synset, model_id=r.model_id,
+                         path=str(r.path) if r.path is not None else None, split=r.split,
+                         record=r.to_dict(), preset=preset, overrides=dict(overrides),
+                         config_hash=config_hash, grid_hash=grid_hash, num_vertices=nv,
+                         grid_file=grid_file, boundary=boundary) for r in records]
+        log.info(f"{len(jobs)} shapes from {source}: preset {preset}, R={fit_cfg.resolution}, "
                  f"{workers} worker(s), runner {runner}")
-        todo, known_failed, to_fit, already = _partition(jobs, out_p, config_hash, grid_hash, nv,
-                                                         retry_failed)
+        todo, known_failed, to_fit, already = _partition(jobs, retry_failed)
         progress = _Progress(len(jobs), out_p)
         progress.add_done(already)
         for o in known_failed:
             progress.add(o)
         try:
-            stopped = _run_jobs(todo, progress, out=out_p, runner=runner, workers=workers,
-                                dask_address=dask_address, fail_fast=fail_fast,
-                                config_hash=config_hash, grid_hash=grid_hash, to_fit=to_fit,
-                                timeout=task_timeout, memory_limit_mb=worker_memory_mb,
-                                shapes_per_task=shapes_per_task)
+            stopped = _run_jobs(todo, progress, cfg, out=out_p, config_hash=config_hash,
+                                grid_hash=grid_hash, to_fit=to_fit, timeout=task_timeout)
         except BaseException:       # SIGTERM (Prefect's TerminationSignal, BuildInterrupted)
-            _set_interrupted()
+            set_interrupted()
             try:
                 mf.write_build_info(out_p, {**info, "state": "interrupted",
                                             "finished_at": mf.now_iso()})
@@ -1018,7 +787,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
             log.warning(f"--fail-fast: stopped after the first failure; "
                         f"{len(jobs) - progress.completed} shapes not attempted")
         summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0,
-                          max_failed=max_failed)
+                          max_failed=cfg.max_failed)
         scache.prune_missing()
         log.info(f"source and record checks: {scache.hits} from the stat cache, "
                  f"{scache.misses} hashed" + (" (--verify)" if verify else ""))
@@ -1029,171 +798,3 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
         (log.info if summary["state"] == "Completed" else log.warning)(
             f"final state {summary['state']}: {summary['state_message']}")
         return _final_state(summary)
-
-
-# ------------------------------------------------------------------------- CLI driver
-def _split_list(values: list[str] | None) -> list[str] | None:
-    """--synsets a,b --synsets c -> [a, b, c]."""
-    if not values:
-        return None
-    return [v for item in values for v in item.split(",") if v.strip()] or None
-
-
-class _ProgressBar:
-    """rich progress bar with ETA on stderr, fed by progress_listener events."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self.progress = None
-        self.task_id = None
-
-    def __call__(self, ev: dict) -> None:
-        if not self.enabled:
-            return
-        if ev["event"] == "start":
-            from rich.console import Console
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
-
-            self.progress = Progress(TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(),
-                                     TextColumn("{task.fields[counts]}"), TimeElapsedColumn(),
-                                     TextColumn("ETA"), TimeRemainingColumn(),
-                                     console=Console(stderr=True), transient=False)
-            self.progress.start()
-            self.task_id = self.progress.add_task("build", total=ev["total"], counts="")
-        elif self.progress is not None:
-            c = ev["counts"]
-            self.progress.update(self.task_id, completed=ev["completed"],
-                                 counts=f"fitted {c.get('fitted', 0)} skipped {c.get('skipped', 0)} "
-                                        f"failed {c.get('failed', 0)}")
-            if ev["event"] == "end":
-                self.close()
-
-    def close(self) -> None:
-        if self.progress is not None:
-            self.progress.stop()
-            self.progress = None
-
-
-@contextmanager
-def _stop_on_sigterm(grace_s: float = 25.0) -> Iterator[None]:
-    """While the build runs, SIGTERM stops it: BuildInterrupted unwinds the flow (worker
-    processes killed, records as they are, the lock released); should that take more than
-    grace_s, the workers are killed and the process exits EXIT_TERMINATED anyway."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    armed = threading.Event()
-
-    def last_resort() -> None:
-        time.sleep(grace_s)
-        for pool in list(_POOLS.values()):
-            try:
-                pool.terminate()
-            except BaseException:
-                pass
-        print(f"error: build stopped by SIGTERM (forced after {grace_s:g} s)", file=sys.stderr,
-              flush=True)
-        os._exit(EXIT_TERMINATED)     # the kernel releases the flock on OUT/.lock
-
-    def handler(signum, frame):
-        _INTERRUPTED.set()
-        if not armed.is_set():
-            armed.set()
-            threading.Thread(target=last_resort, name="sigterm-deadline", daemon=True).start()
-        raise BuildInterrupted(f"stopped by signal {signum}")
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, split_csv=None,
-                  split=None, limit=None, workers=1, runner="process", dask_address=None,
-                  fail_fast=False, retry_failed=False, quality=None, seed=None,
-                  progress=True, as_json=False, echo=print, err=None, task_timeout=None,
-                  worker_memory_mb=None, grid=None, boundary="cube", verify=False,
-                  follow_symlinks=False, max_failed=1.0, shapes_per_task=1) -> int:
-    """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
-
-    Returns the exit status, agreeing with the flow run's final state (build_verdict):
-    0 all shapes done (state Completed; low quality included, model folders without a mesh
-    skipped), EXIT_PARTIAL 3 some failed, at most max_failed of them (state Partial, type
-    COMPLETED), EXIT_FAILED 4 more than max_failed failed or none is done (state Failed),
-    2 bad arguments or OUT locked by another build, EXIT_TERMINATED 143 stopped by SIGTERM
-    (shapes in flight are not done; a rerun resumes them).
-    """
-    import json as _json
-
-    err = err or (lambda m: print(m, file=sys.stderr))
-    if not os.environ.get("PREFECT_API_URL"):
-        # the temporary local server would otherwise log a failed telemetry call offline
-        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    params = dict(source=str(source), out=str(out), resolution=resolution, preset=preset,
-                  synsets=_split_list(synsets), split_csv=str(split_csv) if split_csv else None,
-                  split=split, limit=limit, workers=workers, runner=runner,
-                  dask_address=dask_address, fail_fast=fail_fast, retry_failed=retry_failed,
-                  quality=list(quality) if quality else None, seed=seed,
-                  task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
-                  grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
-                  verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed,
-                  shapes_per_task=shapes_per_task)
-    try:
-        check_max_failed(max_failed)
-        check_shapes_per_task(shapes_per_task)
-        validate_build_args(params["source"], params["out"], resolution, preset,
-                            params["split_csv"], split, limit, workers, runner, dask_address,
-                            params["quality"], seed, task_timeout=task_timeout,
-                            worker_memory_mb=worker_memory_mb, grid=params["grid"],
-                            boundary=boundary)
-        if Path(out).is_dir():          # refuse early, before Prefect starts
-            BuildLock(out).acquire().release()
-    except (BuildArgumentError, BuildLocked) as exc:
-        err(f"error: {exc}")
-        return 2
-    bar = _ProgressBar(progress)
-    try:
-        with _stop_on_sigterm(), progress_listener(bar):
-            summary = build_dataset(**params)
-    except (BuildArgumentError, BuildLocked) as exc:
-        err(f"error: {exc}")
-        return 2
-    except BuildInterrupted:
-        bar.close()
-        err(f"error: build of {out} stopped by SIGTERM: finished shapes are kept, shapes in "
-            "flight are not done (rerun the same command to resume them)")
-        return EXIT_TERMINATED
-    finally:
-        bar.close()
-    if as_json:
-        echo(_json.dumps(summary, indent=2, sort_keys=True))
-    err(f"{summary['done']}/{summary['shapes']} shapes done (low quality {summary['low_quality']}), "
-        f"{summary['failed']} failed"
-        + (f", {summary['skipped_no_mesh']} skipped (no mesh)" if summary.get("skipped_no_mesh")
-           else "")
-        + f"; fitted {summary['fitted']}, skipped {summary['skipped']} "
-        + (f"(re-scored {summary['rescored']}) " if summary.get("rescored") else "")
-        + f"in {summary['seconds']:.1f} s")
-    err(f"state {summary['state']} (exit {summary['exit_code']}): {summary['state_message']}")
-    err(f"report: {summary['report']}")
-    return int(summary["exit_code"])
-
-
-def run_toy_build(out: str | Path, preset: str = "toy", workers: int | None = None,
-                  bad: bool = True, progress: bool = True, echo=print, err=None) -> int:
-    """The README's main job: write the bundled toy tree to OUT/toy, build OUT/dataset from it
-    (resumable: a second call skips what is done) and print where the report is.
-
-    Returns the build's exit status (3 with bad=True: the malformed toy entries fail, by
-    design, and are reported).
-    """
-    from pipeline.toy import make_toy_tree
-
-    out = Path(out)
-    src = out / "toy"
-    make_toy_tree(src, samples=True, bad=bad)
-    workers = workers or max(1, min(2, os.cpu_count() or 1))
-    return run_build_cli(source=src, out=out / "dataset", preset=preset, workers=workers,
-                         progress=progress, echo=echo, err=err)

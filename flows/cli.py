@@ -1,4 +1,10 @@
-"""`tetrapipe` command line. Progress and logs go to stderr; machine output to stdout."""
+"""`tetrapipe` command line. Progress and logs go to stderr; machine output to stdout.
+
+Each verb imports what it runs inside its own function, on purpose: `tetrapipe status` of a
+50,000-shape output has a 5 s budget, and importing Prefect alone costs over 1 s (torch,
+Mitsuba and trimesh several more), so a verb must not pay for another verb's libraries.
+Only typer and the standard library load at the top.
+"""
 from __future__ import annotations
 
 import json
@@ -204,8 +210,8 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
         as_json: bool = typer.Option(False, "--json", help="print meta.json on stdout")):
     """Fit one mesh onto the A15 grid (or --grid FILE; two-stage, Mitsuba renderer) and write its record."""
     from fitting.fit import fit_shape
-    from flows.presets import fit_config
     from fitting.record import write_fit_record
+    from flows.presets import fit_config
     from pipeline.devices import resolve_device
     from pipeline.errors import ShapeError
     from pipeline.grid import resolve_grid
@@ -307,7 +313,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
     done (Failed); 2 bad arguments or OUT locked by another build; 143 stopped by SIGTERM.
     Model folders without a mesh are skipped (skipped_no_mesh), not failed.
     """
-    from flows.build import run_build_cli
+    from flows.build_cli import run_build_cli
 
     code = run_build_cli(source=source, out=out, resolution=resolution, preset=preset, synsets=synsets,
                          split_csv=split_csv, split=split, limit=limit, workers=workers, runner=runner,
@@ -362,9 +368,15 @@ def _rescore_all(out: Path, force: bool) -> dict:
     """Re-score the records under OUT (the caller holds the build lock): {"rescored": [...],
     "current": [...], "failed": [{"shape", "folder", "error"}]}. One bad record never stops
     the others; the manifest's low_quality flags follow the new metrics."""
-    from fitting.rescore import (RescoreError, metrics_version, needs_rescore, read_meta,
-                                 rescore_record)
-    from pipeline import manifest as mf, store
+    from fitting.rescore import (
+        RescoreError,
+        metrics_version,
+        needs_rescore,
+        read_meta,
+        rescore_record,
+    )
+    from pipeline import manifest as mf
+    from pipeline import store
     from pipeline.grid import grid_from_doc
 
     info = mf.read_build_info(out) or {}
@@ -423,7 +435,8 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
                 shard_size: int = typer.Option(256, "--shard-size", min=1,
                                                help="records per shard file")):
     """Sharded memory-mappable arrays OUT/consolidated/<split>/<synset>/shard_*.npy (n,N,7) + splits.json; unchanged shards are kept."""
-    from pipeline.dataset import CONSOLIDATED_DIR, consolidate as _consolidate
+    from pipeline.dataset import CONSOLIDATED_DIR
+    from pipeline.dataset import consolidate as _consolidate
 
     try:
         doc = _consolidate(out, include_low_quality=include_low_quality, dtype=dtype,
@@ -510,15 +523,16 @@ def serve(source: Path = typer.Argument(..., help="source tree"),
           runner: str = typer.Option("process"),
           dask_address: Optional[str] = typer.Option(None, "--dask-address")):
     """Serve build-dataset as a Prefect deployment (optional cron): each run picks up new shapes only."""
-    from flows.build import BuildArgumentError, _split_list, build_dataset, validate_build_args
+    from flows.build import build_dataset
+    from flows.build_cli import split_list
+    from flows.build_config import BuildArgumentError, BuildConfig
 
     params = dict(source=str(source.resolve()), out=str(out.resolve()), resolution=resolution,
-                  preset=preset, synsets=_split_list(synsets),
+                  preset=preset, synsets=split_list(synsets),
                   split_csv=str(split_csv.resolve()) if split_csv else None, split=split,
                   limit=limit, workers=workers, runner=runner, dask_address=dask_address)
     try:
-        validate_build_args(params["source"], params["out"], resolution, preset, params["split_csv"],
-                            split, limit, workers, runner, dask_address, deployed=True)
+        BuildConfig(**params).check(deployed=True)
     except BuildArgumentError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -566,13 +580,13 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
            crash_automation: bool = typer.Option(True, "--crash-automation/--no-crash-automation", help="the lost-run automation"),
            as_json: bool = typer.Option(False, "--json", help="print what was registered as JSON on stdout")):
     """Register build-dataset, train, sample, evaluate as deployments on PREFECT_API_URL's server."""
-    from flows.build import _split_list
-    from flows.deploy import DeployError, register_deployments
-
     import httpx
 
+    from flows.build_cli import split_list
+    from flows.deploy import DeployError, register_deployments
+
     build = dict(source=source, out=out, preset=preset, resolution=resolution,
-                 synsets=_split_list(synsets), split_csv=split_csv, split=split, limit=limit,
+                 synsets=split_list(synsets), split_csv=split_csv, split=split, limit=limit,
                  workers=workers, runner=runner, dask_address=dask_address, grid=grid_file,
                  task_timeout=task_timeout, worker_memory_mb=worker_memory)
     try:
@@ -598,8 +612,6 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
 
 def _quiet_prefect() -> None:
     """A temporary local Prefect server (no PREFECT_API_URL): no telemetry calls offline."""
-    import os
-
     if not os.environ.get("PREFECT_API_URL"):
         os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
@@ -672,7 +684,8 @@ def evaluate_command(samples: Path = typer.Argument(..., help="folder of sampled
                      as_json: bool = typer.Option(False, "--json", help="the metrics as JSON on stdout")):
     """1-NNA, MMD and COV with CD and EMD of samples against references: the Prefect flow evaluate."""
     _quiet_prefect()
-    from flows.evaluate import evaluate as evaluate_flow, format_metrics
+    from flows.evaluate import evaluate as evaluate_flow
+    from flows.evaluate import format_metrics
     from pipeline.errors import ShapeError
 
     try:

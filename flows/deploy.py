@@ -26,11 +26,25 @@ from __future__ import annotations
 
 import datetime as _dt
 import importlib
+import inspect
 import logging
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Sequence
 from uuid import UUID
+
+from prefect import Flow
+from prefect.client.orchestration import get_client
+from prefect.client.schemas.actions import WorkPoolCreate
+from prefect.client.schemas.objects import StateType
+from prefect.client.schemas.schedules import CronSchedule
+from prefect.deployments.runner import EntrypointType
+from prefect.events.actions import ChangeFlowRunState
+from prefect.events.schemas.automations import AutomationCore, EventTrigger, Posture
+from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
+from prefect.settings import PREFECT_API_URL
+from prefect.workers.process import ProcessWorker
+
+from flows.build_config import BUILD_PARAMETERS, DASK_ALLOW_ENV, BuildArgumentError, BuildConfig
 
 log = logging.getLogger("tetrapipe.deploy")
 
@@ -39,7 +53,6 @@ DEFAULT_TAG = "tetrapipe"           # on every deployment (and so on their runs)
 HEARTBEAT_S = 30                    # Prefect's minimum flow-run heartbeat interval
 CRASH_AFTER_S = 90                  # three missed heartbeats
 HEARTBEAT_ENV = "PREFECT_FLOWS_HEARTBEAT_FREQUENCY"
-DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"   # = flows.build.DASK_ALLOW_ENV
 AUTOMATION_NAME = "tetrapipe: mark lost runs crashed"
 LOST_RUN_MESSAGE = "no heartbeat for {s} s: the worker or its flow-run process is gone"
 
@@ -49,14 +62,15 @@ __all__ = ["FlowSpec", "FLOWS", "DeployResult", "DeployError", "register_deploym
            "require_api_url", "DEFAULT_NAME"]
 
 
-class DeployError(ValueError):
-    """Bad deployment options or a work pool of the wrong type (the CLI exits 2)."""
+class DeployError(BuildArgumentError):
+    """Bad deployment options or a work pool of the wrong type (the CLI exits 2). A
+    BuildArgumentError: bad build-dataset defaults are the build's own refusals, re-raised
+    under this name by build_defaults."""
 
 
 @dataclass(frozen=True)
 class FlowSpec:
     """One flow to deploy: its Prefect name and where it lives (module, attribute)."""
-
     flow_name: str
     module: str
     attr: str
@@ -78,7 +92,6 @@ class DeployResult:
     pool_created: the work pool was made by this call; automation_id: the lost-run
     automation (None when disabled).
     """
-
     pool: str
     api_url: str = ""
     deployments: dict[str, UUID] = field(default_factory=dict)
@@ -94,15 +107,9 @@ class DeployResult:
 
 
 # ----------------------------------------------------------------------------- parameters
-_BUILD_KEYS = ("source", "out", "resolution", "preset", "synsets", "split_csv", "split",
-               "limit", "workers", "runner", "dask_address", "fail_fast", "retry_failed",
-               "quality", "seed", "grid", "task_timeout", "worker_memory_mb", "max_failed",
-               "shapes_per_task")
-_PATH_KEYS = ("source", "out", "split_csv", "grid")
-
-
 def build_defaults(cron: str | None = None, dask_allow: str | None = None, **params: Any) -> dict:
-    """Validated build-dataset parameter defaults (None values dropped).
+    """Validated build-dataset parameter defaults (None values dropped), checked by the
+    build's own BuildConfig (flows.build_config).
 
     Paths are made absolute (a worker runs the flow in a temporary folder, so a relative
     path would mean nothing there) but need not exist here: the workers must see them, the
@@ -111,61 +118,13 @@ def build_defaults(cron: str | None = None, dask_allow: str | None = None, **par
     dask_address must be on the allow-list (dask_allow, else env TETRAPIPE_DASK_ALLOW).
     Raises DeployError naming the bad parameter.
     """
-    from flows.build import (PRESETS, RUNNERS, BuildArgumentError, check_dask_address,
-                             check_out_path)
-
-    unknown = set(params) - set(_BUILD_KEYS)
+    unknown = set(params) - set(BUILD_PARAMETERS)
     if unknown:
         raise DeployError(f"unknown build-dataset parameter(s): {', '.join(sorted(unknown))}")
     p = {k: v for k, v in params.items() if v is not None}
-    for k in _PATH_KEYS:
-        if k in p:
-            p[k] = str(Path(p[k]).expanduser().absolute())
-    if "preset" in p and p["preset"] not in PRESETS:
-        raise DeployError(f"unknown preset {p['preset']!r} ({', '.join(PRESETS)})")
-    if "runner" in p and p["runner"] not in RUNNERS:
-        raise DeployError(f"unknown runner {p['runner']!r} ({', '.join(RUNNERS)})")
-    r = p.get("resolution")
-    if r is not None and (r < 4 or r % 4):
-        raise DeployError(f"resolution must be a positive multiple of 4, got {r}")
-    if "grid" in p and Path(p["grid"]).is_file():    # checked here when this machine sees it
-        from pipeline.grid import resolve_grid
-
-        try:
-            resolve_grid(r, p["grid"])
-        except ValueError as exc:
-            raise DeployError(f"grid: {exc}") from None
-    for k in ("workers", "limit"):
-        if k in p and p[k] < 1:
-            raise DeployError(f"{k} must be >= 1, got {p[k]}")
-    if p.get("dask_address") and p.get("runner") != "dask":
-        raise DeployError("dask_address needs runner dask")
-    if "split" in p and "split_csv" not in p:
-        raise DeployError("split needs split_csv")
-    if "source" in p and "out" in p:
-        try:
-            check_out_path(p["source"], p["out"], nested_builds=False)
-        except BuildArgumentError as exc:
-            raise DeployError(str(exc)) from None
-    for k in ("task_timeout", "worker_memory_mb"):
-        if k in p and not p[k] >= 0:
-            raise DeployError(f"{k} must be >= 0 (0: no limit), got {p[k]}")
-    if "max_failed" in p:       # the fraction of failed shapes above which a run is Failed
-        from flows.build import check_max_failed
-
-        try:
-            p["max_failed"] = check_max_failed(p["max_failed"])
-        except BuildArgumentError as exc:
-            raise DeployError(str(exc)) from None
-    if "shapes_per_task" in p:
-        from flows.build import check_shapes_per_task
-
-        try:
-            p["shapes_per_task"] = check_shapes_per_task(p["shapes_per_task"])
-        except BuildArgumentError as exc:
-            raise DeployError(str(exc)) from None
     try:
-        check_dask_address(p.get("dask_address"), deployed=True, allow=dask_allow)
+        cfg = BuildConfig(**{"source": None, "out": None, **p}).absolute()
+        cfg.check_deployment_defaults(dask_allow)
     except BuildArgumentError as exc:
         raise DeployError(str(exc)) from None
     if cron is not None:
@@ -173,20 +132,17 @@ def build_defaults(cron: str | None = None, dask_allow: str | None = None, **par
         if missing:
             raise DeployError(f"a cron schedule needs default {' and '.join(missing)}: a "
                               "scheduled run has nobody to pass them")
-        from prefect.client.schemas.schedules import CronSchedule
-
         try:
             CronSchedule(cron=cron)
         except ValueError as exc:
             raise DeployError(f"bad cron {cron!r}: {exc}") from None
-    return p
+    values = cfg.to_params()        # normalised: absolute paths, max_failed float, ...
+    return {k: values[k] for k in p}
 
 
 def flow_defaults(fl, params: dict) -> dict:
     """params checked against the flow function's signature (DeployError naming an unknown
     one); paths stay as given: the other flows resolve them on the worker."""
-    import inspect
-
     names = set(inspect.signature(fl.fn).parameters)
     unknown = set(params) - names
     if unknown:
@@ -198,8 +154,6 @@ def flow_defaults(fl, params: dict) -> dict:
 def require_api_url() -> str:
     """The server to register on (PREFECT_API_URL). Without one Prefect would register on a
     temporary local server that vanishes with this process: refuse (DeployError)."""
-    from prefect.settings import PREFECT_API_URL
-
     url = PREFECT_API_URL.value()
     if not url:
         raise DeployError("PREFECT_API_URL is not set: deployments are registered on a running "
@@ -212,11 +166,6 @@ def ensure_work_pool(pool: str) -> tuple[object, bool]:
     """The process work pool `pool`, created with Prefect's default process job template
     when missing; returns (work pool, created). Raises DeployError for a pool of another
     type (its workers would not run these deployments as processes)."""
-    from prefect.client.orchestration import get_client
-    from prefect.client.schemas.actions import WorkPoolCreate
-    from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
-    from prefect.workers.process import ProcessWorker
-
     with get_client(sync_client=True) as client:
         try:
             wp, created = client.read_work_pool(pool), False
@@ -241,11 +190,6 @@ def ensure_crash_automation(tag: str = DEFAULT_TAG, crash_after_s: int = CRASH_A
     """(Re)create the automation that sets a run tagged `tag` Crashed when neither a
     heartbeat nor a final state arrives within crash_after_s of its last heartbeat.
     Returns its id. crash_after_s must exceed the runs' heartbeat interval heartbeat_s."""
-    from prefect.client.orchestration import get_client
-    from prefect.client.schemas.objects import StateType
-    from prefect.events.actions import ChangeFlowRunState
-    from prefect.events.schemas.automations import AutomationCore, EventTrigger, Posture
-
     if crash_after_s <= heartbeat_s:
         raise DeployError(f"crash_after_s ({crash_after_s}) must exceed the heartbeat "
                           f"interval ({heartbeat_s} s)")
@@ -275,8 +219,6 @@ def _automation_name(tag: str) -> str:
 
 def remove_crash_automation(tag: str = DEFAULT_TAG) -> int:
     """Delete the lost-run automation of `tag` (a deploy without it); returns how many."""
-    from prefect.client.orchestration import get_client
-
     with get_client(sync_client=True) as client:
         old = client.read_automations_by_name(_automation_name(tag))
         for a in old:
@@ -287,8 +229,6 @@ def remove_crash_automation(tag: str = DEFAULT_TAG) -> int:
 # ----------------------------------------------------------------------------- deployments
 def _load_flow(spec: FlowSpec):
     """The Flow object of spec, or None when its module does not exist (yet)."""
-    from prefect import Flow
-
     try:
         module = importlib.import_module(spec.module)
     except ModuleNotFoundError as exc:
@@ -323,8 +263,6 @@ def register_deployments(pool: str, cron: str | None = None, *,
     environment decides, where an unset list refuses every dask_address).
     Returns a DeployResult. Raises DeployError for bad options.
     """
-    from prefect.deployments.runner import EntrypointType
-
     note = note or log.info
     if heartbeat_s < HEARTBEAT_S:
         raise DeployError(f"heartbeat_s must be >= {HEARTBEAT_S} (Prefect's minimum)")

@@ -13,50 +13,77 @@ fitting.rescore) is re-scored from its mesh.ply instead of being refitted: the o
 "skipped" (the record was done and stays done, nothing is fitted) with `rescored: true`; a
 re-score that fails leaves the record as it was, "skipped" with `rescore_error` set.
 
-A `job` is a dict (picklable and JSON-able, it crosses process boundaries):
-{"out", "synset", "model_id", "path" (mesh or None), "split", "record" (ShapeRecord.to_dict()),
- "preset", "overrides" (FitConfig keyword overrides), "config_hash", "grid_hash",
- "num_vertices"}.
+A job is a `ShapeJob`, a frozen dataclass: it crosses process boundaries by pickle (the
+worker pool's spawned processes, Prefect's Dask runner), never as JSON, so it has no
+to_dict / from_dict.
+
+The fitting code (fitting.fit, fitting.record, fitting.rescore, pipeline.ingest) is imported
+in the functions that use it: flows.build imports this module in the flow process, which
+with the process runner never fits, and those imports cost ~4 s there (torch, Mitsuba,
+trimesh; measured). Worker processes preload them (flows.build.WORKER_PRELOAD).
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
-from flows.presets import fit_config
+from flows.build_config import grid_for, make_config
 from pipeline import manifest as mf
 from pipeline.errors import ShapeError
+from pipeline.shapenet import ShapeRecord
 from pipeline.workers import worker_info
 
 FIT_LOG = "fit.log"
 
-_GRIDS: dict[int, object] = {}       # per-process grid cache: a worker fits many shapes
+
+@dataclass(frozen=True)
+class ShapeJob:
+    """One shape of a build, with what a worker needs to fit it and to check that it runs
+    the flow's code (config_hash, grid_hash)."""
+
+    out: str                     # the build's output folder (absolute)
+    synset: str
+    model_id: str
+    path: str | None             # the mesh; None: a model folder without one
+    split: str | None
+    record: dict                 # ShapeRecord.to_dict() of the discovered shape
+    preset: str
+    overrides: dict              # FitConfig keyword overrides of the preset
+    config_hash: str
+    grid_hash: str
+    num_vertices: int
+    grid_file: str | None = None     # the dataset's copy of a --grid file
+    boundary: str = "cube"           # the generated grid's boundary
+
+    @property
+    def key(self) -> str:
+        """The shape's key, synset/model_id."""
+        return f"{self.synset}/{self.model_id}"
+
+    @property
+    def folder(self) -> Path:
+        """The shape's record folder."""
+        return mf.record_folder(self.out, self.synset, self.model_id)
+
+    @property
+    def work(self) -> Path:
+        """The shape's work folder (checkpoints, target views)."""
+        return mf.work_folder(self.out, self.synset, self.model_id)
+
+    def done_key(self) -> str | None:
+        """The record key when the shape's record is done for these inputs, else None."""
+        return mf.is_done(self.folder, self.path, self.config_hash, self.grid_hash,
+                          self.num_vertices)
 
 
-def make_config(preset: str, overrides: dict | None = None):
-    """FitConfig of a build: a preset plus keyword overrides (e.g. resolution, seed)."""
-    return fit_config(preset, **(overrides or {}))
-
-
-def grid_for(resolution: int, grid_file: str | Path | None = None, boundary: str = "cube"):
-    """The build's grid, cached per process: the generated A15 grid of R (cube or Quartet
-    boundary), or (a build with --grid) the dataset's copy of the grid file."""
-    key = (resolution, None if grid_file is None else str(grid_file), boundary)
-    g = _GRIDS.get(key)
-    if g is None:
-        from pipeline.grid import load_grid, make_grid
-
-        g = _GRIDS[key] = (make_grid(resolution, boundary=boundary) if grid_file is None
-                           else load_grid(grid_file))
-    return g
-
-
-def _outcome(job: dict, status: str, **kw) -> dict:
-    out = {"synset": job["synset"], "model_id": job["model_id"], "status": status,
-           "folder": str(mf.record_folder(job["out"], job["synset"], job["model_id"])),
+def _outcome(job: ShapeJob, status: str, **kw) -> dict:
+    out = {"synset": job.synset, "model_id": job.model_id, "status": status,
+           "folder": str(job.folder),
            "reason": None, "message": None, "record_key": None, "sample_sha256": None,
            "fit_seconds": None, "task_seconds": None, "resumed_from": None,
            "worker": worker_info(), "transient": False, "rescored": False}
@@ -64,15 +91,14 @@ def _outcome(job: dict, status: str, **kw) -> dict:
     return out
 
 
-def skip_if_done(job: dict, rescore: bool = True) -> dict | None:
+def skip_if_done(job: ShapeJob, rescore: bool = True) -> dict | None:
     """The 'skipped' outcome when the shape's record is already done, else None.
 
     A done record with older metrics is re-scored here first (outcome `rescored: true`);
     with rescore=False it is not, and None is returned: the caller hands the job on to
     process_shape (in a worker process), which re-scores it."""
-    folder = mf.record_folder(job["out"], job["synset"], job["model_id"])
-    key = mf.is_done(folder, job["path"], job["config_hash"], job["grid_hash"],
-                     job.get("num_vertices"))
+    folder = job.folder
+    key = job.done_key()
     if key is None:
         return None
     meta = _read_meta(folder)
@@ -89,14 +115,12 @@ def needs_rescore_at(folder: str | Path) -> bool:
 
 
 def _needs_rescore(meta: dict) -> bool:
-    from fitting.rescore import needs_rescore
+    from fitting.rescore import needs_rescore  # torch: see the module docstring
 
     return needs_rescore(meta)
 
 
 def _read_meta(folder: Path) -> dict | None:
-    import json
-
     try:
         meta = json.loads((folder / "meta.json").read_text())
     except (OSError, ValueError):
@@ -104,15 +128,14 @@ def _read_meta(folder: Path) -> dict | None:
     return meta if isinstance(meta, dict) else None
 
 
-def _rescore(job: dict, folder: Path, key: str, meta: dict) -> dict:
+def _rescore(job: ShapeJob, folder: Path, key: str, meta: dict) -> dict:
     """Re-score a done record (no refit); the record stays done either way."""
-    from fitting.rescore import metrics_version, rescore_record
+    from fitting.rescore import metrics_version, rescore_record  # see the module docstring
 
     t0 = time.perf_counter()
     old = metrics_version(meta)
     try:
-        grid = grid_for(int(meta["grid"]["resolution"]), job.get("grid_file"),
-                        job.get("boundary") or "cube")
+        grid = grid_for(int(meta["grid"]["resolution"]), job.grid_file, job.boundary)
         new = rescore_record(folder, shape=_load(job), grid=grid)
     except Exception as exc:      # the record is still done: keep it, say why, go on
         return _outcome(job, "skipped", record_key=key, sample_sha256=meta.get("sample_sha256"),
@@ -121,38 +144,36 @@ def _rescore(job: dict, folder: Path, key: str, meta: dict) -> dict:
     entry = _outcome(job, "skipped", record_key=key, sample_sha256=new.get("sample_sha256"),
                      rescored=True, rescored_from=old, rescored_to=new["metrics_version"],
                      task_seconds=time.perf_counter() - t0, computed_at=new.get("computed_at"))
-    mf.Manifest(job["out"]).append({**entry, "status": "done", "split": job.get("split")})
+    mf.Manifest(job.out).append({**entry, "status": "done", "split": job.split})
     return entry
 
 
-def _load(job: dict):
-    from pipeline.ingest import load_record
-    from pipeline.shapenet import ShapeRecord
+def _load(job: ShapeJob):
+    from pipeline.ingest import load_record  # trimesh: see the module docstring
 
-    return load_record(ShapeRecord.from_dict(job["record"]))
+    return load_record(ShapeRecord.from_dict(job.record))
 
 
-def process_shape(job: dict) -> dict:
+def process_shape(job: ShapeJob) -> dict:
     """Fit one shape and write its record (see the module docstring). Returns the outcome."""
     t0 = time.perf_counter()
     done = skip_if_done(job)
     if done is not None:
         return done
-    out, synset, model_id = job["out"], job["synset"], job["model_id"]
-    folder = mf.record_folder(out, synset, model_id)
-    work = mf.work_folder(out, synset, model_id)
-    cfg = make_config(job["preset"], job.get("overrides"))
-    if cfg.hash() != job["config_hash"]:
+    out, synset, model_id = job.out, job.synset, job.model_id
+    folder, work = job.folder, job.work
+    cfg = make_config(job.preset, job.overrides)
+    if cfg.hash() != job.config_hash:
         raise RuntimeError(f"config hash {cfg.hash()} differs from the build's "
-                           f"{job['config_hash']}: worker and flow run different code")
-    grid = grid_for(cfg.resolution, job.get("grid_file"), job.get("boundary") or "cube")
-    if grid.hash != job["grid_hash"]:
-        raise RuntimeError(f"grid hash {grid.hash} differs from the build's {job['grid_hash']}")
+                           f"{job.config_hash}: worker and flow run different code")
+    grid = grid_for(cfg.resolution, job.grid_file, job.boundary)
+    if grid.hash != job.grid_hash:
+        raise RuntimeError(f"grid hash {grid.hash} differs from the build's {job.grid_hash}")
 
     def fail(reason: str, message: str) -> dict:
         mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
-                         message=message, source=job["path"], config_hash=job["config_hash"],
-                         grid_hash=job["grid_hash"])
+                         message=message, source=job.path, config_hash=job.config_hash,
+                         grid_hash=job.grid_hash)
         entry = _outcome(job, "failed", reason=reason, message=message,
                          task_seconds=time.perf_counter() - t0)
         mf.Manifest(out).append({**entry, "status": "failed"})
@@ -160,7 +181,7 @@ def process_shape(job: dict) -> dict:
 
     work.mkdir(parents=True, exist_ok=True)
     try:
-        from fitting.fit import fit_shape
+        from fitting.fit import fit_shape  # see the module docstring
         from fitting.record import write_fit_record
 
         shape = _load(job)
@@ -187,5 +208,5 @@ def process_shape(job: dict) -> dict:
     entry = _outcome(job, "fitted", record_key=meta["key"], sample_sha256=meta["sample_sha256"],
                      fit_seconds=fit_seconds, task_seconds=time.perf_counter() - t0,
                      resumed_from=meta.get("resumed_from"), computed_at=meta.get("computed_at"))
-    mf.Manifest(out).append({**entry, "status": "done", "split": job.get("split")})
+    mf.Manifest(out).append({**entry, "status": "done", "split": job.split})
     return entry

@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from flows.build_config import grid_for, make_config
 from pipeline import manifest as mf
 from pipeline.grid import grid_from_doc
+from pipeline.shapenet import discover
 
 
 class StatusError(ValueError):
@@ -32,9 +34,6 @@ def _build_status(out: Path, source: str | Path | None) -> dict:
     info = mf.read_build_info(out)
     if info is None:
         raise StatusError(f"{out} has no {mf.BUILD_INFO_NAME}: no build ran there")
-    from flows.tasks import grid_for, make_config
-    from pipeline.shapenet import discover
-
     if info.get("imported"):
         return _imported_status(out, info)
     src = Path(source) if source is not None else Path(info["source"])

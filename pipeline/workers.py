@@ -1,10 +1,24 @@
 """A pool of long-lived single-process workers for per-shape work (one core each).
 
 Each slot is its own one-process `ProcessPoolExecutor` (spawn start method, initialised with
-one thread for torch / drjit / BLAS), so a worker that dies (segfault, OOM kill, kill -9)
-breaks only its own slot: the slot is replaced with a fresh process and the call raises
-`WorkerDied`, a transient error the caller retries. One shared pool of N processes would
-instead go BrokenProcessPool for every task in flight.
+one thread for torch / BLAS, plus whatever `WorkerConfig.initializers` the caller adds, e.g.
+flows.worker_init's Dr.Jit limit: this library names no renderer). Recycling after
+`max_tasks_per_worker` calls is the executor's own `max_tasks_per_child`.
+
+What the standard library cannot do, and this module does by hand:
+- isolation of a death: one shared N-process executor goes BrokenProcessPool for every task
+  in flight when one process dies (segfault, OOM kill, kill -9); here only that slot breaks,
+  it is replaced with a fresh process and the call raises `WorkerDied`, a transient error
+  the caller retries, with the dead process's exit status (OOM or not);
+- a per-call timeout that stops the work: `Future.result(timeout)` only stops waiting, the
+  process goes on fitting; here the slot's process is SIGKILLed and replaced (WorkerTimeout);
+- a memory limit (RLIMIT_AS in the initialiser) and an orphan check (a parent-watch thread:
+  an executor's workers notice a dead parent only between tasks, not in a fit of hours).
+
+`max_tasks_per_child` deadlocks on Python 3.11-3.13 when tasks queue behind a worker that
+exits at its limit (CPython gh-115634: no replacement is spawned); a slot here never holds
+more than its start-up probe and one call, a case that does not trigger it
+(tests/test_build_flow.py recycles with and without start()).
 
 `WorkerPool.run` blocks; it is meant to be called from N threads (e.g. Prefect's
 ThreadPoolTaskRunner), each taking a free slot for the duration of one call.
@@ -17,14 +31,15 @@ import os
 import queue
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, TimeoutError as FuturesTimeout
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FuturesTimeout
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable
 
 #: Environment for one-thread numerical libraries, set before they are imported.
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-                     "NUMEXPR_NUM_THREADS": "1", "DRJIT_NUM_THREADS": "1"}
+                     "NUMEXPR_NUM_THREADS": "1"}
 
 
 class WorkerDied(RuntimeError):
@@ -54,11 +69,15 @@ class WorkerTimeout(TimeoutError):
 class WorkerConfig:
     workers: int = 1                      # processes (one core each)
     start_method: str = "spawn"           # fork would copy the parent's thread pools and locks
-    single_thread: bool = True            # one thread for torch / drjit / BLAS in each worker
+    single_thread: bool = True            # one thread for torch / BLAS in each worker
     max_tasks_per_worker: int | None = None   # recycle a process after this many calls
     orphan_check_s: float = 1.0           # a worker exits this soon after its parent dies
     preload: tuple[str, ...] = ()         # modules each worker imports at start-up
     memory_limit_mb: int | None = None    # address-space limit per worker (None: default_memory_limit_mb(), 0: off)
+    #: called (no arguments) in each worker at start-up, after the one-thread environment and
+    #: before the preloads: the caller's own libraries' settings (e.g. a renderer's thread
+    #: pool). Module-level functions: they are pickled to the spawned process.
+    initializers: tuple[Callable[[], None], ...] = ()
 
 
 #: RLIMIT_AS of a worker by default: this fraction of physical memory (at least MIN_MEMORY_MB).
@@ -101,9 +120,11 @@ def set_memory_limit(limit_mb: int | None) -> None:
 
 
 def init_worker(single_thread: bool = True, orphan_check_s: float = 1.0,
-                preload: tuple[str, ...] = (), memory_limit_mb: int | None = 0) -> None:
-    """Worker initialiser: one-thread libraries, preloaded modules, exit when the parent is
-    gone, an address-space limit (memory_limit_mb MiB; None or 0: none).
+                preload: tuple[str, ...] = (), memory_limit_mb: int | None = 0,
+                initializers: tuple[Callable[[], None], ...] = ()) -> None:
+    """Worker initialiser: one-thread torch / BLAS, the caller's `initializers`, preloaded
+    modules, exit when the parent is gone, an address-space limit (memory_limit_mb MiB;
+    None or 0: none).
 
     The parent-watch thread matters after kill -9 of a build: a worker would otherwise go on
     fitting (and writing checkpoints) next to the next build's worker.
@@ -111,15 +132,13 @@ def init_worker(single_thread: bool = True, orphan_check_s: float = 1.0,
     if single_thread:
         os.environ.update(SINGLE_THREAD_ENV)
         try:
+            # optional: the pool also serves torch-free work
             import torch
             torch.set_num_threads(1)
         except ImportError:
             pass
-        try:
-            import drjit
-            drjit.set_thread_count(1)
-        except ImportError:
-            pass
+    for fn in initializers:
+        fn()
     if orphan_check_s > 0:
         parent = os.getppid()
 
@@ -168,7 +187,6 @@ class WorkerPool:
             raise ValueError(f"workers must be >= 1, got {self.config.workers}")
         self._ctx = mp.get_context(self.config.start_method)
         self._slots: list[ProcessPoolExecutor | None] = [None] * self.config.workers
-        self._calls = [0] * self.config.workers
         self._free: queue.Queue[int] = queue.Queue()
         for i in range(self.config.workers):
             self._free.put(i)
@@ -186,20 +204,15 @@ class WorkerPool:
         c = self.config
         return ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=init_worker,
                                    initargs=(c.single_thread, c.orphan_check_s, tuple(c.preload),
-                                             self.memory_limit_mb))
+                                             self.memory_limit_mb, tuple(c.initializers)),
+                                   max_tasks_per_child=c.max_tasks_per_worker or None)
 
     def _executor(self, slot: int) -> ProcessPoolExecutor:
         with self._lock:
             if self._closed:
                 raise RuntimeError("worker pool is closed")
-            limit = self.config.max_tasks_per_worker
-            if self._slots[slot] is not None and limit and self._calls[slot] >= limit:
-                self._slots[slot].shutdown(wait=True)
-                self._slots[slot] = None
             if self._slots[slot] is None:
                 self._slots[slot] = self._new_executor()
-                self._calls[slot] = 0
-            self._calls[slot] += 1
             return self._slots[slot]
 
     def _replace(self, slot: int, ex: ProcessPoolExecutor) -> None:

@@ -2,8 +2,12 @@
 (integration, real smoke fits on toy meshes under the Prefect test harness)."""
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -11,6 +15,8 @@ from pathlib import Path
 import pytest
 from helpers import wait_for as _wait_for
 
+from pipeline import manifest as mf
+from pipeline import store
 from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 
@@ -107,6 +113,44 @@ def test_max_tasks_per_worker_recycles_the_process():
         assert pids[0] == pids[1] and pids[2] == pids[3] and pids[1] != pids[2]
 
 
+@pytest.mark.parametrize("limit", [1, 2, 3])
+def test_recycling_after_start_never_stalls(limit):
+    """start()'s probe counts as a call and may still be queued when the first call comes:
+    the executor's own max_tasks_per_child must keep replacing the process (CPython
+    gh-115634 stalls when calls queue behind a retiring worker)."""
+    with WorkerPool(WorkerConfig(workers=1, max_tasks_per_worker=limit)).start() as pool:
+        pids = [pool.run(_sleep_pid, 0, timeout=60) for _ in range(2 * limit + 2)]
+    assert len(set(pids)) >= 2                  # recycled at least once, no call timed out
+
+
+_INIT_MARK = "TETRAPIPE_TEST_INITIALIZER"
+
+
+def _mark_initialized():
+    os.environ[_INIT_MARK] = str(os.getpid())
+
+
+def _env(name):
+    return os.environ.get(name)
+
+
+def test_initializers_run_in_each_worker_and_flows_limits_drjit():
+    from flows.worker_init import WORKER_INITIALIZERS
+
+    with WorkerPool(WorkerConfig(workers=1, initializers=(_mark_initialized,))) as pool:
+        assert pool.run(_env, _INIT_MARK) == str(pool.pids()[0])
+    with WorkerPool(WorkerConfig(workers=1, initializers=WORKER_INITIALIZERS)) as pool:
+        assert pool.run(_drjit_threads) == 1
+    with WorkerPool(WorkerConfig(workers=1)) as pool:   # the library alone: drjit untouched
+        assert pool.run(_has_module, "drjit") is False
+
+
+def _drjit_threads():
+    import drjit
+
+    return drjit.thread_count()
+
+
 def _has_module(name):
     import sys
 
@@ -127,16 +171,53 @@ def test_pool_rejects_zero_workers():
         WorkerPool(WorkerConfig(workers=0))
 
 
+# ----------------------------------------------------------------------------- config, job
+def test_build_config_is_the_flow_signature():
+    """BuildConfig's fields are build-dataset's parameters (names, order, defaults): the CLI,
+    the flow and deploy check one set, and deployments pass them by name."""
+    import dataclasses
+    import inspect
+
+    import flows.build as fb
+    from flows.build_cli import run_build_cli
+    from flows.build_config import BuildArgumentError, BuildConfig
+    from flows.deploy import DeployError
+
+    sig = inspect.signature(fb.build_dataset.fn).parameters
+    flds = dataclasses.fields(BuildConfig)
+    assert [f.name for f in flds] == list(sig)
+    assert all(f.default == sig[f.name].default for f in flds if f.name not in ("source", "out"))
+    cfg = BuildConfig(Path("src"), "out", synsets=["a"], quality=["fscore_h>=0.5"],
+                      max_failed="0.5", shapes_per_task="2")
+    assert (cfg.source, cfg.synsets, cfg.max_failed, cfg.shapes_per_task) == ("src", ("a",), 0.5, 2)
+    assert cfg.to_params()["synsets"] == ["a"] and cfg.gate.to_dict() != BuildConfig("s", "o").gate.to_dict()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.workers = 2
+    for bad, msg in (({"preset": "huge"}, "unknown preset"), ({"workers": 0}, "workers"),
+                     ({"split": "train"}, "needs split_csv"), ({"boundary": "x"}, "boundary"),
+                     ({"quality": ["fscore_h=1"]}, "fscore_h"),
+                     ({"dask_address": "tcp://h:1"}, "needs runner dask")):
+        with pytest.raises(BuildArgumentError, match=msg):
+            BuildConfig("s", "o", **bad)
+    assert issubclass(DeployError, BuildArgumentError) and issubclass(BuildArgumentError, ValueError)
+    assert fb.run_build_cli is run_build_cli            # kept where flows.demo takes it
+
+
+def test_shape_job_pickles_and_names_its_folders(tmp_path):
+    import pickle
+
+    from flows.shape_job import ShapeJob
+
+    job = ShapeJob(out=str(tmp_path), synset="s", model_id="m", path=None, split="train",
+                   record={"synset": "s"}, preset="smoke", overrides={"resolution": 16},
+                   config_hash="c", grid_hash="g", num_vertices=8)
+    assert pickle.loads(pickle.dumps(job)) == job
+    assert job.key == "s/m" and job.folder == mf.record_folder(tmp_path, "s", "m")
+    assert job.work == mf.work_folder(tmp_path, "s", "m") and job.done_key() is None
+
+
 # ----------------------------------------------------------------------------- the flow
 # Real smoke fits (R=16) on procedural toy shapes, under the Prefect test harness.
-import json
-import shutil
-import subprocess
-import sys
-
-from pipeline import manifest as mf
-from pipeline import store
-
 SMOKE = dict(preset="smoke", resolution=16)
 N_SHAPES = 3                                  # first shapes of the toy tree, sorted
 
@@ -277,7 +358,7 @@ def test_config_change_recomputes_only_stale_shapes(full_build, procedural_tree,
 
 def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
     """Each bad mesh fails with its reason, the good one is done, exit status 3."""
-    from flows.build import run_build_cli
+    from flows.build_cli import run_build_cli
     from pipeline.toy import BAD_CASES, BAD_SYNSET
 
     out = tmp_path / "out"
@@ -334,7 +415,7 @@ def test_fail_fast_stops_at_first_failure(toy_tree_bad, tmp_path, prefect_harnes
 
 
 def test_bad_arguments_exit_2(procedural_tree, tmp_path):
-    from flows.build import run_build_cli
+    from flows.build_cli import run_build_cli
 
     msgs = []
     kw = dict(progress=False, err=msgs.append)
@@ -353,7 +434,8 @@ def test_bad_arguments_exit_2(procedural_tree, tmp_path):
 
 def test_concurrent_build_refused(procedural_tree, tmp_path, prefect_harness):
     """A build holding OUT/.lock in another process refuses a second one (exit 2)."""
-    from flows.build import BuildLocked, build_dataset, run_build_cli
+    from flows.build import BuildLocked, build_dataset
+    from flows.build_cli import run_build_cli
 
     out = tmp_path / "out"
     ready = tmp_path / "ready"
@@ -382,7 +464,7 @@ def test_concurrent_build_refused(procedural_tree, tmp_path, prefect_harness):
 @pytest.mark.slow
 def test_kill_9_mid_fit_resumes_from_checkpoint(full_build, procedural_tree, tmp_path,
                                                 prefect_harness):
-    from flows.build import run_build_cli
+    from flows.build_cli import run_build_cli
 
     ref_out, _ = full_build
     keys = sorted(_done_keys(ref_out))[:2]

@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,8 +30,15 @@ def test_every_command_has_help():
 
 
 def test_console_script_is_installed():
-    out = subprocess.run([sys.executable, "-m", "flows.cli", "--help"], capture_output=True, text=True)
-    assert out.returncode == 0 and "fit" in out.stdout
+    """The installed `tetrapipe` entry point (pyproject [project.scripts]) itself, not
+    `python -m flows.cli`, which would not see a broken entry point."""
+    exe = Path(sys.executable).with_name("tetrapipe")
+    assert exe.is_file(), f"no console script {exe}: pip install -e . first"
+    out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert all(verb in out.stdout for verb in ("build", "status", "fit", "deploy"))
+    ver = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=120)
+    assert ver.returncode == 0 and ver.stdout.startswith("tetrapipe ")
 
 
 def test_grid_and_discover(tmp_path):

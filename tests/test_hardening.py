@@ -21,8 +21,8 @@ from urllib.parse import unquote
 
 import numpy as np
 import pytest
-from helpers import interrupt_at as _interrupt_at
 import torch
+from helpers import interrupt_at as _interrupt_at
 
 from fitting import fit as fit_mod
 from fitting.config import FitConfig
@@ -168,9 +168,10 @@ def test_every_loader_refuses_pickles():
 
 
 def test_cached_targets_with_an_object_array_are_rendered_again(chair, grid, tmp_path):
+    import dataclasses
+
     from fitting import targets as tg
     from fitting.camera import sample_cameras
-    import dataclasses
 
     cfg = _cfg()
     cams = sample_cameras(cfg.views, dataclasses.replace(cfg.camera, resolution=cfg.render.resolution),
@@ -361,7 +362,7 @@ def test_report_links_are_quoted_relative_paths(tmp_path):
 
 
 def test_markdown_summary_escapes_names_and_messages(tmp_path):
-    from flows.build import _summary_markdown
+    from flows.build_summary import summary_markdown as _summary_markdown
 
     summary = {"out": "out](javascript:alert(1))", "source": "/src`x", "preset": "toy",
                "config_hash": "c" * 16, "resolution": 16, "grid_hash": "g" * 16, "shapes": 1,
@@ -383,8 +384,9 @@ def test_markdown_summary_escapes_names_and_messages(tmp_path):
 def test_artifacts_stay_bounded_at_scale():
     # at 50k shapes the table artifact and the markdown summary hold the shapes that need a
     # look first, capped (report.html holds them all)
-    from flows.build import (MARKDOWN_FAILED_ROWS, METRICS_TABLE_ROWS, _metrics_table,
-                             _summary_markdown)
+    from flows.build_summary import MARKDOWN_FAILED_ROWS, METRICS_TABLE_ROWS
+    from flows.build_summary import metrics_table as _metrics_table
+    from flows.build_summary import summary_markdown as _summary_markdown
 
     states = [mf.ShapeState(synset="s", model_id=f"m{i:05d}",
                             status="failed" if i % 50 == 0 else "done", reason="unreadable")

@@ -72,7 +72,7 @@ def _alloc(mb):
 
 
 def _note(job) -> None:
-    with open(Path(job["out"]) / "attempts.txt", "a") as f:
+    with open(Path(job.out) / "attempts.txt", "a") as f:
         f.write(f"{os.getpid()}\n")
 
 
@@ -119,7 +119,8 @@ def test_dask_address_allow_list(monkeypatch):
 
 def test_dask_address_refused_by_build_flow_and_deploy(procedural_tree, tmp_path, monkeypatch,
                                                        prefect_harness):
-    from flows.build import BuildArgumentError, build_dataset, run_build_cli
+    from flows.build import BuildArgumentError, build_dataset
+    from flows.build_cli import run_build_cli
     from flows.deploy import DeployError, build_defaults
 
     monkeypatch.setenv("TETRAPIPE_DASK_ALLOW", "dask-scheduler:8786")
@@ -166,14 +167,15 @@ def test_pool_timeout_kills_the_worker_and_replaces_it():
 
 
 def test_default_task_timeout_scales_with_the_preset():
-    from flows.build import default_task_timeout, validate_build_args
+    from flows.build import default_task_timeout
+    from flows.build_config import BuildConfig
 
     t = {p: default_task_timeout(p) for p in ("smoke", "toy", "fast", "paper")}
     assert 0 < t["smoke"] < t["toy"] < t["fast"] < t["paper"]
     assert t["paper"] >= 10 * 6.8 * 3600          # 10x the measured CPU time per shape
     assert default_task_timeout("fast", 192) > t["fast"]
     with pytest.raises(ValueError, match="timeout"):
-        validate_build_args(".", "/tmp/x-never", task_timeout=-1)
+        BuildConfig(".", "/tmp/x-never", task_timeout=-1)
 
 
 def test_task_timeout_fails_as_timeout_after_one_retry(procedural_tree, tmp_path, monkeypatch,
@@ -298,7 +300,7 @@ def test_worker_died_keeps_its_exit_status():
 
 # ----------------------------------------------------------------------------- item 8
 def _build_code(source, out, **kw):
-    from flows.build import run_build_cli
+    from flows.build_cli import run_build_cli
 
     msgs = []
     code = run_build_cli(source=source, out=out, progress=False, err=msgs.append, **SMOKE, **kw)

@@ -14,8 +14,13 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from flows.build import (EXIT_FAILED, EXIT_PARTIAL, build_verdict, check_max_failed,
-                         BuildArgumentError)
+from flows.build import (
+    EXIT_FAILED,
+    EXIT_PARTIAL,
+    BuildArgumentError,
+    build_verdict,
+    check_max_failed,
+)
 from flows.cli import app, package_version
 
 SMOKE = ["--preset", "smoke", "--resolution", "16", "--runner", "thread", "--no-progress"]
@@ -97,6 +102,7 @@ def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect
     the same with --max-failed 0.0: Failed, exit 4; without the malformed one: Completed,
     exit 0; the mesh-less folder is skipped throughout, never failed."""
     from prefect.client.schemas.objects import StateType
+
     from pipeline.toy import BAD_SYNSET
 
     out = tmp_path / "out"
@@ -149,7 +155,9 @@ def test_zero_done_is_failed_and_python_callers_get_the_summary(toy_tree_bad, tm
     summary (exit_code 4), return_state=True gives the Failed state with the summary as its
     result, and run_build_cli exits 4."""
     from prefect.client.schemas.objects import StateType
-    from flows.build import build_dataset, run_build_cli
+
+    from flows.build import build_dataset
+    from flows.build_cli import run_build_cli
     from pipeline.toy import BAD_SYNSET
 
     src, out = tmp_path / "src", tmp_path / "out"
@@ -172,6 +180,7 @@ def test_zero_done_is_failed_and_python_callers_get_the_summary(toy_tree_bad, tm
 
 def test_all_done_is_completed(procedural_tree, tmp_path, prefect_harness):
     from prefect.client.schemas.objects import StateType
+
     from flows.build import build_dataset
 
     state = build_dataset(source=str(procedural_tree), out=str(tmp_path / "out"), limit=1,

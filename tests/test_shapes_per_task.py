@@ -62,10 +62,10 @@ def test_a_shape_that_raises_runs_again_alone(procedural_tree, tmp_path, prefect
     victim = {}
 
     def flaky(job):
-        calls.append(job["model_id"])
+        calls.append(job.model_id)
         if not victim:
-            victim["id"] = job["model_id"]
-        if job["model_id"] == victim["id"] and calls.count(job["model_id"]) == 1:
+            victim["id"] = job.model_id
+        if job.model_id == victim["id"] and calls.count(job.model_id) == 1:
             raise OSError("disk hiccup (injected)")
         return real(job)
 

@@ -1,0 +1,163 @@
+"""`tetrapipe build`'s driver: check the parameters (BuildConfig) and the lock before
+Prefect starts, run the build-dataset flow with a progress bar and SIGTERM handling, print
+the summary and return the exit status. flows.cli's `build` verb calls `run_build_cli`."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+import flows.build as build_flow
+from flows.build import EXIT_TERMINATED, BuildInterrupted, progress_listener
+from flows.build_config import BuildArgumentError, BuildConfig
+from pipeline.lock import BuildLock, BuildLocked
+
+
+def split_list(values: list[str] | None) -> list[str] | None:
+    """--synsets a,b --synsets c -> [a, b, c]."""
+    if not values:
+        return None
+    return [v for item in values for v in item.split(",") if v.strip()] or None
+
+
+class ProgressBar:
+    """rich progress bar with ETA on stderr, fed by progress_listener events."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.progress = None
+        self.task_id = None
+
+    def __call__(self, ev: dict) -> None:
+        if not self.enabled:
+            return
+        if ev["event"] == "start":
+            self.progress = Progress(TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(),
+                                     TextColumn("{task.fields[counts]}"), TimeElapsedColumn(),
+                                     TextColumn("ETA"), TimeRemainingColumn(),
+                                     console=Console(stderr=True), transient=False)
+            self.progress.start()
+            self.task_id = self.progress.add_task("build", total=ev["total"], counts="")
+        elif self.progress is not None:
+            c = ev["counts"]
+            self.progress.update(self.task_id, completed=ev["completed"],
+                                 counts=f"fitted {c.get('fitted', 0)} skipped {c.get('skipped', 0)} "
+                                        f"failed {c.get('failed', 0)}")
+            if ev["event"] == "end":
+                self.close()
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+            self.progress = None
+
+
+@contextmanager
+def stop_on_sigterm(grace_s: float = 25.0) -> Iterator[None]:
+    """While the build runs, SIGTERM stops it: BuildInterrupted unwinds the flow (worker
+    processes killed, records as they are, the lock released); should that take more than
+    grace_s, the workers are killed and the process exits EXIT_TERMINATED anyway."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    armed = threading.Event()
+
+    def last_resort() -> None:
+        time.sleep(grace_s)
+        build_flow.terminate_pools()
+        print(f"error: build stopped by SIGTERM (forced after {grace_s:g} s)", file=sys.stderr,
+              flush=True)
+        os._exit(EXIT_TERMINATED)     # the kernel releases the flock on OUT/.lock
+
+    def handler(signum, frame):
+        build_flow.set_interrupted()
+        if not armed.is_set():
+            armed.set()
+            threading.Thread(target=last_resort, name="sigterm-deadline", daemon=True).start()
+        raise BuildInterrupted(f"stopped by signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, split_csv=None,
+                  split=None, limit=None, workers=1, runner="process", dask_address=None,
+                  fail_fast=False, retry_failed=False, quality=None, seed=None,
+                  progress=True, as_json=False, echo=print, err=None, task_timeout=None,
+                  worker_memory_mb=None, grid=None, boundary="cube", verify=False,
+                  follow_symlinks=False, max_failed=1.0, shapes_per_task=1) -> int:
+    """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
+
+    Returns the exit status, agreeing with the flow run's final state (build_verdict):
+    0 all shapes done (state Completed; low quality included, model folders without a mesh
+    skipped), EXIT_PARTIAL 3 some failed, at most max_failed of them (state Partial, type
+    COMPLETED), EXIT_FAILED 4 more than max_failed failed or none is done (state Failed),
+    2 bad arguments or OUT locked by another build, EXIT_TERMINATED 143 stopped by SIGTERM
+    (shapes in flight are not done; a rerun resumes them).
+    """
+    err = err or (lambda m: print(m, file=sys.stderr))
+    if not os.environ.get("PREFECT_API_URL"):
+        # the temporary local server would otherwise log a failed telemetry call offline
+        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    try:
+        cfg = BuildConfig(source=source, out=out, resolution=resolution, preset=preset,
+                          synsets=split_list(synsets), split_csv=split_csv, split=split,
+                          limit=limit, workers=workers, runner=runner,
+                          dask_address=dask_address, fail_fast=fail_fast,
+                          retry_failed=retry_failed, quality=quality or None, seed=seed,
+                          task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
+                          grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
+                          verify=verify, follow_symlinks=follow_symlinks,
+                          max_failed=max_failed, shapes_per_task=shapes_per_task)
+        cfg.check()
+        if Path(out).is_dir():          # refuse early, before Prefect starts
+            BuildLock(out).acquire().release()
+    except (BuildArgumentError, BuildLocked) as exc:
+        err(f"error: {exc}")
+        return 2
+    bar = ProgressBar(progress)
+    try:
+        with stop_on_sigterm(), progress_listener(bar):
+            # by module attribute: a test replaces the flow to see that it never starts
+            summary = build_flow.build_dataset(**cfg.to_params())
+    except (BuildArgumentError, BuildLocked) as exc:
+        err(f"error: {exc}")
+        return 2
+    except BuildInterrupted:
+        bar.close()
+        err(f"error: build of {out} stopped by SIGTERM: finished shapes are kept, shapes in "
+            "flight are not done (rerun the same command to resume them)")
+        return EXIT_TERMINATED
+    finally:
+        bar.close()
+    if as_json:
+        echo(json.dumps(summary, indent=2, sort_keys=True))
+    err(f"{summary['done']}/{summary['shapes']} shapes done (low quality {summary['low_quality']}), "
+        f"{summary['failed']} failed"
+        + (f", {summary['skipped_no_mesh']} skipped (no mesh)" if summary.get("skipped_no_mesh")
+           else "")
+        + f"; fitted {summary['fitted']}, skipped {summary['skipped']} "
+        + (f"(re-scored {summary['rescored']}) " if summary.get("rescored") else "")
+        + f"in {summary['seconds']:.1f} s")
+    err(f"state {summary['state']} (exit {summary['exit_code']}): {summary['state_message']}")
+    err(f"report: {summary['report']}")
+    return int(summary["exit_code"])

@@ -20,8 +20,7 @@ spherical interpolation slerp(z_A, z_B, t), t = 0 .. 1, all sharing seed A's per
 stream, so the frames change smoothly and frame 0 is the plain sample of seed A.
 
 Mesh extraction, mesh files and the memorisation metrics live in diffusion.extract,
-pipeline.meshio and diffusion.memorise; `extract_mesh` is re-exported here for
-bench/model_speed.py.
+pipeline.meshio and diffusion.memorise.
 """
 from __future__ import annotations
 
@@ -32,7 +31,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from diffusion.extract import extract_mesh  # also re-exported: bench/model_speed.py imports it here
+from diffusion.extract import extract_mesh
 from diffusion.process import EMA, Diffusion, DiffusionConfig
 from diffusion.train import (
     CHECKPOINT_NAME,

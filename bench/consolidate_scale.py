@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -176,7 +175,7 @@ def main(argv=None) -> None:
         doc = json.loads((cons / "splits.json").read_text())
         pos = [k for k in doc["splits"]["train"] if k.startswith(SYNSETS[0] + "/")]
         pos = sum(k < key for k in pos)
-        r = step(f"float32, 1 record added ({key}: position {pos} of {SYNSETS[0]})", "float32")
+        step(f"float32, 1 record added ({key}: position {pos} of {SYNSETS[0]})", "float32")
         after = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in cons.rglob("shard_*.npy")}
         untouched = sum(after.get(p) == v for p, v in before.items())
         print(f"  shards untouched (same inode and mtime): {untouched} of {len(before)}; "

@@ -70,8 +70,8 @@ class _Stop(Exception):
 
 def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: int,
          minutes: float, out_dir: str) -> None:
-    from flows.presets import fit_config
     from fitting.fit import ShapeFitter
+    from flows.presets import fit_config
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 
@@ -114,8 +114,9 @@ def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: 
 
     def step_with_start(st, prof):
         if first[0] and st.it == 0:
-            from fitting.oracle import oracle_mesh
             import torch
+
+            from fitting.oracle import oracle_mesh
             ov, of, oc = oracle_mesh(fitter.shape, fitter.grid, fitter.oracle_sdf)
             oracle = fitter.evaluate(ov, of, torch.from_numpy(oc), torch.from_numpy(ov))
             first[0] = False
@@ -232,8 +233,8 @@ def plot(a) -> None:
 
 
 def _split_one(preset: str, resolution: int, iters: int, path: str, q) -> None:
-    from flows.presets import fit_config
     from fitting.fit import fit_shape
+    from flows.presets import fit_config
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 

@@ -37,9 +37,9 @@ def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q)
     import torch
 
     from fitting.config import FitConfig
-    from flows.presets import fit_config
     from fitting.fit import ShapeFitter, fit_shape
     from fitting.oracle import oracle_mesh
+    from flows.presets import fit_config
     from pipeline.grid import make_grid
     from pipeline.ingest import load_shape
 
@@ -63,8 +63,9 @@ def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q)
 
 
 def main() -> None:
-    from bench.machine import cpu_name
     from convergence import shape_paths
+
+    from bench.machine import cpu_name
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shapes", default="bunny,car,airplane,toyplane")

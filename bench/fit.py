@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fitting.config import FitConfig  # noqa: E402
-from fitting.oracle import oracle_mesh  # noqa: E402
 from fitting.fit import fit_shape  # noqa: E402
+from fitting.oracle import oracle_mesh  # noqa: E402
 from fitting.render import RenderConfig  # noqa: E402
 from pipeline.grid import make_grid  # noqa: E402
 from pipeline.ingest import load_shape  # noqa: E402

@@ -48,6 +48,7 @@ def _peak_mb(device) -> float | None:
 
 def _shape(name: str, tmp: str):
     from convergence import shape_paths
+
     from pipeline.ingest import load_shape
 
     return load_shape(shape_paths(Path(tmp))[name])
@@ -78,8 +79,8 @@ def render_once(variant: str, device: str, tmp: str, res: int) -> dict:
 
 
 def fit_bench(preset: str, device: str, tmp: str, resolution: int, quick: bool) -> dict:
-    from flows.presets import fit_config
     from fitting.fit import fit_shape
+    from flows.presets import fit_config
     from pipeline.grid import make_grid
 
     kw = dict(resolution=resolution, device=device)
@@ -105,12 +106,12 @@ def train_bench(device: str, tmp: str, resolution: int, quick: bool) -> dict:
     import numpy as np
     import torch
 
-    from fitting.oracle import oracle_sdf
-    from pipeline.dataset import normalize
-    from pipeline.grid import make_grid
     from diffusion.process import Diffusion
     from diffusion.train import default_model_factory, diffusion_config, make_pruning
+    from fitting.oracle import oracle_sdf
     from flows.presets import train_configs
+    from pipeline.dataset import normalize
+    from pipeline.grid import make_grid
 
     dev = torch.device(device)
     grid = make_grid(resolution)

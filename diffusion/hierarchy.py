@@ -27,10 +27,16 @@ from typing import Sequence
 
 import numpy as np
 
+from diffusion.neighbors import (
+    KERNEL_SIZE,
+    NEIGHBOR_VERSION,
+    NeighborConfig,
+    knn_table,
+    neighbor_table,
+    table_collisions,
+)
 from pipeline.atomic import save_npz
 from pipeline.grid import TetGrid, make_grid
-from diffusion.neighbors import (KERNEL_SIZE, NEIGHBOR_VERSION, NeighborConfig, knn_table,
-                                      neighbor_table, table_collisions)
 from pipeline.paths import cache_dir as _cache_root
 
 log = logging.getLogger(__name__)

@@ -44,10 +44,10 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pipeline.dataset import surface_mask
-from pipeline.grid import TetGrid, build_edges
 from diffusion.config import ModelConfig
 from diffusion.hierarchy import Hierarchy
+from pipeline.dataset import surface_mask
+from pipeline.grid import TetGrid, build_edges
 
 
 def surface_vertices(sdf, edges: np.ndarray) -> np.ndarray:

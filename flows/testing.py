@@ -63,8 +63,11 @@ def procedural_meshes(procedural_tree) -> dict[str, Path]:
 def prefect_harness(tmp_path_factory):
     """Run flows against a throwaway Prefect server and storage for the whole session."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    from prefect.settings import (PREFECT_LOCAL_STORAGE_PATH, PREFECT_SERVER_ANALYTICS_ENABLED,
-                                  temporary_settings)
+    from prefect.settings import (
+        PREFECT_LOCAL_STORAGE_PATH,
+        PREFECT_SERVER_ANALYTICS_ENABLED,
+        temporary_settings,
+    )
     from prefect.testing.utilities import prefect_test_harness
 
     storage = tmp_path_factory.mktemp("prefect_storage")

@@ -4,8 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from fitting.camera import (OBJECT_HALF_EXTENT, Camera, CameraConfig, fibonacci_sphere,
-                            fixed_cameras, look_at, rays, sample_cameras, view_radius)
+from fitting.camera import (
+    OBJECT_HALF_EXTENT,
+    Camera,
+    CameraConfig,
+    fibonacci_sphere,
+    fixed_cameras,
+    look_at,
+    rays,
+    sample_cameras,
+    view_radius,
+)
 
 
 def _frame_ok(cam: Camera):

@@ -2,9 +2,9 @@
 import pytest
 import torch
 
+from diffusion.train import TrainConfig
 from flows.presets import fit_config
 from pipeline.devices import resolve_device
-from diffusion.train import TrainConfig
 
 
 def test_resolve_device_rules():

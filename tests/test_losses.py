@@ -3,8 +3,13 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from fitting.losses import (chamfer_loss, sample_mesh_points, sdf_reg_loss, umbrella_laplacian,
-                            weighted_sum)
+from fitting.losses import (
+    chamfer_loss,
+    sample_mesh_points,
+    sdf_reg_loss,
+    umbrella_laplacian,
+    weighted_sum,
+)
 
 
 def test_sdf_reg_zero_without_sign_change_and_pushes_to_agreement():

@@ -6,10 +6,17 @@ import logging
 import numpy as np
 import pytest
 
-from pipeline.grid import make_grid
 from diffusion.hierarchy import build_hierarchy
-from diffusion.neighbors import (KERNEL_SIZE, assign_bins, knn_table, lattice_coords,
-                                      nearest_bin_collisions, neighbor_table, table_collisions)
+from diffusion.neighbors import (
+    KERNEL_SIZE,
+    assign_bins,
+    knn_table,
+    lattice_coords,
+    nearest_bin_collisions,
+    neighbor_table,
+    table_collisions,
+)
+from pipeline.grid import make_grid
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from fitting.config import FitConfig
-from flows.presets import FIT_PRESETS as PRESETS, fit_config
 from fitting.fit import fit_shape
+from flows.presets import FIT_PRESETS as PRESETS
+from flows.presets import fit_config
 from pipeline.grid import make_grid
 from pipeline.ingest import load_shape
 

@@ -12,8 +12,14 @@ import trimesh
 from fitting.antialias import antialias, edge_adjacency
 from fitting.camera import look_at, rays
 from fitting.raycast import RayCaster, init_mitsuba, kernel_stats, resolve_variant
-from fitting.render import (RenderConfig, Renderer, face_normals, intersect_triangles,
-                            shade_hits, vertex_normals)
+from fitting.render import (
+    RenderConfig,
+    Renderer,
+    face_normals,
+    intersect_triangles,
+    shade_hits,
+    vertex_normals,
+)
 from pipeline.errors import ShapeError
 
 REPO = Path(__file__).resolve().parents[1]

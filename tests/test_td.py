@@ -23,8 +23,7 @@ from typer.testing import CliRunner
 from pipeline import dataset as ds
 from pipeline import grid as G
 from pipeline import manifest as mf
-from pipeline import store
-from pipeline import td
+from pipeline import store, td
 
 GRIDS = Path(__file__).resolve().parent / "data" / "td_grids"     # TD's files, see NOTICE
 TD16, TD32 = GRIDS / "16_tets.npz", GRIDS / "32_tets.npz"

@@ -126,7 +126,7 @@ services:
     entrypoint: ["dask"]
     command: ["worker", "tcp://dask-scheduler:8786", "--nworkers", "1", "--nthreads", "1",
               "--dashboard-address", ":8789",
-              "--preload", "from pipeline.workers import init_worker; init_worker(orphan_check_s=0)"]
+              "--preload", "from flows.worker_init import init_worker; init_worker(orphan_check_s=0)"]
     deploy:
       replicas: 2
     depends_on:

@@ -57,7 +57,7 @@ def task_run_seconds(flow_run_id: str) -> dict[str, float]:
 
 #: the Dask workers' preload (compose.yaml's dask-worker --preload): torch, drjit and BLAS on
 #: one thread per worker process, like pipeline.workers' own processes
-DASK_PRELOAD = "from pipeline.workers import init_worker\ninit_worker(orphan_check_s=0)\n"
+DASK_PRELOAD = "from flows.worker_init import init_worker\ninit_worker(orphan_check_s=0)\n"
 
 
 def run(src: Path, workers: int, preset: str, resolution: int | None, runner: str = "process",

@@ -11,7 +11,7 @@ not depend on the surface-metric version and are kept, as is every other field. 
 mesh.ply and preview.png are not touched, so the record key and `sample_sha256` still hold:
 a re-scored record is as done as before (pipeline.manifest.is_done).
 
-No Prefect here: `tetrapipe rescore` (flows.cli) and the build (flows.tasks.process_shape)
+No Prefect here: `tetrapipe rescore` (flows.cli) and the build (flows.shape_job.process_shape)
 call it.
 """
 from __future__ import annotations

@@ -109,15 +109,6 @@ __all__ = ["build_dataset", "BuildArgumentError", "BuildConfig", "BuildLocked",
            "BuildInterrupted", "progress_listener", "FLOW_NAME", "RUNNERS"]
 
 
-def __getattr__(name: str):
-    # flows.demo (and its test) still take run_build_cli from here; flows.build_cli imports
-    # this module, so the name is resolved on first use instead of at import (a cycle)
-    if name == "run_build_cli":
-        from flows.build_cli import run_build_cli
-
-        return run_build_cli
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 class BuildInterrupted(BaseException):
     """The build was stopped by SIGTERM (the CLI exits EXIT_TERMINATED)."""

@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 
 from fitting.oracle import oracle_mesh, oracle_sdf
-from flows.build import EXIT_FAILED, run_build_cli
+from flows.build import EXIT_FAILED
+from flows.build_cli import run_build_cli
 from flows.sample import sample as sample_flow
 from flows.status import build_status, format_status
 from flows.train import train as train_flow

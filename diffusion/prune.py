@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import connected_components
 
 from diffusion.config import ModelConfig
 from diffusion.hierarchy import Hierarchy
+from diffusion.unet import TetUNet
 from pipeline.dataset import surface_mask
 from pipeline.grid import TetGrid, build_edges
 
@@ -221,8 +222,6 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
     core = push_down(hierarchy, core0)
     if rings is None:
         reference = hierarchy.with_core(core)
-        from diffusion.unet import TetUNet
-
         with torch.device("meta"):           # structure only: no weights are allocated
             net = TetUNet(config, reference)
         kept = [u | c for u, c in zip(net.reach(core0), core)]

@@ -9,7 +9,6 @@ import pytest
 from typer.testing import CliRunner
 
 from flows.cli import app
-from pipeline.toy import make_toy_tree
 
 runner = CliRunner()
 
@@ -41,22 +40,21 @@ def test_console_script_is_installed():
     assert ver.returncode == 0 and ver.stdout.startswith("tetrapipe ")
 
 
-def test_grid_and_discover(tmp_path):
+def test_grid_and_discover(tmp_path, toy_tree_bad):
     res = runner.invoke(app, ["grid", "16", "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 0
     info = json.loads(res.stdout)
     assert info["resolution"] == 16 and info["vertices"] > 700
     assert runner.invoke(app, ["grid", "18"]).exit_code == 2       # not divisible by 4
-    make_toy_tree(tmp_path / "toy", samples=False, bad=True)
-    res = runner.invoke(app, ["discover", str(tmp_path / "toy"), "--json"])
+    res = runner.invoke(app, ["discover", str(toy_tree_bad), "--json"])
     rows = [json.loads(line) for line in res.stdout.splitlines()]
     assert {r["model_id"] for r in rows} >= {"toy_chair_0", "toy_missing_0"}
     assert next(r for r in rows if r["model_id"] == "toy_missing_0")["path"] is None
 
 
 @pytest.mark.slow
-def test_fit_writes_a_record_and_prints_meta(tmp_path):
-    mesh = next(p for p in make_toy_tree(tmp_path / "toy", samples=False) if "chair" in str(p))
+def test_fit_writes_a_record_and_prints_meta(tmp_path, procedural_meshes):
+    mesh = procedural_meshes["chair"]
     out = tmp_path / "rec"
     res = subprocess.run([sys.executable, "-m", "flows.cli", "fit", str(mesh), str(out),
                           "--preset", "smoke", "--resolution", "16", "--json"],

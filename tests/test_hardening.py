@@ -38,8 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # ---------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
-def toy_paths(tmp_path_factory):
-    return make_toy_tree(tmp_path_factory.mktemp("toy"), samples=False)
+def toy_paths(procedural_meshes):
+    return list(procedural_meshes.values())
 
 
 def _path(paths, name):

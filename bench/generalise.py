@@ -12,7 +12,9 @@ Training (diffusion.train, ModelConfig.toy) runs on the whole train split, in ch
 --eval-minutes of training time, resumed from RUN/train each time; after each chunk --samples
 meshes are sampled (fixed seeds) and scored with `tetrapipe evaluate`'s function
 (flows.evaluate.evaluate_folders: 2048-point clouds, 1-NNA / COV / MMD with CD and EMD)
-against the first --test test members' fitted meshes. Three references, scored the same way:
+against the first --test test members' fitted meshes, plus the samples' fragmentation
+(median components and largest component's area share, bench/sample_components.py). Three
+references, scored the same way:
 - `train set`: the first --test train members against the same test set (what a generator
   that reproduced the training data would score);
 - `untrained`: the model at step 0 (the floor);
@@ -38,6 +40,7 @@ from pathlib import Path
 import numpy as np
 from convergence import svg_plot  # bench/convergence.py (the script's folder is on sys.path)
 from machine import cpu_name
+from sample_components import folder_stats  # bench/sample_components.py
 
 from diffusion import sample as sm
 from diffusion import train as tr
@@ -86,7 +89,10 @@ def score_folders(samples: Path, test_dir: Path) -> dict:
 def sample_and_score(run: Path, out: Path, a, test_dir: Path) -> dict:
     doc = sm.sample(run, out, count=a.samples, steps=a.sampler_steps, seed=10_000,
                     preview=preview_grid, preview_tile=96)
-    return {"step": doc["step"], **scores(evaluate_folders(out, test_dir, seed=0))}
+    frag = folder_stats(out)          # what the point-cloud metrics barely see: fragments
+    return {"step": doc["step"], **scores(evaluate_folders(out, test_dir, seed=0)),
+            "components_median": frag["components_q"][1],
+            "largest_share_median": frag["largest_share_q"][1]}
 
 
 def nearest_training(sample_dir: Path, train_records, n_candidates: int = 3) -> dict:

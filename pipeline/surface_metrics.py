@@ -102,14 +102,13 @@ def sample_surface(vertices, faces, n: int, seed: int | np.random.SeedSequence =
     return pts, normals
 
 
-def mesh_components(vertices, faces, tol: float = MERGE_TOLERANCE) -> int:
-    """Connected components of faces joined through shared vertices, after merging vertices
-    within `tol` (coordinates rounded to a `tol` lattice). vertices (V, 3), faces (F, 3) -> int.
-    """
+def _face_components(vertices, faces, tol: float) -> tuple[int, np.ndarray]:
+    """(count, (F,) component label of each face): faces joined through shared vertices
+    after merging vertices within `tol` (coordinates rounded to a `tol` lattice)."""
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(f) == 0:
-        return 0
+        return 0, np.zeros(0, np.int64)
     used, f_local = np.unique(f, return_inverse=True)
     key = np.round(v[used] / tol)
     _, merged = np.unique(key, axis=0, return_inverse=True)
@@ -118,8 +117,30 @@ def mesh_components(vertices, faces, tol: float = MERGE_TOLERANCE) -> int:
     rows = np.concatenate([f_m[:, 0], f_m[:, 1]])
     cols = np.concatenate([f_m[:, 1], f_m[:, 2]])
     graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
-    count, _ = connected_components(graph, directed=False)
-    return int(count)
+    count, vertex_label = connected_components(graph, directed=False)
+    return int(count), vertex_label[f_m[:, 0]]
+
+
+def mesh_components(vertices, faces, tol: float = MERGE_TOLERANCE) -> int:
+    """Connected components of faces joined through shared vertices, after merging vertices
+    within `tol` (coordinates rounded to a `tol` lattice). vertices (V, 3), faces (F, 3) -> int.
+    """
+    return _face_components(vertices, faces, tol)[0]
+
+
+def largest_component_share(vertices, faces, tol: float = MERGE_TOLERANCE) -> float:
+    """Surface area of the largest connected component (as `mesh_components` counts them)
+    over the whole surface's: 1.0 for one piece, small for a mesh in fragments (a sampled
+    shape with floaters). vertices (V, 3), faces (F, 3) -> float in [0, 1]; 0.0 when empty."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    count, label = _face_components(v, f, tol)
+    if count == 0:
+        return 0.0
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = float(area.sum())
+    return float(np.bincount(label, weights=area, minlength=count).max() / total) if total > 0 else 0.0
 
 
 def _nondegenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -305,3 +305,18 @@ def test_image_metrics_take_torch_tensors():
         _im(pred, {**tgt, "color": tgt["color"][..., :2]})
     with pytest.raises(ValueError):
         _im(pred, {**tgt, "depth": tgt["depth"][:1]})
+
+
+def test_largest_component_share_is_the_area_fraction_of_the_biggest_piece():
+    from pipeline.surface_metrics import largest_component_share, mesh_components
+
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)       # area 0.5
+    big = tri * np.sqrt(3.0) + [5, 0, 0]                             # area 1.5, disjoint
+    v = np.concatenate([tri, big])
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    assert mesh_components(v, f) == 2
+    assert largest_component_share(v, f) == pytest.approx(0.75)
+    # the same two triangles sharing an edge are one piece
+    quad = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
+    assert largest_component_share(quad, np.array([[0, 1, 2], [1, 3, 2]])) == pytest.approx(1.0)
+    assert largest_component_share(np.zeros((0, 3)), np.zeros((0, 3), int)) == 0.0

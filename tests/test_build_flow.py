@@ -179,7 +179,6 @@ def test_build_config_is_the_flow_signature():
     import inspect
 
     import flows.build as fb
-    from flows.build_cli import run_build_cli
     from flows.build_config import BuildArgumentError, BuildConfig
     from flows.deploy import DeployError
 
@@ -200,7 +199,6 @@ def test_build_config_is_the_flow_signature():
         with pytest.raises(BuildArgumentError, match=msg):
             BuildConfig("s", "o", **bad)
     assert issubclass(DeployError, BuildArgumentError) and issubclass(BuildArgumentError, ValueError)
-    assert fb.run_build_cli is run_build_cli            # kept where flows.demo takes it
 
 
 def test_shape_job_pickles_and_names_its_folders(tmp_path):

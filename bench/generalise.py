@@ -5,11 +5,12 @@
     .venv/bin/python bench/generalise.py DATA RUN [--minutes 60] [--eval-minutes 10]
         [--samples 64] [--test 64] [--batch 4] [--lr 1e-3] [--warmup 200] [--ema 0.999]
         [--prune 1] [--sampler-steps 32] [--seed 0] [--amp none|bf16]
-        [--lr-schedule constant|cosine] [--steps N]
+        [--lr-schedule constant|cosine] [--steps N] [--threads T] [--score-after]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
 Training (diffusion.train, ModelConfig.toy) runs on the whole train split, in chunks of
---eval-minutes of training time, resumed from RUN/train each time; after each chunk --samples
+--eval-minutes of training time, resumed from RUN/train each time (each chunk's checkpoint
+is kept in RUN/snapshots/m<minutes>); after each chunk --samples
 meshes are sampled (fixed seeds) and scored with `tetrapipe evaluate`'s function
 (flows.evaluate.evaluate_folders: 2048-point clouds, 1-NNA / COV / MMD with CD and EMD)
 against the first --test test members' fitted meshes, plus the samples' fragmentation
@@ -24,7 +25,8 @@ references, scored the same way:
 Writes RUN/generalise.jsonl (one row per evaluation), RUN/generalise.json (all of it),
 RUN/plots/*.svg (curves over training time) and RUN/samples/<minutes>/preview.png. Only
 training time is budgeted; each chunk's checkpoint is sampled and scored in a second process
-while the next chunk trains.
+while the next chunk trains, or, with --score-after, all of them once training has ended
+(two scoring processes then), so that training can have both cores (--threads 2).
 """
 from __future__ import annotations
 
@@ -79,7 +81,7 @@ def train_config(a, steps: int, max_seconds: float | None) -> tr.TrainConfig:
                           ("exact" if a.prune == "exact" else int(a.prune)),
                           seed=a.seed, checkpoint_every=500, log_every=100, split="train",
                           max_seconds=max_seconds, amp=None if a.amp == "none" else a.amp,
-                          lr_schedule=a.lr_schedule)
+                          lr_schedule=a.lr_schedule, threads=a.threads)
 
 
 def score_folders(samples: Path, test_dir: Path) -> dict:
@@ -144,6 +146,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=10_000_000,
                    help="the run's planned optimiser steps (the cosine's length; the run also "
                         "stops at --minutes)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of training")
+    p.add_argument("--score-after", action="store_true",
+                   help="score the checkpoints after training (two processes) instead of "
+                        "beside it, so training has the CPU to itself")
     a = p.parse_args(argv)
     run = a.run
     run.mkdir(parents=True, exist_ok=True)
@@ -174,16 +180,22 @@ def main(argv=None) -> int:
     # the references and each chunk's checkpoint are sampled and scored in a second process
     # while training goes on (the two cores: one trains, one evaluates)
     pending = []
+    deferred = []                     # --score-after: (meta, fn, args) submitted after training
     last_dir = None
-    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+
+    def submit(pool, meta: dict, fn, *args) -> None:
+        if a.score_after:
+            deferred.append((meta, fn, args))
+        else:
+            pending.append((meta, pool.submit(fn, *args)))
+
+    with ProcessPoolExecutor(2 if a.score_after else 1, mp_context=get_context("spawn")) as pool:
         if not any(r["what"] == "train set" for r in rows):
-            pending.append(({"what": "train set"},
-                            pool.submit(score_folders, run / "refs" / "train", test_dir)))
+            submit(pool, {"what": "train set"}, score_folders, run / "refs" / "train", test_dir)
         if not any(r["what"] == "untrained" for r in rows):
             tr.train(a.dataset, run / "untrained", train_config(a, 0, None), mcfg)
-            pending.append(({"what": "untrained", "minutes": 0.0},
-                            pool.submit(sample_and_score, run / "untrained",
-                                        run / "samples" / "untrained", a, test_dir)))
+            submit(pool, {"what": "untrained", "minutes": 0.0}, sample_and_score,
+                   run / "untrained", run / "samples" / "untrained", a, test_dir)
         while trained < a.minutes - 1e-6:
             chunk = min(a.eval_minutes, a.minutes - trained) * 60.0
             s = tr.train(a.dataset, run / "train", train_config(a, a.steps, chunk), mcfg)
@@ -196,10 +208,11 @@ def main(argv=None) -> int:
             last_dir = run / "samples" / snap.name
             meta = {"what": "model", "minutes": round(trained, 2),
                     "steps_per_s": s.get("steps_per_second")}
-            pending.append((meta, pool.submit(sample_and_score, snap, last_dir, a, test_dir)))
+            submit(pool, meta, sample_and_score, snap, last_dir, a, test_dir)
             while pending and pending[0][1].done():
                 m, f = pending.pop(0)
                 log({**m, **f.result()})
+        pending += [(m, pool.submit(fn, *args)) for m, fn, args in deferred]
         for m, f in pending:
             log({**m, **f.result()})
     last = [r for r in rows if r["what"] == "model"][-1]

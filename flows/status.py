@@ -83,10 +83,11 @@ def status_json(doc: dict) -> str:
     per line (json's C encoder per shape: an indent=2 dump of 50,000 shapes runs in the
     pure-Python encoder, 2x the time)."""
     parts = []
+    encode = json.JSONEncoder(sort_keys=True).encode   # one encoder: json.dumps makes one a call
     for k in sorted(doc):
         v = doc[k]
         if k == "shapes" and isinstance(v, list) and v:
-            text = "[\n" + ",\n".join("    " + json.dumps(st, sort_keys=True) for st in v) + "\n  ]"
+            text = "[\n" + ",\n".join("    " + encode(st) for st in v) + "\n  ]"
         else:
             text = json.dumps(v, sort_keys=True)
         parts.append(f"  {json.dumps(k)}: {text}")

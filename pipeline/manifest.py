@@ -337,9 +337,12 @@ def _meta(folder: Path) -> dict | None:
 
 
 #: bump when classify's rules change: memoised classifications of older rules are ignored
-CLASSIFY_VERSION = 2
+CLASSIFY_VERSION = 3
 
 _CONTEXT_BASES: dict[tuple, "hashlib._Hash"] = {}   # classify: build-wide arguments -> hash state
+_ABS_OUT: dict = {}                                  # classify: OUT -> its absolute path
+#: a record's files a classification reads (done ones: the first two only)
+_OWN_FILES = (store.META_NAME, store.SAMPLE_NAME, FAILURE_NAME)
 
 
 def classify(out: str | Path, synset: str, model_id: str, source: str | Path | None, *,
@@ -365,10 +368,16 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
     if base is None:
         base = _CONTEXT_BASES[shared] = hashlib.sha256(repr((CLASSIFY_VERSION, shared)).encode())
     h = base.copy()
-    h.update(repr((None if source is None else str(source), split)).encode())
+    h.update(f"{'' if source is None else source}\0{source is None:d}\0{split}".encode())
     context = h.hexdigest()[:24]
-    folder = os.path.abspath(os.path.join(out, synset, model_id))    # record_folder, as a str
-    own = [os.path.join(folder, n) for n in (store.META_NAME, store.SAMPLE_NAME, FAILURE_NAME)]
+    top = _ABS_OUT.get(out)
+    if top is None:
+        top = os.path.abspath(out)
+        if os.path.isabs(out):                       # a relative one follows the cwd
+            _ABS_OUT[out] = top
+    # record_folder, as a str (safe ids: nothing to normalise)
+    folder = top + os.sep + (synset + os.sep if synset else "") + model_id
+    own = [folder + os.sep + n for n in _OWN_FILES]
     hit = cache.state(key, context, own)
     if hit is not None:
         try:
@@ -385,7 +394,10 @@ def classify(out: str | Path, synset: str, model_id: str, source: str | Path | N
         # only the fields that differ from a fresh state's (most are empty)
         d = {f: v for f, v in st.to_dict().items()
              if f not in ("synset", "model_id") and v != _STATE_DEFAULTS.get(f)}
-        cache.remember_state(key, context, own, sorted(set(map(os.path.abspath, sources))), d)
+        # a done record is decided before failure.json is read: its memo does not watch it
+        # (one stat, of an absent file, fewer per done shape)
+        deps = own[:2] if st.status == "done" else own
+        cache.remember_state(key, context, deps, sorted(set(map(os.path.abspath, sources))), d)
     return st
 
 
@@ -435,17 +447,19 @@ def summarize(states: Iterable[ShapeState]) -> dict:
     plus "low_quality" (a count among done) and "skipped_no_mesh": model folders without a
     mesh (reason NO_MESH_REASON), whose shape entries say status "skipped" and which count
     towards none of the four."""
-    states = list(states)
-    out = {s: sum(st.status == s for st in states) for s in STATUSES}
-    out["low_quality"] = sum(st.low_quality for st in states)
-    out["skipped_no_mesh"] = 0
+    counts = dict.fromkeys(STATUSES, 0)
+    low = skipped = 0
     shapes = []
-    for st in states:
+    for st in states:                       # one pass: 50,000 shapes in a status
+        if st.status in counts:
+            counts[st.status] += 1
+        low += bool(st.low_quality)
         d = st.to_dict()
         d["status"] = reported_status(st.status, st.reason)
-        out["skipped_no_mesh"] += d["status"] == "skipped"
+        skipped += d["status"] == "skipped"
         shapes.append(d)
-    out["failed"] -= out["skipped_no_mesh"]
+    out = {**counts, "low_quality": low, "skipped_no_mesh": skipped}
+    out["failed"] -= skipped
     out["shapes"] = shapes
     return out
 

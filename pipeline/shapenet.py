@@ -179,6 +179,24 @@ def _model_mesh(folder: Path) -> Path | None:
     return None
 
 
+def _clean_v2_mesh(folder: str) -> Path | None:
+    """The v2 mesh of a model folder that was reached from the root through no symlink, when
+    its `models` entry is a folder and the mesh a regular file, neither of them a link: such
+    a mesh is what `_model_mesh` finds and `mesh_refusal` passes (its real path is under the
+    root's, and it is a regular file), known from two lstat calls. None: anything else, for
+    the general path to decide (discovery at 50,000 shapes: 2 syscalls a model instead of 7)."""
+    models = folder + os.sep + "models"
+    try:
+        if not stat.S_ISDIR(os.lstat(models).st_mode):
+            return None
+        mesh = models + os.sep + "model_normalized.obj"
+        if stat.S_ISREG(os.lstat(mesh).st_mode):
+            return Path(mesh)
+    except OSError:
+        pass
+    return None
+
+
 def _looks_like_model(folder: Path) -> bool:
     """A v2 or v1 model folder outside an 8-digit synset folder (which needs no such test)."""
     return any(_exists(folder / rel) and not _is_dir(folder / rel)
@@ -228,8 +246,9 @@ def _escapes(p: Path, root_real: str, follow: bool, root: Path | None = None) ->
 
 
 def _walk(root: Path, follow_symlinks: bool = False):
-    """Yield ('model', synset, model_folder), ('file', synset, path) and
-    ('outside', synset, entry) items.
+    """Yield ('model', synset, model_folder, clean), ('file', synset, path, clean) and
+    ('outside', synset, entry, False) items; clean: no component below the root down to the
+    item is a symlink.
 
     The synset of a model folder is its parent's name when that is an 8-digit id, else the
     parent's path relative to the root; plain files get their folder's relative path. Each
@@ -240,9 +259,9 @@ def _walk(root: Path, follow_symlinks: bool = False):
     root_real = os.path.realpath(root)
     seen: set[tuple[int, int]] = set()
     top = root.name if _SYNSET_ID.match(root.name) else ""
-    stack = [(root, top)]
+    stack = [(root, top, True)]
     while stack:
-        folder, rel = stack.pop()
+        folder, rel, clean = stack.pop()
         try:
             st = folder.stat()
             if (st.st_dev, st.st_ino) in seen:
@@ -261,17 +280,18 @@ def _walk(root: Path, follow_symlinks: bool = False):
                 link = e.is_symlink()
                 if link and _escapes(p, root_real, follow_symlinks):
                     if _is_mesh(e.name) or _is_dir(p):
-                        yield ("outside", folder.name if synset_folder else rel, p)
+                        yield ("outside", folder.name if synset_folder else rel, p, False)
                     continue
                 is_dir = e.is_dir()
             except OSError:
                 continue
+            below = clean and not link
             if is_dir and (synset_folder or _looks_like_model(p)):
-                yield ("model", folder.name if synset_folder else rel, p)
+                yield ("model", folder.name if synset_folder else rel, p, below)
             elif is_dir:
-                stack.append((p, f"{rel}/{e.name}" if rel else e.name))
+                stack.append((p, f"{rel}/{e.name}" if rel else e.name, below))
             elif _is_mesh(e.name):
-                yield ("file", rel, p)
+                yield ("file", rel, p, below)
 
 
 def mesh_refusal(p: Path | None, root_real: str, follow: bool,
@@ -359,8 +379,11 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
         syn = root.parent.name if _SYNSET_ID.match(root.parent.name) else ""
         add(syn, root.name, root, _model_mesh(root), root)
     else:
-        for kind, synset, p in _walk(root, follow_symlinks):
-            if kind == "model":
+        for kind, synset, p, clean in _walk(root, follow_symlinks):
+            mesh = _clean_v2_mesh(os.fspath(p)) if kind == "model" and clean else None
+            if mesh is not None:                   # nothing to refuse (_clean_v2_mesh)
+                raw.append((synset, p.name, str(p), mesh, p, None))
+            elif kind == "model":
                 add(synset, p.name, p, _model_mesh(p), p)
             elif kind == "file":
                 add(synset, p.stem, p, p, None)

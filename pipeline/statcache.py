@@ -15,13 +15,18 @@ the status a shape had, valid while the same inputs (config, grid, gate, split, 
 path) meet the same stat of every file it was made from (meta.json, sample.npz,
 failure.json, the source files), so a status of 50,000 done shapes reads no meta.json.
 
-The cache is one JSON file (OUT/.statcache.json), read at the start of a build or status and
+The cache is one file (OUT/.statcache.json), read at the start of a build or status and
 written atomically at the end, by the flow process only; worker processes hash what they fit
-themselves. A missing, unreadable or foreign-version file is an empty cache (it only costs a
-re-hash). `verify=True` ignores every entry (a full re-hash) and rewrites them.
+themselves. It holds two JSON documents, one per line: the version and the memo first, the
+file digests second, decoded only when a digest is needed (a status whose classifications
+are all memoised never decodes them: a third of the file at 50,000 shapes). A file of the
+earlier single-document layout still loads. A missing, unreadable or foreign-version file is
+an empty cache (it only costs a re-hash). `verify=True` ignores every entry (a full re-hash)
+and rewrites them.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -40,6 +45,13 @@ def _stat(st: os.stat_result) -> list[int]:
     return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
 
 
+def stats_digest(stats: list) -> str:
+    """A short digest of a `StatCache.stats` list: what a memo compares (equal stats, equal
+    digest), stored instead of the 4 integers per file (their decoding was a quarter of the
+    memo's load time)."""
+    return hashlib.blake2b(repr(stats).encode(), digest_size=12).hexdigest()
+
+
 class StatCache:
     """path -> sha256, trusted while the file's stat is unchanged (module docstring).
 
@@ -50,22 +62,40 @@ class StatCache:
     def __init__(self, path: str | Path | None = None, verify: bool = False):
         self.path = Path(path) if path is not None else None
         self.verify = verify
-        self.entries: dict[str, list] = {}
-        #: shape key -> [context, source paths, stats of the record's files and the sources
-        #: (None: absent), stored_at ns, state fields]
+        self._entries: dict[str, list] | None = {}
+        self._files_text = b""           # the undecoded file-digest document (see entries)
+        #: shape key -> [context, source paths, stats_digest of the record's files and the
+        #: sources (see `state`), stored_at ns, state fields, how many of the record's files]
         self.states: dict[str, list] = {}
         self.hits = self.misses = 0
         self.state_hits = 0
         self._dirty = False
         if self.path is not None and not verify:
             try:
-                doc = json.loads(self.path.read_text())
-                if doc.get("version") == VERSION and isinstance(doc.get("files"), dict):
-                    self.entries = doc["files"]
+                head, _, tail = self.path.read_bytes().partition(b"\n")
+                doc = json.loads(head)
+                if doc.get("version") == VERSION:
                     if isinstance(doc.get("states"), dict):
                         self.states = doc["states"]
-            except (OSError, ValueError):
-                pass
+                    if isinstance(doc.get("files"), dict):   # the single-document layout
+                        self._entries = doc["files"]
+                    elif tail.strip():
+                        self._entries, self._files_text = None, tail
+            except (OSError, ValueError, AttributeError):
+                self.states, self._entries = {}, {}
+
+    @property
+    def entries(self) -> dict[str, list]:
+        """path -> [size, mtime_ns, ctime_ns, inode, sha256, hashed_at ns], decoded on first
+        use (an undecodable section is empty: it only costs a re-hash)."""
+        if self._entries is None:
+            try:
+                files = json.loads(self._files_text)
+                self._entries = files if isinstance(files, dict) else {}
+            except ValueError:
+                self._entries = {}
+            self._files_text = b""
+        return self._entries
 
     def _lookup(self, key: str, st: os.stat_result) -> str | None:
         e = self.entries.get(key)
@@ -127,18 +157,19 @@ class StatCache:
 
     def state(self, key: str, context: str, own: list[str]) -> dict | None:
         """The memoised classification of shape `key` (the state's fields), when it was made
-        in the same `context` and its files (`own`: the record's, whose paths follow from the
-        key; and the memo's source files) have the same stat (absent ones still absent) and
-        were not racily modified when it was stored; else None. A file that cannot be
-        stat'ed is a miss."""
+        in the same `context` and its files (the first of `own`, the record's files whose
+        paths follow from the key, that it was remembered with; and the memo's source files)
+        have the same stat (absent ones still absent) and were not racily modified when it
+        was stored; else None. A file that cannot be stat'ed is a miss."""
         e = self.states.get(key)
-        if e is None or e[0] != context:
+        if e is None or e[0] != context or len(e) < 6:
             return None
         try:
-            now = self.stats(own + e[1])
+            now = self.stats(own[:e[5]] + e[1])
         except OSError:
             return None
-        if now != e[2] or any(st is not None and st[1] >= e[3] - RACY_NS for st in now):
+        if any(st is not None and st[1] >= e[3] - RACY_NS for st in now) or \
+                stats_digest(now) != e[2]:
             return None
         self.state_hits += 1
         return e[4]
@@ -146,12 +177,14 @@ class StatCache:
     def remember_state(self, key: str, context: str, own: list[str], sources: list[str],
                        state: dict) -> None:
         """Memoise shape `key`'s classification `state` (its fields), made from the record's
-        files `own` and the source files `sources` (absolute; absent ones included)."""
+        files `own` (the ones it depends on, a prefix of what `state` is given) and the source
+        files `sources` (absolute; absent ones included)."""
         try:
             stats = self.stats(own + sources)
         except OSError:
             return
-        self.states[key] = [context, list(sources), stats, time.time_ns(), state]
+        self.states[key] = [context, list(sources), stats_digest(stats), time.time_ns(), state,
+                            len(own)]
         self._dirty = True
 
     def prune_states(self, keep: set[str]) -> int:
@@ -175,12 +208,14 @@ class StatCache:
         return self.prune({k for k in self.entries if os.path.exists(k)})
 
     def save(self) -> None:
-        """Write the cache atomically (when it changed and has a file)."""
+        """Write the cache atomically (when it changed and has a file): the memo's document,
+        a newline, the file digests' (passed through as read when they were never decoded)."""
         if self.path is None or not self._dirty:
             return
-        atomic.write_bytes(self.path, json.dumps({"version": VERSION, "files": self.entries,
-                                                  "states": self.states},
-                                                 separators=(",", ":")).encode())
+        head = json.dumps({"version": VERSION, "states": self.states}, separators=(",", ":"))
+        files = (self._files_text.strip() if self._entries is None else
+                 json.dumps(self._entries, separators=(",", ":")).encode())
+        atomic.write_bytes(self.path, head.encode() + b"\n" + files + b"\n")
         self._dirty = False
 
 

@@ -182,3 +182,39 @@ def test_symlink_loop_terminates(tmp_path):
 def test_not_a_folder(tmp_path):
     with pytest.raises(ValueError):
         discover(tmp_path / "missing")
+
+
+def test_clean_v2_fast_path_agrees_with_the_general_checks(tmp_path, monkeypatch):
+    """Model folders reached without a symlink and holding a real models/ folder with a
+    regular mesh skip the escape checks (two lstat calls); every other layout goes the general
+    way. Discovery gives the same records with the fast path switched off."""
+    import os
+
+    from pipeline import shapenet as sn
+
+    root = tmp_path / "src"
+    syn = root / "02691156"
+    put(syn / "plain" / "models" / "model_normalized.obj")
+    put(tmp_path / "away" / "models" / "model_normalized.obj")
+    (syn / "linked_models").mkdir(parents=True)
+    (syn / "linked_models" / "models").symlink_to(tmp_path / "away" / "models",
+                                                  target_is_directory=True)
+    put(syn / "inside_link" / "models" / "real.obj")
+    (syn / "inside_link" / "models" / "model_normalized.obj").symlink_to("real.obj")
+    put(tmp_path / "secret.obj")
+    (syn / "outside_link" / "models").mkdir(parents=True)
+    (syn / "outside_link" / "models" / "model_normalized.obj").symlink_to(tmp_path / "secret.obj")
+    (syn / "fifo" / "models").mkdir(parents=True)
+    os.mkfifo(syn / "fifo" / "models" / "model_normalized.obj")
+    put(syn / "v1" / "model.obj")
+    (syn / "dir_mesh" / "models" / "model_normalized.obj").mkdir(parents=True)
+    fast = {r.key: r for r in discover(root)}
+    monkeypatch.setattr(sn, "_clean_v2_mesh", lambda folder: None)
+    slow = {r.key: r for r in discover(root)}
+    assert fast == slow
+    assert fast["02691156/plain"].problem is None and fast["02691156/plain"].path.is_file()
+    assert fast["02691156/linked_models"].problem == "outside_source"
+    assert fast["02691156/outside_link"].problem == "outside_source"
+    assert fast["02691156/inside_link"].problem is None
+    assert fast["02691156/fifo"].problem == "not_a_file"
+    assert fast["02691156/v1"].path.name == "model.obj"

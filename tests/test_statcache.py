@@ -67,6 +67,58 @@ def test_prune_missing(tmp_path):
     assert c.prune_missing() == 1 and list(c.entries) == [str(a)]
 
 
+def test_file_digests_are_decoded_only_when_needed(tmp_path):
+    """The memo is the file's first document, the digests its second: a cache whose
+    classifications are all memoised never decodes the digests, and saving it passes them
+    through unchanged. The earlier single-document layout still loads."""
+    f = tmp_path / "a.obj"
+    f.write_bytes(b"v 0 0 0\n")
+    _old(f)
+    path = tmp_path / "cache.json"
+    c = sc.StatCache(path)
+    d = c.digest(f)
+    c.remember_state("s/m", "ctx", [], [str(f)], {"status": "done"})
+    c.save()
+    head, rest = path.read_bytes().split(b"\n", 1)
+    assert b'"files"' not in head and json.loads(rest)[str(f)][4] == d
+    c2 = sc.StatCache(path)
+    assert c2.state("s/m", "ctx", []) == {"status": "done"} and c2._entries is None
+    c2._dirty = True
+    c2.save()                                          # digests passed through undecoded
+    assert path.read_bytes().split(b"\n", 1)[1] == rest
+    c3 = sc.StatCache(path)
+    assert c3.digest(f) == d and c3.hits == 1 and c3.state("s/m", "ctx", []) is not None
+    # the single-document layout of earlier versions
+    path.write_text(json.dumps({"version": sc.VERSION, "files": c3.entries, "states": c3.states}))
+    c4 = sc.StatCache(path)
+    assert c4.digest(f) == d and c4.hits == 1 and c4.state("s/m", "ctx", []) is not None
+
+
+def test_memo_watches_only_the_record_files_it_was_remembered_with(tmp_path):
+    """A memo made from two of the record's three files (a done shape: failure.json is never
+    read) survives the third appearing; one made from all three does not. The stats are
+    kept as a digest: any change of one misses."""
+    meta, sample, failure = (str(tmp_path / n) for n in ("meta.json", "sample.npz", "f.json"))
+    for q in (meta, sample):
+        Path(q).write_text("x")
+        _old(q, 30)
+    c = sc.StatCache()
+    c.remember_state("done", "ctx", [meta, sample], [], {"status": "done"})
+    c.remember_state("failed", "ctx", [meta, sample, failure], [], {"status": "failed"})
+    assert all(isinstance(e[2], str) for e in c.states.values())
+    own = [meta, sample, failure]
+    assert c.state("done", "ctx", own) == {"status": "done"}
+    assert c.state("failed", "ctx", own) == {"status": "failed"}
+    Path(failure).write_text("{}")
+    _old(failure, 30)
+    assert c.state("done", "ctx", own) == {"status": "done"}
+    assert c.state("failed", "ctx", own) is None
+    Path(sample).write_text("xy")
+    _old(sample, 30)
+    assert c.state("done", "ctx", own) is None
+    assert c.state("done", "other", own) is None
+
+
 def _record(folder, nv=10):
     sdf = np.where(np.arange(nv) % 2, 1.0, -1.0).astype(np.float32)
     z = np.zeros((nv, 3), np.float32)

@@ -6,6 +6,7 @@
         [--samples 64] [--test 64] [--batch 4] [--lr 1e-3] [--warmup 200] [--ema 0.999]
         [--prune 1] [--sampler-steps 32] [--seed 0] [--amp none|bf16]
         [--lr-schedule constant|cosine] [--steps N] [--threads T] [--score-after]
+        [--min-snr G|none] [--sdf-band W] [--sdf-weight X]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
 Training (diffusion.train, ModelConfig.toy) runs on the whole train split, in chunks of
@@ -75,8 +76,17 @@ def scores(doc: dict) -> dict:
             "emd_method": doc["emd"]["method"], "empty_samples": len(doc.get("skipped_samples", []))}
 
 
+def diffusion_overrides(a) -> dict:
+    """TrainConfig.diffusion from --min-snr and --sdf-weight."""
+    d = {"min_snr": None if a.min_snr == "none" else float(a.min_snr)}
+    if a.sdf_weight != 1.0:
+        d["channel_weights"] = [a.sdf_weight] + [1.0] * 6
+    return d
+
+
 def train_config(a, steps: int, max_seconds: float | None) -> tr.TrainConfig:
     return tr.TrainConfig(steps=steps, batch_size=a.batch, lr=a.lr, warmup_steps=a.warmup,
+                          diffusion=diffusion_overrides(a), sdf_band=a.sdf_band,
                           ema_decay=a.ema, prune=None if a.prune == "none" else
                           ("exact" if a.prune == "exact" else int(a.prune)),
                           seed=a.seed, checkpoint_every=500, log_every=100, split="train",
@@ -147,6 +157,12 @@ def main(argv=None) -> int:
                    help="the run's planned optimiser steps (the cosine's length; the run also "
                         "stops at --minutes)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of training")
+    p.add_argument("--min-snr", default="5", help="gamma of the min-SNR loss weight, or none "
+                   "(plain v-MSE, the toy preset's); 5: DiffusionConfig's default")
+    p.add_argument("--sdf-band", type=int, default=0,
+                   help="TrainConfig.sdf_band (0: the +-1 sdf target)")
+    p.add_argument("--sdf-weight", type=float, default=1.0,
+                   help="loss weight of the sdf channel (the other six: 1)")
     p.add_argument("--score-after", action="store_true",
                    help="score the checkpoints after training (two processes) instead of "
                         "beside it, so training has the CPU to itself")

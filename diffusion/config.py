@@ -196,6 +196,9 @@ class TrainConfig:
     lr_schedule: "constant" (after the warm-up) or "cosine": a half-cosine from `lr` at the
     end of the warm-up down to `lr * lr_min_ratio` at `steps` (so `steps` must be the
     planned length of the run, not a cap);
+    sdf_band: 0 (the sdf target is TetraDiffusion's +-1) or w >= 1: the signed band of
+    `pipeline.dataset.sdf_band` (sign x grid-edge distance to the surface, reaching +-1 at w
+    edges), a smooth target with the same sign (sampling reads only the sign);
     amp: None (float32) or "bf16": the forward pass and loss under a bfloat16 autocast
     (TetraConv, Linear and attention in bfloat16; GroupNorm statistics, the gradient
     accumulation of TetraConv, the weights and the optimiser stay float32): 1.2-1.4x the
@@ -223,6 +226,7 @@ class TrainConfig:
     amp: str | None = None
     lr_schedule: str = "constant"
     lr_min_ratio: float = 0.01
+    sdf_band: int = 0
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
@@ -237,6 +241,8 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES or not 0 <= self.lr_min_ratio <= 1:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min_ratio "
                              f"<= 1, got {self.lr_schedule!r}, {self.lr_min_ratio!r}")
+        if not isinstance(self.sdf_band, int) or self.sdf_band < 0:
+            raise ValueError(f"sdf_band must be an int >= 0, got {self.sdf_band!r}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {[m for m in AMP_MODES if m]} or None, "
                              f"got {self.amp!r}")

@@ -39,7 +39,10 @@ class DiffusionConfig:
     at R = 128); logsnr_min / logsnr_max: the unshifted logSNR range; min_snr: gamma of the
     min-SNR weighting (None: plain v-MSE, weight 1); clip_x: clamp x_hat to [-1, 1] in the
     sampler; offset_noise: std of a per-(sample, channel) constant added to the training
-    noise (Guttenberg's offset noise; 0 disables it; the sampler's noise is never offset).
+    noise (Guttenberg's offset noise; 0 disables it; the sampler's noise is never offset);
+    channel_weights: None (every channel alike) or one weight per channel of the v-MSE (a
+    weighted mean over channels, so all-equal weights are the plain loss), e.g. more weight
+    on the sdf channel, whose sign is the surface.
     """
 
     noise_d: float = 32.0
@@ -49,8 +52,14 @@ class DiffusionConfig:
     min_snr: float | None = 5.0
     clip_x: bool = True
     offset_noise: float = 0.0
+    channel_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):
+        if self.channel_weights is not None:
+            w = tuple(float(x) for x in self.channel_weights)
+            if not w or any(not x >= 0 for x in w) or not sum(w) > 0:
+                raise ValueError(f"channel_weights must be >= 0 with a positive sum, got {w}")
+            object.__setattr__(self, "channel_weights", w)      # a checkpoint's list -> tuple
         if not (self.noise_d > 0 and self.image_d > 0):
             raise ValueError(f"noise_d and image_d must be > 0, got {self.noise_d}, {self.image_d}")
         if not self.logsnr_min < self.logsnr_max:
@@ -180,7 +189,13 @@ class Diffusion:
         v_hat = model(z, logsnr.to(x0.dtype))
         if v_hat.shape != x0.shape:
             raise ValueError(f"model returned shape {tuple(v_hat.shape)}, expected {tuple(x0.shape)}")
-        se = (v_hat - v).square().mean(dim=2)  # (B, N)
+        if self.config.channel_weights is None:
+            se = (v_hat - v).square().mean(dim=2)  # (B, N)
+        else:
+            w = torch.tensor(self.config.channel_weights, dtype=x0.dtype, device=x0.device)
+            if len(w) != c:
+                raise ValueError(f"channel_weights has {len(w)} weights for {c} channels")
+            se = ((v_hat - v).square() * w).sum(dim=2) / w.sum()
         if mask is None:
             per_sample = se.mean(dim=1)
         else:

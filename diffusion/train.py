@@ -93,11 +93,13 @@ def pick_split(info: dict, split: str | None) -> str:
     raise ValueError(f"several splits ({', '.join(splits)}) and no 'train': name one")
 
 
-def load_training_set(root: str | Path, split: str | None = None):
-    """(TetDataset over the chosen split (normalised, non-surface masked), consolidated folder)."""
+def load_training_set(root: str | Path, split: str | None = None, sdf_band: int = 0):
+    """(TetDataset over the chosen split (normalised, non-surface masked, the sdf as a band of
+    `sdf_band` edges when > 0), consolidated folder)."""
     folder = dataset_folder(root)
     info = json.loads((folder / SPLITS_NAME).read_text())
-    ds = TetDataset(folder, pick_split(info, split), normalize=True, mask_non_surface=True)
+    ds = TetDataset(folder, pick_split(info, split), normalize=True, mask_non_surface=True,
+                    sdf_band=sdf_band)
     if len(ds) == 0:
         raise ValueError(f"{folder}: split {ds.split!r} is empty")
     return ds, folder
@@ -125,7 +127,8 @@ class BatchSource:
             # read through the dataset's shards block by block into one normalised array
             x = np.empty((self.size, n, 7), np.float32)
             for lo, block in dataset.blocks(max_rows=64):
-                x[lo:lo + len(block)] = normalize(block, dataset.deform_bound, dataset.edges)
+                x[lo:lo + len(block)] = normalize(block, dataset.deform_bound, dataset.edges,
+                                                  getattr(dataset, "sdf_band", 0))
             self.items = self._select(torch.from_numpy(x))
 
     def _select(self, x: torch.Tensor) -> torch.Tensor:
@@ -484,7 +487,8 @@ class Trainer:
     def setup_data(self) -> None:
         """The split (`dataset`, normalised, non-surface masked), its folder, resolution
         and facts; a grid file is copied into RUN (sampling needs no dataset)."""
-        self.dataset, self.folder = load_training_set(self.dataset_root, self.config.split)
+        self.dataset, self.folder = load_training_set(self.dataset_root, self.config.split,
+                                                      sdf_band=self.config.sdf_band)
         info = self.dataset.info
         self.resolution = int(info["resolution"])
         self.data_facts = {

@@ -36,7 +36,10 @@ share the mapping). It applies a fixed normalisation (each channel to [-1, 1] by
 bound: sdf is already +-1 after the sign-fixed stage, deformation divided by its bound,
 colour * 2 - 1; TetraDiffusion itself instead scales each channel by the training set's min
 and max, and masks colour to -0.01 off the surface) and non-surface masking (vertices on no
-sign-crossing grid edge get sdf +-1 and deformation 0) as options. `blocks()` and
+sign-crossing grid edge get sdf +-1 and deformation 0) as options; with `sdf_band=w` the
+masked sdf is instead a signed band (`sdf_band`: sign x the grid-edge distance to the surface,
+1/(w+1) on the surface vertices rising to 1 at w edges away), a smooth target whose sign, all
+that marching tets reads, is unchanged. `blocks()` and
 `channel(c)` stream the whole split shard by shard for reductions (pruning, preloading)
 without holding it.
 
@@ -325,18 +328,60 @@ def surface_mask(sdf: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return mask
 
 
-def normalize(x: np.ndarray, deform_bound: float, edges: np.ndarray | None = None) -> np.ndarray:
+def sdf_band(sdf: np.ndarray, edges: np.ndarray, width: int) -> np.ndarray:
+    """Signed band of a sign field: (..., N) float32, sign(sdf) x min(1, (d + 1) / (width + 1))
+    with d the distance in grid edges from each vertex to the nearest surface vertex
+    (`surface_mask`: d = 0 on a sign-crossing edge). The sign, and so the marched surface
+    (every crossing edge has equal magnitudes at both ends: the midpoint, as with +-1), is
+    that of `sdf`; the magnitude rises smoothly to 1 over `width` edges. sdf (N,) or (B, N),
+    edges (E, 2); a shape without a surface gives +-1 everywhere.
+
+    Why: a +-1 target asks the network for a step at the surface; its errors there flip
+    single vertices (fragments). A smooth target of the same sign is what truncated-SDF
+    diffusion models train on. Multi-source breadth-first search for all rows at once: one
+    sparse (N, N) x (N, B) product per ring."""
+    from scipy.sparse import coo_matrix
+
+    sdf = np.asarray(sdf)
+    width = int(width)
+    if width < 1:
+        raise ValueError(f"sdf_band width must be >= 1, got {width}")
+    rows = sdf.reshape(-1, sdf.shape[-1])
+    n = rows.shape[1]
+    e = np.asarray(edges, np.int64)
+    adj = coo_matrix((np.ones(2 * len(e), np.float32), (np.r_[e[:, 0], e[:, 1]],
+                                                        np.r_[e[:, 1], e[:, 0]])),
+                     shape=(n, n)).tocsr()
+    frontier = surface_mask(rows, e).T                     # (N, B)
+    reached = frontier.copy()
+    dist = np.where(frontier, 0, width).astype(np.float32)
+    for k in range(1, width):
+        frontier = (adj @ frontier.astype(np.float32) > 0) & ~reached
+        dist[frontier] = k
+        reached |= frontier
+    mag = np.minimum(1.0, (dist.T + 1.0) / (width + 1.0)).astype(np.float32)
+    return np.where(rows < 0, -mag, mag).reshape(sdf.shape)
+
+
+def normalize(x: np.ndarray, deform_bound: float, edges: np.ndarray | None = None,
+              band: int = 0) -> np.ndarray:
     """TetraDiffusion normalisation of (..., N, 7) raw channels -> [-1, 1] (new array).
 
-    With `edges` (E, 2), non-surface vertices are masked: sdf +-1 (sign kept), deform 0.
+    With `edges` (E, 2), non-surface vertices are masked: sdf +-1 (sign kept), deform 0;
+    band > 0 (needs edges) then makes the sdf channel `sdf_band(sdf, edges, band)`.
     """
     y = np.empty(x.shape, np.float32)
     y[..., 0] = np.clip(x[..., 0], -1.0, 1.0)
     y[..., 1:4] = np.clip(x[..., 1:4] / deform_bound, -1.0, 1.0)
     y[..., 4:7] = x[..., 4:7] * 2.0 - 1.0
+    if band and edges is None:
+        raise ValueError("an sdf band needs the grid's edges")
     if edges is not None:
         off = ~surface_mask(x[..., 0], edges)
-        y[..., 0] = np.where(off, np.where(x[..., 0] < 0, -1.0, 1.0), y[..., 0])
+        if band:
+            y[..., 0] = sdf_band(x[..., 0], edges, band)
+        else:
+            y[..., 0] = np.where(off, np.where(x[..., 0] < 0, -1.0, 1.0), y[..., 0])
         y[..., 1:4][off] = 0.0
     return y
 
@@ -355,7 +400,8 @@ class TetDataset:
 
     root: OUT or OUT/consolidated. normalize: each channel to [-1, 1] by its fixed bound
     (module docstring); mask_non_surface: sdf +-1 and deform 0 away from the surface (needs
-    the grid's edges: `dataset_grid(root)`, or pass `edges`). With neither option and a
+    the grid's edges: `dataset_grid(root)`, or pass `edges`); sdf_band: w > 0 makes the
+    normalised sdf the signed band of `sdf_band` (with normalize and mask_non_surface). With neither option and a
     float32 dataset an item is a view of the memory map (no copy); a float16 one is
     converted to float32.
 
@@ -364,7 +410,8 @@ class TetDataset:
     """
 
     def __init__(self, root: str | Path, split: str, normalize: bool = True,
-                 mask_non_surface: bool = True, edges: np.ndarray | None = None):
+                 mask_non_surface: bool = True, edges: np.ndarray | None = None,
+                 sdf_band: int = 0):
         folder = _consolidated(root)
         self.folder = folder
         self.info = json.loads((folder / SPLITS_NAME).read_text())
@@ -391,6 +438,9 @@ class TetDataset:
         if "shards" not in self.info:
             self._shard(0)                     # as before: the file is checked up front
         self.normalize = normalize
+        self.sdf_band = int(sdf_band)
+        if self.sdf_band and not (normalize and mask_non_surface):
+            raise ValueError("sdf_band needs normalize=True and mask_non_surface=True")
         self.deform_bound = float(self.info["deform_bound"])
         self.edges = None
         if mask_non_surface:
@@ -481,7 +531,7 @@ class TetDataset:
         if not self.normalize and self.edges is None:
             return torch.from_numpy(x)
         if self.normalize:
-            return torch.from_numpy(normalize(x, self.deform_bound, self.edges))
+            return torch.from_numpy(normalize(x, self.deform_bound, self.edges, self.sdf_band))
         y = np.array(x)
         off = ~surface_mask(x[:, 0], self.edges)
         y[off, 0] = np.where(x[off, 0] < 0, -1.0, 1.0)

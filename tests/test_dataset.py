@@ -384,3 +384,46 @@ def test_streamed_pruning_equals_the_array_one(tmp_path, grid):
         np.testing.assert_array_equal(a.index, b.index)
     with pytest.raises(ValueError, match="vertices"):
         prune(h, cfg, iter([np.zeros((1, 5), np.float32)]))
+
+
+def test_sdf_band_is_the_clipped_edge_distance_with_the_same_sign(grid):
+    """sdf_band against scipy's breadth-first shortest paths from the surface vertices; rows
+    of a batch are independent; the sign (all that marching tets reads) is kept; a shape
+    without a surface stays +-1."""
+    from scipy.sparse.csgraph import shortest_path
+
+    v, e = grid.vertices, grid.edges
+    inside = np.linalg.norm(v - [0.05, 0.0, -0.1], axis=1) < 0.3
+    sdf = np.where(inside, -1.0, 1.0).astype(np.float32)
+    n = len(v)
+    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    surf = np.nonzero(ds.surface_mask(sdf, e))[0]
+    hops = shortest_path(adj, directed=False, unweighted=True, indices=surf).min(axis=0)
+    for width in (1, 3):
+        want = np.sign(sdf) * np.minimum(1.0, (hops + 1) / (width + 1))
+        got = ds.sdf_band(sdf, e, width)
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        assert got.dtype == np.float32 and (np.sign(got) == sdf).all()
+    assert set(np.unique(np.abs(ds.sdf_band(sdf, e, 3)))) == {0.25, 0.5, 0.75, 1.0}
+    batch = ds.sdf_band(np.stack([sdf, -sdf, np.ones(n, np.float32)]), e, 3)
+    np.testing.assert_array_equal(batch[0], ds.sdf_band(sdf, e, 3))
+    np.testing.assert_array_equal(batch[1], -batch[0])
+    assert (batch[2] == 1.0).all()
+    with pytest.raises(ValueError, match="width"):
+        ds.sdf_band(sdf, e, 0)
+
+
+def test_normalize_with_a_band_changes_only_the_sdf_channel(grid):
+    v, e = grid.vertices, grid.edges
+    rng = np.random.default_rng(0)
+    x = np.empty((2, len(v), 7), np.float32)
+    x[..., 0] = np.where(np.linalg.norm(v, axis=1) < 0.3, -1.0, 1.0)
+    x[1, :, 0] *= -1
+    x[..., 1:4] = rng.uniform(-3, 3, (2, len(v), 3))
+    x[..., 4:7] = rng.uniform(0, 1, (2, len(v), 3))
+    plain, band = ds.normalize(x, 2.0, e), ds.normalize(x, 2.0, e, band=2)
+    np.testing.assert_array_equal(band[..., 1:], plain[..., 1:])
+    np.testing.assert_array_equal(band[..., 0], ds.sdf_band(x[..., 0], e, 2))
+    assert (np.sign(band[..., 0]) == np.sign(plain[..., 0])).all()
+    with pytest.raises(ValueError, match="edges"):
+        ds.normalize(x, 2.0, band=2)

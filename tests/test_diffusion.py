@@ -151,6 +151,36 @@ def test_loss_matches_independent_reference():
     np.testing.assert_allclose(plain.detach().numpy(), ((v_hat - v) ** 2).mean(axis=(1, 2)), rtol=1e-5)
 
 
+def test_channel_weights_give_a_weighted_mean_over_channels():
+    b, n, c = 3, 20, 7
+    g = torch.Generator().manual_seed(4)
+    x0 = torch.rand(b, n, c, generator=g) * 2 - 1
+    eps = torch.randn(b, n, c, generator=g)
+    t = torch.tensor([0.1, 0.5, 0.9])
+    model = PerVertexLinear(c, 2)
+    w = [3.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5]
+    plain = Diffusion(DiffusionConfig(min_snr=None)).losses(model, x0, t=t, noise=eps)
+    same = Diffusion(DiffusionConfig(min_snr=None, channel_weights=[2.0] * c)).losses(
+        model, x0, t=t, noise=eps)
+    got = Diffusion(DiffusionConfig(min_snr=None, channel_weights=w)).losses(model, x0, t=t, noise=eps)
+    l = ref_logsnr(t.numpy())
+    a, s = ref_alpha_sigma(l)
+    xn, en = x0.double().numpy(), eps.double().numpy()
+    z = a[:, None, None] * xn + s[:, None, None] * en
+    v = a[:, None, None] * en - s[:, None, None] * xn
+    with torch.no_grad():
+        v_hat = model(torch.from_numpy(z).float(), torch.from_numpy(l).float()).double().numpy()
+    want = (((v_hat - v) ** 2) * np.array(w)).sum(axis=2).mean(axis=1) / sum(w)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-5)
+    np.testing.assert_allclose(same.detach().numpy(), plain.detach().numpy(), rtol=1e-6)
+    assert DiffusionConfig(channel_weights=[1, 2]).channel_weights == (1.0, 2.0)   # checkpoint lists
+    with pytest.raises(ValueError, match="channel_weights"):
+        Diffusion(DiffusionConfig(channel_weights=[1.0, 1.0])).losses(model, x0, t=t, noise=eps)
+    for bad in ([], [1.0, -1.0], [0.0, 0.0]):
+        with pytest.raises(ValueError, match="channel_weights"):
+            DiffusionConfig(channel_weights=bad)
+
+
 def test_loss_mask_only_counts_masked_vertices():
     b, n, c = 2, 30, 7
     g = torch.Generator().manual_seed(1)

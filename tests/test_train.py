@@ -383,3 +383,26 @@ def test_cosine_schedule_reaches_its_floor_at_the_planned_step_and_the_log_recor
     with open(tmp_path / "run" / tr.LOSS_CSV_NAME) as f:
         rows = list(csv.DictReader(f))
     assert [float(r["lr"]) for r in rows] == pytest.approx([c.lr_at(i) for i in range(12)])
+
+
+def test_sdf_band_is_the_training_target(dataset, tmp_path):
+    """TrainConfig.sdf_band reaches the batches: their sdf channel is the band of the
+    dataset's signs (same signs, magnitudes 1/(w+1) .. 1), the other channels unchanged."""
+    from pipeline.dataset import dataset_grid, sdf_band
+
+    plain_ds, folder = tr.load_training_set(dataset)
+    band_ds, _ = tr.load_training_set(dataset, sdf_band=2)
+    plain, band = tr.BatchSource(plain_ds, 3, 0).items, tr.BatchSource(band_ds, 3, 0).items
+    edges = dataset_grid(folder).edges
+    raw = np.stack([plain_ds.raw(i) for i in range(len(plain_ds))]).astype(np.float32)
+    np.testing.assert_array_equal(band[..., 0].numpy(), sdf_band(raw[..., 0], edges, 2))
+    torch.testing.assert_close(band[..., 1:], plain[..., 1:])
+    assert torch.equal(torch.sign(band[..., 0]), torch.sign(plain[..., 0]))
+    assert band_ds[1].shape == plain_ds[1].shape
+    np.testing.assert_array_equal(band_ds[1][:, 0].numpy(), band[1, :, 0].numpy())
+    with pytest.raises(ValueError, match="sdf_band"):
+        cfg(sdf_band=-1)
+    s = run(dataset, tmp_path / "r", steps=4, sdf_band=2)
+    assert s["step"] == 4
+    saved = json.loads((tmp_path / "r" / tr.CONFIG_NAME).read_text())
+    assert saved["train"]["sdf_band"] == 2

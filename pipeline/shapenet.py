@@ -248,7 +248,7 @@ def _escapes(p: Path, root_real: str, follow: bool, root: Path | None = None) ->
 def _walk(root: Path, follow_symlinks: bool = False):
     """Yield ('model', synset, model_folder, clean), ('file', synset, path, clean) and
     ('outside', synset, entry, False) items; clean: no component below the root down to the
-    item is a symlink.
+    item is a symlink (for a model folder: then its path as a str, else False).
 
     The synset of a model folder is its parent's name when that is an 8-digit id, else the
     parent's path relative to the root; plain files get their folder's relative path. Each
@@ -287,7 +287,7 @@ def _walk(root: Path, follow_symlinks: bool = False):
                 continue
             below = clean and not link
             if is_dir and (synset_folder or _looks_like_model(p)):
-                yield ("model", folder.name if synset_folder else rel, p, below)
+                yield ("model", folder.name if synset_folder else rel, p, below and e.path)
             elif is_dir:
                 stack.append((p, f"{rel}/{e.name}" if rel else e.name, below))
             elif _is_mesh(e.name):
@@ -380,9 +380,9 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
         add(syn, root.name, root, _model_mesh(root), root)
     else:
         for kind, synset, p, clean in _walk(root, follow_symlinks):
-            mesh = _clean_v2_mesh(os.fspath(p)) if kind == "model" and clean else None
+            mesh = _clean_v2_mesh(clean) if kind == "model" and clean else None
             if mesh is not None:                   # nothing to refuse (_clean_v2_mesh)
-                raw.append((synset, p.name, str(p), mesh, p, None))
+                raw.append((synset, os.path.basename(clean), clean, mesh, p, None))
             elif kind == "model":
                 add(synset, p.name, p, _model_mesh(p), p)
             elif kind == "file":

@@ -12,8 +12,10 @@ write in the same timestamp tick could go unseen) are not trusted and are hashed
 
 The same file keeps a memo of each shape's classification (`state` / `remember_state`):
 the status a shape had, valid while the same inputs (config, grid, gate, split, source
-path) meet the same stat of every file it was made from (meta.json, sample.npz,
-failure.json, the source files), so a status of 50,000 done shapes reads no meta.json.
+path) meet the same stat of every file it was made from (meta.json, sample.npz, the source
+files, and failure.json unless the shape was done: a done record is decided before it is
+read), so a status of 50,000 done shapes reads no meta.json. The stats are kept as one short
+digest per shape (`stats_digest`).
 
 The cache is one file (OUT/.statcache.json), read at the start of a build or status and
 written atomically at the end, by the flow process only; worker processes hash what they fit

@@ -271,6 +271,22 @@ class TrainConfig:
         base.update(kw)
         return cls(**base)
 
+    @classmethod
+    def category(cls, **kw) -> "TrainConfig":
+        """CPU-sized, for a procedural category of a few hundred shapes at R=32 (the recipe
+        of bench/generalise.py's hours, BENCHMARKS.md "Generalisation"): batch 4, lr 1e-3 with
+        200 warm-up steps and a half-cosine to 1e-5 at `steps` (4,400: about an hour of one
+        thread on this 2-core VM), EMA 0.999, 1-ring pruning, plain v-MSE (min-SNR-5 gives
+        the high-noise steps, where a sample's layout is decided, almost no weight), and the
+        sdf as a signed 3-edge band (`sdf_band`) with 3x the loss weight of each other
+        channel: the samples then come out in far fewer pieces at the same step."""
+        base = dict(steps=4400, batch_size=4, lr=1e-3, warmup_steps=200, ema_decay=0.999,
+                    prune=1, lr_schedule="cosine", sdf_band=3, checkpoint_every=500,
+                    log_every=100,
+                    diffusion={"min_snr": None, "channel_weights": [3.0] + [1.0] * 6})
+        base.update(kw)
+        return cls(**base)
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

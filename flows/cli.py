@@ -619,13 +619,14 @@ def _quiet_prefect() -> None:
 @app.command("train")
 def train_command(dataset: Path = typer.Argument(..., help="build output (consolidated first if needed) or consolidated folder"),
                   run: Path = typer.Argument(..., help="run folder (checkpoint.pt, loss.csv, loss.png); resumes if it holds a checkpoint"),
-                  preset: str = typer.Option("toy", help="toy | paper (training and model preset)"),
+                  preset: str = typer.Option("toy", help="toy | category | paper (training and model preset)"),
                   steps: Optional[int] = typer.Option(None, help="total steps (default: the preset's)"),
                   batch: Optional[int] = typer.Option(None, help="batch size (default: the preset's)"),
                   max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this much training"),
                   seed: Optional[int] = typer.Option(None, help="seed (default: the preset's)"),
                   device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default: the preset's, cpu)"),
                   amp: Optional[str] = typer.Option(None, help="bf16: bfloat16 autocast (1.2-1.4x faster on CPUs with AVX-512 BF16 / AMX; default float32)"),
+                  threads: Optional[int] = typer.Option(None, help="torch threads (default: the preset's, 1; give the cores when nothing else runs)"),
                   as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
     _quiet_prefect()
@@ -634,7 +635,7 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
     try:
         s = train_flow(dataset=str(dataset), run=str(run), preset=preset, steps=steps, batch=batch,
                        max_seconds=None if max_minutes is None else 60.0 * max_minutes, seed=seed,
-                       device=device, amp=amp)
+                       device=device, amp=amp, threads=threads)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)

@@ -31,6 +31,8 @@ from pipeline.toy import CATEGORIES, make_category, make_toy_tree
 
 #: the category the demo's model trains on, its size and grid resolution
 DEMO_CATEGORY, DEMO_CATEGORY_COUNT, DEMO_CATEGORY_RESOLUTION = "chair", 64, 32
+#: the demo's training preset (flows.presets.TRAIN_PRESETS): the generalisation bench's recipe
+DEMO_TRAIN_PRESET = "category"
 
 
 def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = True,
@@ -75,8 +77,10 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
                                    workers=workers, echo=echo, err=err)
             if ccode in (2, EXIT_FAILED):
                 return ccode
+        # nothing else runs while it trains: torch gets the workers' cores
         train_and_sample(train_on, out / "run", out / "samples", minutes=train_minutes,
-                         steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo)
+                         steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo,
+                         threads=max(1, workers))
     echo(f"demo: done in {time.perf_counter() - t0:.0f} s")
     return code
 
@@ -97,14 +101,15 @@ def build_category(src: Path, out: Path, category: str, count: int, workers: int
 
 def train_and_sample(dataset: Path, run: Path, samples_dir: Path, minutes: float = 3.0,
                      steps: int | None = None, count: int = 4, sample_steps: int = 32,
-                     echo=print) -> tuple[dict, dict]:
-    """The demo's second half: the train flow (toy preset, at most `minutes` of training
-    or `steps` steps) on a build output, then the sample flow (`count` meshes, `sample_steps`
-    sampler steps, seeds 0..count-1). Prints where the run, loss curve and samples are;
-    returns (training summary, samples.json document)."""
+                     echo=print, preset: str = DEMO_TRAIN_PRESET,
+                     threads: int | None = None) -> tuple[dict, dict]:
+    """The demo's second half: the train flow (`preset`, at most `minutes` of training or
+    `steps` steps, `threads` torch threads) on a build output, then the sample flow (`count`
+    meshes, `sample_steps` sampler steps, seeds 0..count-1). Prints where the run, loss
+    curve and samples are; returns (training summary, samples.json document)."""
     t0 = time.perf_counter()
-    s = train_flow(dataset=str(dataset), run=str(run), preset="toy", steps=steps,
-                   max_seconds=60.0 * minutes)
+    s = train_flow(dataset=str(dataset), run=str(run), preset=preset, steps=steps,
+                   max_seconds=60.0 * minutes, threads=threads)
     speed = f", {s['steps_per_second']:.2f} steps/s" if s.get("steps_per_second") else ""
     loss = f", final loss {s['final_loss']:.4f}" if s.get("final_loss") is not None else ""
     echo(f"demo: trained the toy model ({s['parameters']:,} parameters) on {s['shapes']} shapes: "

@@ -38,6 +38,7 @@ MODEL_PRESETS: dict[str, Callable[[], ModelConfig]] = {
 #: None is the model for any other resolution (scaled to it)
 TRAIN_PRESETS: dict[str, tuple[Callable[..., TrainConfig], dict[int | None, str]]] = {
     "toy": (TrainConfig.toy, {None: "toy"}),
+    "category": (TrainConfig.category, {None: "toy"}),
     "paper": (TrainConfig.paper, {192: "paper192", None: "paper128"}),
 }
 

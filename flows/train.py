@@ -43,11 +43,12 @@ LOSS_TABLE_ROWS = 50
 
 def configs(preset: str = "toy", steps: int | None = None, batch: int | None = None,
             max_seconds: float | None = None, seed: int | None = None, resolution: int | None = None,
-            device: str | None = None, amp: str | None = None):
+            device: str | None = None, amp: str | None = None, threads: int | None = None):
     """(TrainConfig, ModelConfig) of a preset with the CLI's overrides. resolution: the
     dataset's grid (the model's level 0); see flows.presets.train_configs."""
     kw = {k: v for k, v in (("steps", steps), ("batch_size", batch), ("max_seconds", max_seconds),
-                            ("seed", seed), ("device", device), ("amp", amp)) if v is not None}
+                            ("seed", seed), ("device", device), ("amp", amp),
+                            ("threads", threads)) if v is not None}
     return train_configs(preset, resolution, **kw)
 
 
@@ -112,10 +113,11 @@ class TrainArtifacts(TrainerCallback):
 @flow(name=FLOW_NAME, log_prints=True)
 def train(dataset: str, run: str, preset: str = "toy", steps: int | None = None,
           batch: int | None = None, max_seconds: float | None = None,
-          seed: int | None = None, device: str | None = None, amp: str | None = None) -> dict:
+          seed: int | None = None, device: str | None = None, amp: str | None = None,
+          threads: int | None = None) -> dict:
     """Train (or resume) the model of `preset` on `dataset` into `run`; returns the summary
-    of diffusion.train.train."""
+    of diffusion.train.train. threads: torch threads (default: the preset's, 1)."""
     ds, _ = load_training_set(dataset_folder(dataset))
     cfg, mcfg = configs(preset, steps, batch, max_seconds, seed, int(ds.info["resolution"]),
-                        device, amp)
+                        device, amp, threads)
     return _train(dataset, run, cfg, mcfg, callbacks=[TrainArtifacts(run, get_run_logger())])

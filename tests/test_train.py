@@ -313,6 +313,12 @@ def test_presets():
     with pytest.raises(ValueError, match="unknown training preset"):
         train_configs("huge")
     assert tr.TrainConfig.toy(steps=5).steps == 5
+    # the generalisation bench's recipe (BENCHMARKS.md): plain v-MSE, sdf band 3 weighted 3x
+    cat, model = train_configs("category", 32)
+    assert (cat.batch_size, cat.lr, cat.ema_decay, cat.prune, cat.lr_schedule, cat.sdf_band) == \
+        (4, 1e-3, 0.999, 1, "cosine", 3) and model == ModelConfig.toy()
+    d = tr.diffusion_config(32, cat.diffusion)
+    assert d.min_snr is None and d.channel_weights == (3.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
 
 # ---------------------------------------------------------------------------- real network

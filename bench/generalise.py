@@ -6,7 +6,7 @@
         [--samples 64] [--test 64] [--batch 4] [--lr 1e-3] [--warmup 200] [--ema 0.999]
         [--prune 1] [--sampler-steps 32] [--seed 0] [--amp none|bf16]
         [--lr-schedule constant|cosine] [--steps N] [--threads T] [--score-after]
-        [--min-snr G|none] [--sdf-band W] [--sdf-weight X]
+        [--min-snr G|none] [--sdf-band W] [--sdf-weight X] [--score-only]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
 Training (diffusion.train, ModelConfig.toy) runs on the whole train split, in chunks of
@@ -157,6 +157,8 @@ def main(argv=None) -> int:
                    help="the run's planned optimiser steps (the cosine's length; the run also "
                         "stops at --minutes)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of training")
+    p.add_argument("--score-only", action="store_true",
+                   help="train nothing: score RUN/snapshots not yet in RUN/generalise.jsonl")
     p.add_argument("--min-snr", default="5", help="gamma of the min-SNR loss weight, or none "
                    "(plain v-MSE, the toy preset's); 5: DiffusionConfig's default")
     p.add_argument("--sdf-band", type=int, default=0,
@@ -212,6 +214,15 @@ def main(argv=None) -> int:
             tr.train(a.dataset, run / "untrained", train_config(a, 0, None), mcfg)
             submit(pool, {"what": "untrained", "minutes": 0.0}, sample_and_score,
                    run / "untrained", run / "samples" / "untrained", a, test_dir)
+        if a.score_only:                      # the snapshots a killed run left, unscored
+            done = {r.get("minutes") for r in rows if r["what"] == "model"}
+            for snap in sorted((run / "snapshots").glob("m*")):
+                minutes = float(snap.name[1:])
+                if minutes not in done:
+                    last_dir = run / "samples" / snap.name
+                    submit(pool, {"what": "model", "minutes": minutes, "steps_per_s": None},
+                           sample_and_score, snap, last_dir, a, test_dir)
+            trained = a.minutes
         while trained < a.minutes - 1e-6:
             chunk = min(a.eval_minutes, a.minutes - trained) * 60.0
             s = tr.train(a.dataset, run / "train", train_config(a, a.steps, chunk), mcfg)
@@ -225,6 +236,8 @@ def main(argv=None) -> int:
             meta = {"what": "model", "minutes": round(trained, 2),
                     "steps_per_s": s.get("steps_per_second")}
             submit(pool, meta, sample_and_score, snap, last_dir, a, test_dir)
+            if s["step"] >= a.steps:          # the planned steps ended before --minutes
+                break
             while pending and pending[0][1].done():
                 m, f = pending.pop(0)
                 log({**m, **f.result()})

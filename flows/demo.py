@@ -31,8 +31,10 @@ from pipeline.toy import CATEGORIES, make_category, make_toy_tree
 
 #: the category the demo's model trains on, its size and grid resolution
 DEMO_CATEGORY, DEMO_CATEGORY_COUNT, DEMO_CATEGORY_RESOLUTION = "chair", 64, 32
-#: the demo's training preset (flows.presets.TRAIN_PRESETS): the generalisation bench's recipe
-DEMO_TRAIN_PRESET = "category"
+#: the demo's training preset (flows.presets.TRAIN_PRESETS). Not "category": in the demo's 3
+#: minutes that one made 154 steps of batch 4, inside its 200 warm-up steps, and sampled noise
+#: (BENCHMARKS.md, "make demo"); the toy preset's batch 1 takes ~6x the steps
+DEMO_TRAIN_PRESET = "toy"
 
 
 def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = True,
@@ -77,10 +79,8 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
                                    workers=workers, echo=echo, err=err)
             if ccode in (2, EXIT_FAILED):
                 return ccode
-        # nothing else runs while it trains: torch gets the workers' cores
         train_and_sample(train_on, out / "run", out / "samples", minutes=train_minutes,
-                         steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo,
-                         threads=max(1, workers))
+                         steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo)
     echo(f"demo: done in {time.perf_counter() - t0:.0f} s")
     return code
 

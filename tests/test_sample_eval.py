@@ -382,9 +382,8 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     assert str(run / tr.LOSS_PNG_NAME) in text and f"samples: {samples}" in text
     run_cfg = json.loads((run / tr.CONFIG_NAME).read_text())
     assert run_cfg["data"]["folder"].endswith("category/consolidated")
-    # the category preset (the generalisation bench's recipe) on the workers' two cores
-    assert run_cfg["train"]["threads"] == 2 and run_cfg["train"]["sdf_band"] == 3
-    assert run_cfg["diffusion"]["min_snr"] is None
+    # the demo's preset (flows.demo.DEMO_TRAIN_PRESET: toy, plain v-MSE, batch 1)
+    assert run_cfg["train"]["batch_size"] == 1 and run_cfg["diffusion"]["min_snr"] is None
     # category none: the model trains on the toy tree's dataset; an unknown category is refused
     calls.clear()
     assert demo.run_demo(tmp_path / "g", preset="smoke", train_steps=1, samples=1, sample_steps=1,

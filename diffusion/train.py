@@ -128,7 +128,8 @@ class BatchSource:
             x = np.empty((self.size, n, 7), np.float32)
             for lo, block in dataset.blocks(max_rows=64):
                 x[lo:lo + len(block)] = normalize(block, dataset.deform_bound, dataset.edges,
-                                                  getattr(dataset, "sdf_band", 0))
+                                                  getattr(dataset, "sdf_band", 0),
+                                                  getattr(dataset, "adjacency", None))
             self.items = self._select(torch.from_numpy(x))
 
     def _select(self, x: torch.Tensor) -> torch.Tensor:

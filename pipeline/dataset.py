@@ -328,30 +328,37 @@ def surface_mask(sdf: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return mask
 
 
-def sdf_band(sdf: np.ndarray, edges: np.ndarray, width: int) -> np.ndarray:
+def edge_adjacency(edges: np.ndarray, n: int):
+    """(n, n) float32 CSR matrix of the grid's edges (E, 2), both directions: what
+    `sdf_band` steps with. Build it once per grid (E is 1.9 million at R=128)."""
+    from scipy.sparse import coo_matrix
+
+    e = np.asarray(edges, np.int64)
+    return coo_matrix((np.ones(2 * len(e), np.float32), (np.r_[e[:, 0], e[:, 1]],
+                                                         np.r_[e[:, 1], e[:, 0]])),
+                      shape=(n, n)).tocsr()
+
+
+def sdf_band(sdf: np.ndarray, edges: np.ndarray, width: int, adjacency=None) -> np.ndarray:
     """Signed band of a sign field: (..., N) float32, sign(sdf) x min(1, (d + 1) / (width + 1))
     with d the distance in grid edges from each vertex to the nearest surface vertex
     (`surface_mask`: d = 0 on a sign-crossing edge). The sign, and so the marched surface
     (every crossing edge has equal magnitudes at both ends: the midpoint, as with +-1), is
     that of `sdf`; the magnitude rises smoothly to 1 over `width` edges. sdf (N,) or (B, N),
-    edges (E, 2); a shape without a surface gives +-1 everywhere.
+    edges (E, 2); adjacency: `edge_adjacency(edges, N)` when the caller keeps one (else built
+    here); a shape without a surface gives +-1 everywhere.
 
     Why: a +-1 target asks the network for a step at the surface; its errors there flip
     single vertices (fragments). A smooth target of the same sign is what truncated-SDF
     diffusion models train on. Multi-source breadth-first search for all rows at once: one
     sparse (N, N) x (N, B) product per ring."""
-    from scipy.sparse import coo_matrix
-
     sdf = np.asarray(sdf)
     width = int(width)
     if width < 1:
         raise ValueError(f"sdf_band width must be >= 1, got {width}")
     rows = sdf.reshape(-1, sdf.shape[-1])
-    n = rows.shape[1]
     e = np.asarray(edges, np.int64)
-    adj = coo_matrix((np.ones(2 * len(e), np.float32), (np.r_[e[:, 0], e[:, 1]],
-                                                        np.r_[e[:, 1], e[:, 0]])),
-                     shape=(n, n)).tocsr()
+    adj = edge_adjacency(e, rows.shape[1]) if adjacency is None else adjacency
     frontier = surface_mask(rows, e).T                     # (N, B)
     reached = frontier.copy()
     dist = np.where(frontier, 0, width).astype(np.float32)
@@ -364,11 +371,11 @@ def sdf_band(sdf: np.ndarray, edges: np.ndarray, width: int) -> np.ndarray:
 
 
 def normalize(x: np.ndarray, deform_bound: float, edges: np.ndarray | None = None,
-              band: int = 0) -> np.ndarray:
+              band: int = 0, adjacency=None) -> np.ndarray:
     """TetraDiffusion normalisation of (..., N, 7) raw channels -> [-1, 1] (new array).
 
     With `edges` (E, 2), non-surface vertices are masked: sdf +-1 (sign kept), deform 0;
-    band > 0 (needs edges) then makes the sdf channel `sdf_band(sdf, edges, band)`.
+    band > 0 (needs edges) then makes the sdf channel `sdf_band(sdf, edges, band, adjacency)`.
     """
     y = np.empty(x.shape, np.float32)
     y[..., 0] = np.clip(x[..., 0], -1.0, 1.0)
@@ -379,7 +386,7 @@ def normalize(x: np.ndarray, deform_bound: float, edges: np.ndarray | None = Non
     if edges is not None:
         off = ~surface_mask(x[..., 0], edges)
         if band:
-            y[..., 0] = sdf_band(x[..., 0], edges, band)
+            y[..., 0] = sdf_band(x[..., 0], edges, band, adjacency)
         else:
             y[..., 0] = np.where(off, np.where(x[..., 0] < 0, -1.0, 1.0), y[..., 0])
         y[..., 1:4][off] = 0.0
@@ -439,6 +446,7 @@ class TetDataset:
             self._shard(0)                     # as before: the file is checked up front
         self.normalize = normalize
         self.sdf_band = int(sdf_band)
+        self._adjacency = None
         if self.sdf_band and not (normalize and mask_non_surface):
             raise ValueError("sdf_band needs normalize=True and mask_non_surface=True")
         self.deform_bound = float(self.info["deform_bound"])
@@ -450,6 +458,15 @@ class TetDataset:
 
     def __len__(self) -> int:
         return len(self.keys)
+
+    @property
+    def adjacency(self):
+        """`edge_adjacency` of the grid, built on first use (only an sdf band needs it)."""
+        if self.edges is None or not self.sdf_band:
+            return None
+        if self._adjacency is None:
+            self._adjacency = edge_adjacency(self.edges, self.num_vertices)
+        return self._adjacency
 
     @property
     def num_shards(self) -> int:
@@ -531,7 +548,8 @@ class TetDataset:
         if not self.normalize and self.edges is None:
             return torch.from_numpy(x)
         if self.normalize:
-            return torch.from_numpy(normalize(x, self.deform_bound, self.edges, self.sdf_band))
+            return torch.from_numpy(normalize(x, self.deform_bound, self.edges, self.sdf_band,
+                                              self.adjacency))
         y = np.array(x)
         off = ~surface_mask(x[:, 0], self.edges)
         y[off, 0] = np.where(x[off, 0] < 0, -1.0, 1.0)

@@ -247,8 +247,8 @@ def _escapes(p: Path, root_real: str, follow: bool, root: Path | None = None) ->
 
 def _walk(root: Path, follow_symlinks: bool = False):
     """Yield ('model', synset, model_folder, clean), ('file', synset, path, clean) and
-    ('outside', synset, entry, False) items; clean: no component below the root down to the
-    item is a symlink (for a model folder: then its path as a str, else False).
+    ('outside', synset, entry, None) items; clean: the item's path as a str when no component
+    below the root down to it is a symlink, else None.
 
     The synset of a model folder is its parent's name when that is an 8-digit id, else the
     parent's path relative to the root; plain files get their folder's relative path. Each
@@ -280,16 +280,16 @@ def _walk(root: Path, follow_symlinks: bool = False):
                 link = e.is_symlink()
                 if link and _escapes(p, root_real, follow_symlinks):
                     if _is_mesh(e.name) or _is_dir(p):
-                        yield ("outside", folder.name if synset_folder else rel, p, False)
+                        yield ("outside", folder.name if synset_folder else rel, p, None)
                     continue
                 is_dir = e.is_dir()
             except OSError:
                 continue
-            below = clean and not link
+            below = e.path if clean and not link else None
             if is_dir and (synset_folder or _looks_like_model(p)):
-                yield ("model", folder.name if synset_folder else rel, p, below and e.path)
+                yield ("model", folder.name if synset_folder else rel, p, below)
             elif is_dir:
-                stack.append((p, f"{rel}/{e.name}" if rel else e.name, below))
+                stack.append((p, f"{rel}/{e.name}" if rel else e.name, below is not None))
             elif _is_mesh(e.name):
                 yield ("file", rel, p, below)
 

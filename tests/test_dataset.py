@@ -427,3 +427,18 @@ def test_normalize_with_a_band_changes_only_the_sdf_channel(grid):
     assert (np.sign(band[..., 0]) == np.sign(plain[..., 0])).all()
     with pytest.raises(ValueError, match="edges"):
         ds.normalize(x, 2.0, band=2)
+
+
+def test_a_banded_dataset_builds_the_grid_adjacency_once(built, grid):
+    """With an sdf band the dataset builds the grid's adjacency once (edge_adjacency) and its
+    items equal sdf_band computed from scratch."""
+    out, _ = built
+    ds.consolidate(out)
+    d = ds.TetDataset(out, "train", sdf_band=2)
+    assert d._adjacency is None
+    item = d[1].numpy()
+    adj = d.adjacency
+    assert adj is d.adjacency and adj.shape == (len(grid.vertices),) * 2
+    assert adj.nnz == 2 * len(grid.edges)
+    np.testing.assert_array_equal(item[:, 0], ds.sdf_band(d.raw(1)[:, 0], grid.edges, 2))
+    assert ds.TetDataset(out, "train").adjacency is None

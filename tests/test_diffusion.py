@@ -126,16 +126,14 @@ class PerVertexLinear(nn.Module):
         return self.lin(z) + self.wl * logsnr[:, None, None]
 
 
-def test_loss_matches_independent_reference():
-    b, n, c = 3, 20, 7
-    g = torch.Generator().manual_seed(0)
+def _loss_case(seed: int, t: list[float], model_seed: int, b: int = 3, n: int = 20, c: int = 7):
+    """(x0, eps, t, model) of a loss test and the reference's (logsnr, v, v_hat), computed
+    in float64 numpy from the schedule's closed form, not from diffusion.process."""
+    g = torch.Generator().manual_seed(seed)
     x0 = torch.rand(b, n, c, generator=g) * 2 - 1
     eps = torch.randn(b, n, c, generator=g)
-    t = torch.tensor([0.05, 0.5, 0.93])
-    model = PerVertexLinear(c, 1)
-    diff = Diffusion(DiffusionConfig())
-    got = diff.losses(model, x0, t=t, noise=eps)
-
+    t = torch.tensor(t)
+    model = PerVertexLinear(c, model_seed)
     l = ref_logsnr(t.numpy())
     a, s = ref_alpha_sigma(l)
     xn, en = x0.double().numpy(), eps.double().numpy()
@@ -143,6 +141,13 @@ def test_loss_matches_independent_reference():
     v = a[:, None, None] * en - s[:, None, None] * xn
     with torch.no_grad():
         v_hat = model(torch.from_numpy(z).float(), torch.from_numpy(l).float()).double().numpy()
+    return (x0, eps, t, model), (l, v, v_hat)
+
+
+def test_loss_matches_independent_reference():
+    (x0, eps, t, model), (l, v, v_hat) = _loss_case(0, [0.05, 0.5, 0.93], 1)
+    diff = Diffusion(DiffusionConfig())
+    got = diff.losses(model, x0, t=t, noise=eps)
     snr = np.exp(l)
     want = np.minimum(snr, 5) / (snr + 1) * ((v_hat - v) ** 2).mean(axis=(1, 2))
     np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-5)
@@ -152,24 +157,13 @@ def test_loss_matches_independent_reference():
 
 
 def test_channel_weights_give_a_weighted_mean_over_channels():
-    b, n, c = 3, 20, 7
-    g = torch.Generator().manual_seed(4)
-    x0 = torch.rand(b, n, c, generator=g) * 2 - 1
-    eps = torch.randn(b, n, c, generator=g)
-    t = torch.tensor([0.1, 0.5, 0.9])
-    model = PerVertexLinear(c, 2)
+    (x0, eps, t, model), (_, v, v_hat) = _loss_case(4, [0.1, 0.5, 0.9], 2)
+    c = x0.shape[2]
     w = [3.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5]
     plain = Diffusion(DiffusionConfig(min_snr=None)).losses(model, x0, t=t, noise=eps)
     same = Diffusion(DiffusionConfig(min_snr=None, channel_weights=[2.0] * c)).losses(
         model, x0, t=t, noise=eps)
     got = Diffusion(DiffusionConfig(min_snr=None, channel_weights=w)).losses(model, x0, t=t, noise=eps)
-    l = ref_logsnr(t.numpy())
-    a, s = ref_alpha_sigma(l)
-    xn, en = x0.double().numpy(), eps.double().numpy()
-    z = a[:, None, None] * xn + s[:, None, None] * en
-    v = a[:, None, None] * en - s[:, None, None] * xn
-    with torch.no_grad():
-        v_hat = model(torch.from_numpy(z).float(), torch.from_numpy(l).float()).double().numpy()
     want = (((v_hat - v) ** 2) * np.array(w)).sum(axis=2).mean(axis=1) / sum(w)
     np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-5)
     np.testing.assert_allclose(same.detach().numpy(), plain.detach().numpy(), rtol=1e-6)

@@ -185,7 +185,9 @@ def main(argv=None) -> int:
     link_meshes(train_recs[:a.test], run / "refs" / "train")
     log_path = run / "generalise.jsonl"
     rows = [json.loads(x) for x in log_path.read_text().splitlines()] if log_path.exists() else []
-    mcfg = ModelConfig.toy()
+    # the toy architecture scaled to the records' grid (R=16 data: levels [16, 12, 8])
+    res = int(json.loads((train_recs[0].folder / "meta.json").read_text())["grid"]["resolution"])
+    mcfg = ModelConfig.toy().at_resolution(res)
     print(f"{len(train_recs)} training shapes, {len(test_recs)} test shapes; {cpu_name()}", flush=True)
 
     def log(row: dict) -> None:

@@ -8,11 +8,12 @@ venv (a checkout's own packages come first on sys.path with `python -m`). Each c
 its own copy of OUT/.statcache.json (their memo formats may differ), put in place before
 each of its runs; both are warmed once (memos written), then timed alternately (wall time,
 peak RSS of the process), so load changes hit both alike. Prints one row per run and the
-median ratio base / this.
+median ratio base / this. The two documents must be equal as JSON (exit status 1 if not).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import shutil
 import statistics
@@ -67,10 +68,13 @@ def main(argv=None) -> int:
         for name in caches:
             one(name, timed=True)
     shutil.copy2(caches["this"], live)
-    same = docs["base"] == docs["this"]
+    # equal as JSON (the text may differ: shape lines are compact since orjson writes them)
+    same = json.loads(docs["base"]) == json.loads(docs["this"])
+    identical = docs["base"] == docs["this"]
     b, t = statistics.median(times["base"]), statistics.median(times["this"])
     print(f"median base {b:.2f} s, this {t:.2f} s, base / this {b / t:.2f}; "
-          f"documents {'identical' if same else 'DIFFER'}")
+          f"documents {'equal' if same else 'DIFFER'} as JSON"
+          f"{', byte-identical' if identical else ''}")
     shutil.rmtree(tmp)
     return 0 if same else 1
 

@@ -10,10 +10,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import orjson
+
 from flows.build_config import grid_for, make_config
 from pipeline import manifest as mf
 from pipeline.grid import grid_from_doc
 from pipeline.shapenet import discover
+
+
+_SORTED = orjson.OPT_SORT_KEYS | orjson.OPT_NON_STR_KEYS
 
 
 class StatusError(ValueError):
@@ -48,7 +53,8 @@ def _build_status(out: Path, source: str | Path | None) -> dict:
         raise StatusError(f"cannot discover shapes in {src}: {exc}") from None
     # once: TetGrid.hash hashes the arrays on every access (0.1 s at R=128)
     config_hash, grid_hash, nv = cfg.hash(), grid.hash, len(grid.vertices)
-    states = [mf.classify(out, r.synset, r.model_id, r.path, config_hash=config_hash,
+    # mesh_text: the source path as discovery's str (a Path per shape was 0.2 s at 50,000)
+    states = [mf.classify(out, r.synset, r.model_id, r.mesh_text, config_hash=config_hash,
                           grid_hash=grid_hash, num_vertices=nv, gate=gate,
                           split=r.split) for r in records]
     doc = mf.summarize(states)
@@ -80,16 +86,16 @@ def _imported_status(out: Path, info: dict) -> dict:
 
 def status_json(doc: dict) -> str:
     """The status document as JSON text: keys sorted, the top level indented and one shape
-    per line (json's C encoder per shape: an indent=2 dump of 50,000 shapes runs in the
-    pure-Python encoder, 2x the time)."""
+    per line, each line compact (orjson: 50,000 shapes in 0.07 s where json's C encoder took
+    0.62 s, the largest single part of a status at 50,000)."""
     parts = []
-    encode = json.JSONEncoder(sort_keys=True).encode   # one encoder: json.dumps makes one a call
     for k in sorted(doc):
         v = doc[k]
         if k == "shapes" and isinstance(v, list) and v:
-            text = "[\n" + ",\n".join("    " + encode(st) for st in v) + "\n  ]"
+            text = "[\n" + b",\n".join(b"    " + orjson.dumps(st, option=_SORTED)
+                                       for st in v).decode() + "\n  ]"
         else:
-            text = json.dumps(v, sort_keys=True)
+            text = orjson.dumps(v, option=_SORTED).decode()
         parts.append(f"  {json.dumps(k)}: {text}")
     return "{\n" + ",\n".join(parts) + "\n}"
 

@@ -454,7 +454,9 @@ def summarize(states: Iterable[ShapeState]) -> dict:
         if st.status in counts:
             counts[st.status] += 1
         low += bool(st.low_quality)
-        d = st.to_dict()
+        # a shallow copy: the states are the caller's, made for this document (to_dict's
+        # container copies were 0.23 s of a 50,000-shape status)
+        d = dict(st.__dict__)
         d["status"] = reported_status(st.status, st.reason)
         skipped += d["status"] == "skipped"
         shapes.append(d)

@@ -18,6 +18,7 @@ later step opens or hashes them; `problem` holds the reason.
 """
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import logging
@@ -90,6 +91,33 @@ def safe_id(name: str) -> str:
     return out if re.search(r"[A-Za-z0-9]", out) else "model"
 
 
+class _LazyPath:
+    """A dataclass field holding a Path that may be given as a (normalised) str and becomes a
+    Path on first read: discovery at 50,000 shapes made 100,000 Path objects (0.44 s of a
+    1.0 s walk) that a status never reads as paths (`ShapeRecord.mesh_text`)."""
+
+    _REQUIRED = object()
+
+    def __init__(self, default=_REQUIRED):
+        self.default = default
+
+    def __set_name__(self, owner, name):
+        self.slot = "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:                  # the dataclass asks for the field's default
+            if self.default is _LazyPath._REQUIRED:
+                raise AttributeError(self.slot)      # none: the field stays required
+            return self.default
+        v = obj.__dict__[self.slot]
+        if isinstance(v, str):
+            v = obj.__dict__[self.slot] = Path(v)
+        return v
+
+    def __set__(self, obj, value):
+        obj.__dict__[self.slot] = value
+
+
 @dataclass(frozen=True)
 class ShapeRecord:
     """One shape of a source tree."""
@@ -97,13 +125,19 @@ class ShapeRecord:
     synset: str                  # synset id, or the relative folder for plain trees ("" top)
     synset_name: str             # table name for known synsets, else the folder name
     model_id: str                # filesystem-safe, unique within the synset
-    path: Path | None            # the mesh file; None when the model folder lacks it
+    path: Path | None = _LazyPath()   # the mesh file; None when the model folder lacks it
     split: str | None            # train / val / test from the split CSV, if given
     root: Path                   # the tree discover() walked
-    folder: Path | None = None   # the model folder (v1/v2 layouts)
+    folder: Path | None = _LazyPath(default=None)   # the model folder (v1/v2 layouts)
     problem: str | None = None   # why discovery refused it (outside_source, not_a_file)
     problem_path: Path | None = None  # the refused entry (path is None then)
     follow_symlinks: bool = False     # discover(follow_symlinks=...): load_record re-checks
+
+    @property
+    def mesh_text(self) -> str | None:
+        """`path` as a str, without making the Path (what a status hashes and compares)."""
+        v = self.__dict__["_path"]
+        return v if v is None or isinstance(v, str) else str(v)
 
     @property
     def key(self) -> str:
@@ -179,7 +213,7 @@ def _model_mesh(folder: Path) -> Path | None:
     return None
 
 
-def _clean_v2_mesh(folder: str) -> Path | None:
+def _clean_v2_mesh(folder: str) -> str | None:
     """The v2 mesh of a model folder that was reached from the root through no symlink, when
     its `models` entry is a folder and the mesh a regular file, neither of them a link: such
     a mesh is what `_model_mesh` finds and `mesh_refusal` passes (its real path is under the
@@ -191,7 +225,7 @@ def _clean_v2_mesh(folder: str) -> Path | None:
             return None
         mesh = models + os.sep + "model_normalized.obj"
         if stat.S_ISREG(os.lstat(mesh).st_mode):
-            return Path(mesh)
+            return mesh
     except OSError:
         pass
     return None
@@ -248,7 +282,8 @@ def _escapes(p: Path, root_real: str, follow: bool, root: Path | None = None) ->
 def _walk(root: Path, follow_symlinks: bool = False):
     """Yield ('model', synset, model_folder, clean), ('file', synset, path, clean) and
     ('outside', synset, entry, None) items; clean: the item's path as a str when no component
-    below the root down to it is a symlink, else None.
+    below the root down to it is a symlink, else None. A model folder in a synset folder
+    comes as (.., None, clean) when clean is given: its Path is made only when needed.
 
     The synset of a model folder is its parent's name when that is an 8-digit id, else the
     parent's path relative to the root; plain files get their folder's relative path. Each
@@ -272,22 +307,30 @@ def _walk(root: Path, follow_symlinks: bool = False):
         except OSError:
             continue
         synset_folder = bool(_SYNSET_ID.match(folder.name))
+        # entries' paths as normalised strs, equal to str(Path(...)) (scandir's e.path of
+        # "." is "./name"); a model folder in a synset folder gets no Path object here
+        fs = str(folder)
+        prefix = "" if fs == "." else fs if fs.endswith(os.sep) else fs + os.sep
         for e in entries:
             if e.name.startswith("."):
                 continue
-            p = Path(e.path)
             try:
                 link = e.is_symlink()
-                if link and _escapes(p, root_real, follow_symlinks):
-                    if _is_mesh(e.name) or _is_dir(p):
-                        yield ("outside", folder.name if synset_folder else rel, p, None)
+                if link and _escapes(Path(e.path), root_real, follow_symlinks):
+                    if _is_mesh(e.name) or _is_dir(Path(e.path)):
+                        yield ("outside", folder.name if synset_folder else rel, Path(e.path),
+                               None)
                     continue
                 is_dir = e.is_dir()
             except OSError:
                 continue
-            below = e.path if clean and not link else None
-            if is_dir and (synset_folder or _looks_like_model(p)):
-                yield ("model", folder.name if synset_folder else rel, p, below)
+            below = prefix + e.name if clean and not link else None
+            if is_dir and synset_folder:
+                yield ("model", folder.name, None if below else Path(e.path), below)
+                continue
+            p = Path(e.path)
+            if is_dir and _looks_like_model(p):
+                yield ("model", rel, p, below)
             elif is_dir:
                 stack.append((p, f"{rel}/{e.name}" if rel else e.name, below is not None))
             elif _is_mesh(e.name):
@@ -382,8 +425,9 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
         for kind, synset, p, clean in _walk(root, follow_symlinks):
             mesh = _clean_v2_mesh(clean) if kind == "model" and clean else None
             if mesh is not None:                   # nothing to refuse (_clean_v2_mesh)
-                raw.append((synset, os.path.basename(clean), clean, mesh, p, None))
+                raw.append((synset, os.path.basename(clean), clean, mesh, clean, None))
             elif kind == "model":
+                p = Path(clean) if p is None else p
                 add(synset, p.name, p, _model_mesh(p), p)
             elif kind == "file":
                 add(synset, p.stem, p, p, None)
@@ -401,8 +445,9 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
     for synset, stem, _, path, folder, bad in raw:
         mid = safe_id(stem)
         named = path if path is not None else (bad[2] if bad and folder is None else None)
-        if (synset, mid) in taken and named is not None and named.suffix:
-            alt = safe_id(f"{stem}-{named.suffix.lstrip('.').lower()}")
+        suffix = os.path.splitext(os.fspath(named))[1] if named is not None else ""
+        if (synset, mid) in taken and suffix:
+            alt = safe_id(f"{stem}-{suffix.lstrip('.').lower()}")
             mid = alt if (synset, alt) not in taken else mid
         base, n = mid, 2
         while (synset, mid) in taken:
@@ -435,5 +480,6 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
 
 
 def _with_split(r: ShapeRecord, split: str | None) -> ShapeRecord:
-    return ShapeRecord(r.synset, r.synset_name, r.model_id, r.path, split, r.root, r.folder,
-                       r.problem, r.problem_path, r.follow_symlinks)
+    new = copy.copy(r)                   # the lazy paths stay unmade
+    object.__setattr__(new, "split", split)
+    return new

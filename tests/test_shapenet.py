@@ -218,3 +218,26 @@ def test_clean_v2_fast_path_agrees_with_the_general_checks(tmp_path, monkeypatch
     assert fast["02691156/inside_link"].problem is None
     assert fast["02691156/fifo"].problem == "not_a_file"
     assert fast["02691156/v1"].path.name == "model.obj"
+
+
+
+def test_discovery_of_a_relative_root_gives_normalised_paths(tmp_path, monkeypatch):
+    """The fast path keeps mesh and folder paths as strs until read: they must equal
+    str(Path(...)) (scandir's paths under "." start with "./"), the same as the general path
+    gives, and the same records either way; mesh_text reads them without making a Path."""
+    from pipeline import shapenet as sn
+
+    put(tmp_path / "02691156" / "a" / "models" / "model_normalized.obj")
+    put(tmp_path / "02691156" / "b" / "models" / "model_normalized.obj")
+    put(tmp_path / "plain" / "models" / "model_normalized.obj")     # a model outside a synset
+    put(tmp_path / "lone.obj")
+    monkeypatch.chdir(tmp_path)
+    fast = discover(".", split_csv=None)
+    texts = [r.mesh_text for r in fast]          # before any .path read
+    assert "02691156/a/models/model_normalized.obj" in texts
+    assert texts == [str(r.path) for r in fast] and all(not t.startswith("./") for t in texts)
+    folders = {r.key: str(r.folder) for r in fast if r.folder is not None}
+    assert folders["02691156/a"] == "02691156/a" and folders["plain"] == "plain"
+    monkeypatch.setattr(sn, "_clean_v2_mesh", lambda folder: None)
+    assert fast == discover(".")
+    assert all(isinstance(r.path, Path) for r in fast)

@@ -17,7 +17,6 @@ from pipeline import manifest as mf
 from pipeline.grid import grid_from_doc
 from pipeline.shapenet import discover
 
-
 _SORTED = orjson.OPT_SORT_KEYS | orjson.OPT_NON_STR_KEYS
 
 

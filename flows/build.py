@@ -517,6 +517,29 @@ class _Progress:
 
 
 
+def forget_task_run(runner, fut, result) -> None:
+    """Drop what Prefect 3 keeps of a finished task run for the flow's whole life: the thread
+    pool runner's cancel event (`_cancel_events`, one per task run, never pruned) and the
+    flow run context's links from the result (and each of its items) to its state
+    (`run_results`, for passing results into later tasks as dependencies). The build reads
+    each result once and passes none on, and together they were 7 KB a task run
+    (tracemalloc of a 2,000-shape build: 9.3 MB over 1,300 task runs; flow RSS 330 -> 380 MB
+    over a 10,000-shape build, about 350 MB at 50,000). Attributes a Prefect version lacks
+    are skipped."""
+    events = getattr(runner, "_cancel_events", None)
+    if isinstance(events, dict):
+        events.pop(getattr(fut, "task_run_id", None), None)
+    ctx = FlowRunContext.get()
+    links = getattr(ctx, "run_results", None)
+    if isinstance(links, dict) and result is not None:
+        links.pop(id(result), None)
+        # its items, a dict's keys too (a result unpickled from a worker has keys of its own)
+        items = [*result.keys(), *result.values()] if isinstance(result, dict) else (
+            result if isinstance(result, (list, tuple)) else ())
+        for v in items:
+            links.pop(id(v), None)
+
+
 def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, out: Path,
               config_hash: str, grid_hash: str, to_fit: int | None = None,
               timeout: float | None = None) -> bool:
@@ -583,7 +606,9 @@ def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, ou
             job, chunk = inflight.pop(fut)
             try:
                 res = fut.result()
+                forget_task_run(tr, fut, res)
             except BaseException as exc:       # retries exhausted, or not retryable
+                forget_task_run(tr, fut, None)
                 if _INTERRUPTED.is_set():
                     raise BuildInterrupted("build stopped") from None
                 if chunk is not None:          # the chunk task itself died: each shape alone

@@ -9,7 +9,9 @@ garbage, then runs `tetrapipe build SRC OUT --preset oracle --resolution 16 --wo
 its SQLite database). Every shape is a real fit-shape task run (or one of N/K fit-shapes runs)
 dispatched to the worker pool, whose job fails in milliseconds with reason `parse` (recorded
 in failure.json, like any failed shape): what the run costs is the flow's and Prefect's
-bookkeeping per task run, not fitting. Measured: wall time, task runs per second, and,
+bookkeeping per task run, not fitting. Measured: wall time, task runs per second, the CPU
+seconds of the flow process and of the server (per task run: what the bookkeeping takes from
+fits that fill the cores), and,
 sampled every 0.5 s, the RSS of the flow process (the CLI), of the temporary server (its
 uvicorn process) and of the workers, with the flow's RSS at each quarter of the run (flat in
 N means the flow holds no per-shape state); the database's size at the end. One JSON line per
@@ -42,17 +44,25 @@ def make_tree(root: Path, n: int) -> None:
         (folder / "model_normalized.obj").write_bytes(b"\x00garbage " * 8)
 
 
-def _roles(pid: int) -> dict[str, int]:
-    """RSS in bytes of the flow process, the temporary server and the rest (workers)."""
-    out = {"flow": 0, "server": 0, "workers": 0}
+def _cpu(p: psutil.Process) -> float:
+    t = p.cpu_times()
+    return t.user + t.system
+
+
+def _roles(pid: int) -> dict[str, float]:
+    """RSS in bytes of the flow process, the temporary server and the rest (workers), and
+    the CPU seconds so far of the flow and the server ("flow_cpu", "server_cpu")."""
+    out = {"flow": 0, "server": 0, "workers": 0, "flow_cpu": 0.0, "server_cpu": 0.0}
     try:
         p = psutil.Process(pid)
-        out["flow"] = p.memory_info().rss
+        out["flow"], out["flow_cpu"] = p.memory_info().rss, _cpu(p)
         for c in p.children(recursive=True):
             try:
                 cmd = " ".join(c.cmdline())
                 role = "server" if ("uvicorn" in cmd or "server start" in cmd) else "workers"
                 out[role] += c.memory_info().rss
+                if role == "server":
+                    out["server_cpu"] += _cpu(c)
             except psutil.Error:
                 pass
     except psutil.Error:
@@ -84,8 +94,12 @@ def run_build(cmd: list[str], env: dict) -> dict:
     for q in (0.25, 0.5, 0.75, 1.0):
         before = [s["flow"] for t, s in samples if t <= q * wall and s["flow"]]
         quarters.append(round(before[-1] / mb) if before else None)
+    # CPU seconds of the flow and the server: what the bookkeeping takes from the fits
+    # when the fits fill the cores (the last sample, up to 0.5 s before the end)
+    cpu = {r: round(max((s[r + "_cpu"] for _, s in samples), default=0.0), 1)
+           for r in ("flow", "server")}
     return {"seconds": round(wall, 2), "rc": p.returncode, "stdout": out, "stderr": err[-3000:],
-            "peak_rss_mb": peak, "flow_rss_quarters_mb": quarters}
+            "peak_rss_mb": peak, "flow_rss_quarters_mb": quarters, "cpu_s": cpu}
 
 
 def main(argv=None) -> int:
@@ -124,6 +138,9 @@ def main(argv=None) -> int:
            "shapes_per_s": round(a.n / res["seconds"], 2),
            "ms_per_shape": round(1000 * res["seconds"] / a.n, 1),
            "peak_rss_mb": res["peak_rss_mb"], "flow_rss_quarters_mb": res["flow_rss_quarters_mb"],
+           "cpu_s": res["cpu_s"],
+           "cpu_ms_per_task_run": round(1000 * sum(res["cpu_s"].values())
+                                        / max(s.get("task_runs") or 1, 1), 1),
            "prefect_db_mb": round(db.stat().st_size / 2**20, 1) if db.is_file() else None,
            "machine": cpu_name(), "date": time.strftime("%Y-%m-%d %H:%M")}
     if a.note:

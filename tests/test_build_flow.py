@@ -46,12 +46,6 @@ def _raise_value_error(msg):
     raise ValueError(msg)
 
 
-def _sleep_span(seconds):
-    t0 = time.time()
-    time.sleep(seconds)
-    return os.getpid(), t0, time.time()
-
-
 def _sleep_pid(seconds):
     time.sleep(seconds)
     return os.getpid()
@@ -69,12 +63,23 @@ def test_pool_runs_in_long_lived_single_thread_processes():
         assert len(pids) == 2 and pids == set(pool.pids())
 
 
-def test_pool_runs_calls_concurrently_in_distinct_processes():
+def _rendezvous(folder, i, timeout):
+    """Leave mark i in folder, then wait for both marks: only calls that run at once meet."""
+    Path(folder, str(i)).touch()
+    end = time.time() + timeout
+    while time.time() < end:
+        if all(Path(folder, str(j)).exists() for j in (0, 1)):
+            return os.getpid(), True
+        time.sleep(0.01)
+    return os.getpid(), False
+
+
+def test_pool_runs_calls_concurrently_in_distinct_processes(tmp_path):
     with WorkerPool(WorkerConfig(workers=2)) as pool:
         results = [None, None]
 
         def call(i):
-            results[i] = pool.run(_sleep_span, 1.0)
+            results[i] = pool.run(_rendezvous, str(tmp_path), i, 60.0)
 
         threads = [threading.Thread(target=call, args=(i,)) for i in range(2)]
         for t in threads:
@@ -82,9 +87,9 @@ def test_pool_runs_calls_concurrently_in_distinct_processes():
         for t in threads:
             t.join()
         assert len({r[0] for r in results}) == 2              # two processes
-        # both slept at once: the two sleep intervals overlap (wall-clock time.time() is
-        # shared by the processes; no bound on how long start-up takes on a loaded machine)
-        assert max(r[1] for r in results) < min(r[2] for r in results)
+        # each call saw the other's mark while it waited: they ran at once (a rendezvous, not
+        # overlapping sleeps, which a loaded machine's process start-up could push apart)
+        assert all(r[1] for r in results)
 
 
 def test_dead_worker_is_replaced_and_reported_as_transient(tmp_path):

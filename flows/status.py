@@ -17,7 +17,8 @@ from pipeline import manifest as mf
 from pipeline.grid import grid_from_doc
 from pipeline.shapenet import discover
 
-_SORTED = orjson.OPT_SORT_KEYS | orjson.OPT_NON_STR_KEYS
+# numpy scalars too, as json.dumps took float64 (orjson refuses them without the option)
+_SORTED = orjson.OPT_SORT_KEYS | orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
 
 class StatusError(ValueError):

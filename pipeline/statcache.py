@@ -42,6 +42,8 @@ CACHE_NAME = ".statcache.json"
 VERSION = 1
 #: entries whose mtime is this close to (or after) the moment they were hashed are re-hashed
 RACY_NS = 2_000_000_000
+#: numpy scalars in a memoised state are written as numbers (json.dumps took float64)
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
 
 def _stat(st: os.stat_result) -> list[int]:
@@ -215,9 +217,9 @@ class StatCache:
         a newline, the file digests' (passed through as read when they were never decoded)."""
         if self.path is None or not self._dirty:
             return
-        head = orjson.dumps({"version": VERSION, "states": self.states})
+        head = orjson.dumps({"version": VERSION, "states": self.states}, option=_NUMPY)
         files = (self._files_text.strip() if self._entries is None else
-                 orjson.dumps(self._entries))
+                 orjson.dumps(self._entries, option=_NUMPY))
         atomic.write_bytes(self.path, head + b"\n" + files + b"\n")
         self._dirty = False
 

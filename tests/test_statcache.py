@@ -292,3 +292,20 @@ def test_status_json_round_trips_with_one_shape_per_line():
     assert sum(line.startswith('    {"metrics"') for line in lines) == 5     # one line per shape
     assert [k for k in json.loads(text)] == sorted(doc)
     assert json.loads(status_json({**doc, "shapes": []}))["shapes"] == []
+    # numpy scalars are numbers, as json.dumps wrote float64 (orjson needs an option for it)
+    import numpy as np
+
+    odd = {**doc, "shapes": [{"model_id": "n", "metrics": {"cd": np.float64(0.25),
+                                                           "n": np.int64(3)}}]}
+    assert json.loads(status_json(odd))["shapes"][0]["metrics"] == {"cd": 0.25, "n": 3}
+
+
+def test_stat_cache_saves_numpy_scalars_in_a_memo(tmp_path):
+    import numpy as np
+
+    from pipeline.statcache import StatCache
+
+    c = StatCache(tmp_path / "c.json")
+    c.remember_state("s/m", "ctx", [], [], {"metrics": {"cd": np.float64(0.5)}})
+    c.save()
+    assert StatCache(tmp_path / "c.json").states["s/m"][4] == {"metrics": {"cd": 0.5}}

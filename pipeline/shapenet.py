@@ -316,10 +316,9 @@ def _walk(root: Path, follow_symlinks: bool = False):
                 continue
             try:
                 link = e.is_symlink()
-                if link and _escapes(Path(e.path), root_real, follow_symlinks):
-                    if _is_mesh(e.name) or _is_dir(Path(e.path)):
-                        yield ("outside", folder.name if synset_folder else rel, Path(e.path),
-                               None)
+                if link and _escapes(lp := Path(e.path), root_real, follow_symlinks):
+                    if _is_mesh(e.name) or _is_dir(lp):
+                        yield ("outside", folder.name if synset_folder else rel, lp, None)
                     continue
                 is_dir = e.is_dir()
             except OSError:

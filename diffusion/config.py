@@ -199,6 +199,9 @@ class TrainConfig:
     sdf_band: 0 (the sdf target is TetraDiffusion's +-1) or w >= 1: the signed band of
     `pipeline.dataset.sdf_band` (sign x grid-edge distance to the surface, reaching +-1 at w
     edges), a smooth target with the same sign (sampling reads only the sign);
+    standardize: the diffusion runs on per-channel standardised data, (x - mean) / std
+    of the training split (`DiffusionConfig.channel_means` / `channel_stds`, kept in the
+    checkpoint), so the small-variance channels (deformation, colour) are not left noisy;
     amp: None (float32) or "bf16": the forward pass and loss under a bfloat16 autocast
     (TetraConv, Linear and attention in bfloat16; GroupNorm statistics, the gradient
     accumulation of TetraConv, the weights and the optimiser stay float32): 1.2-1.4x the
@@ -227,6 +230,7 @@ class TrainConfig:
     lr_schedule: str = "constant"
     lr_min_ratio: float = 0.01
     sdf_band: int = 0
+    standardize: bool = False
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:

@@ -13,9 +13,11 @@ alpha^2 + sigma^2 = 1 and SNR = alpha^2 / sigma^2 = exp(logsnr).
   x_hat = alpha z_t - sigma v_hat and eps_hat = sigma z_t + alpha v_hat.
 - Loss: weight(logsnr) * mean (v_hat - v)^2 (masked mean over vertices when a mask is given)
   with weight = min(SNR, gamma) / (SNR + 1) (module function `loss_weight`; its docstring
-  derives it from min-SNR-gamma).
+  derives it from min-SNR-gamma). `prediction="x"`: the network outputs x_hat and the loss
+  is min(SNR, gamma) * mean (x_hat - x)^2.
 - Sampler: ancestral, `steps` uniform steps from t = 1 to t = 0, each drawing from the DDPM
   posterior q(z_s | z_t, x = x_hat); the last step returns x_hat itself (no noise added).
+  `eta` < 1 shrinks each step's fresh noise as DDIM does (0: deterministic after z_1).
 
 Randomness only comes from the torch.Generator passed in (or torch's global one when None),
 so a seed fixes losses and samples. Scalars of the schedule are computed in float64 (tan
@@ -31,6 +33,10 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 
+#: DiffusionConfig.prediction values: what the network outputs
+PREDICTIONS = ("v", "x")
+
+
 @dataclass(frozen=True)
 class DiffusionConfig:
     """Schedule and loss options.
@@ -42,7 +48,19 @@ class DiffusionConfig:
     noise (Guttenberg's offset noise; 0 disables it; the sampler's noise is never offset);
     channel_weights: None (every channel alike) or one weight per channel of the v-MSE (a
     weighted mean over channels, so all-equal weights are the plain loss), e.g. more weight
-    on the sdf channel, whose sign is the surface.
+    on the sdf channel, whose sign is the surface;
+    channel_means / channel_stds: None, or per channel mu and s: the process then runs on
+    the standardised data (x - mu) / s (the loss, the network's input and output, and the
+    sampler; `sample` returns x again, and clip_x clamps x_hat to [-1, 1] in data units).
+    Why: v-prediction assumes unit-variance data; for a channel of std s << 1 (the
+    deformation, the colours) the network must cancel the noise in z almost exactly, and
+    what it misses stays in the samples as per-vertex noise (EDM's sigma_data, Karras et
+    al. 2022, does the same through its c_skip / c_out);
+    prediction: "v" (the paper's: the network outputs v, x_hat = alpha z - sigma v_hat, the
+    loss is the v-MSE) or "x" (it outputs x_hat itself; the loss is the x-MSE, weighted by
+    min(SNR, min_snr) or 1 with min_snr None). Why "x": a briefly trained network's output
+    is smooth, and with v the noise of z reaches x_hat unless v_hat cancels it exactly; with
+    x an undertrained network gives smooth, blurred samples instead of noisy ones.
     """
 
     noise_d: float = 32.0
@@ -53,8 +71,24 @@ class DiffusionConfig:
     clip_x: bool = True
     offset_noise: float = 0.0
     channel_weights: tuple[float, ...] | None = None
+    channel_means: tuple[float, ...] | None = None
+    channel_stds: tuple[float, ...] | None = None
+    prediction: str = "v"
 
     def __post_init__(self):
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if (self.channel_means is None) != (self.channel_stds is None):
+            raise ValueError("channel_means and channel_stds go together (both or neither)")
+        if self.channel_stds is not None:
+            mu = tuple(float(x) for x in self.channel_means)
+            sd = tuple(float(x) for x in self.channel_stds)
+            if len(mu) != len(sd) or not sd or any(not (x > 0 and math.isfinite(x)) for x in sd) \
+                    or any(not math.isfinite(x) for x in mu):
+                raise ValueError(f"channel_means / channel_stds must be finite, of one length, "
+                                 f"stds > 0; got {mu}, {sd}")
+            object.__setattr__(self, "channel_means", mu)
+            object.__setattr__(self, "channel_stds", sd)
         if self.channel_weights is not None:
             w = tuple(float(x) for x in self.channel_weights)
             if not w or any(not x >= 0 for x in w) or not sum(w) > 0:
@@ -176,6 +210,7 @@ class Diffusion:
         if x0.ndim != 3:
             raise ValueError(f"x0 must be (B, N, C), got shape {tuple(x0.shape)}")
         b, n, c = x0.shape
+        x0 = self.standardize(x0)
         if t is None:
             t = _rand((b,), generator, x0.device, torch.float32)
         t = torch.as_tensor(t, device=x0.device).reshape(b)
@@ -185,24 +220,31 @@ class Diffusion:
         alpha = alpha.to(x0.dtype)[:, None, None]
         sigma = sigma.to(x0.dtype)[:, None, None]
         z = alpha * x0 + sigma * eps
-        v = alpha * eps - sigma * x0
-        v_hat = model(z, logsnr.to(x0.dtype))
-        if v_hat.shape != x0.shape:
-            raise ValueError(f"model returned shape {tuple(v_hat.shape)}, expected {tuple(x0.shape)}")
+        # the network's target: v = alpha eps - sigma x, or x itself
+        target = x0 if self.config.prediction == "x" else alpha * eps - sigma * x0
+        out = model(z, logsnr.to(x0.dtype))
+        if out.shape != x0.shape:
+            raise ValueError(f"model returned shape {tuple(out.shape)}, expected {tuple(x0.shape)}")
         if self.config.channel_weights is None:
-            se = (v_hat - v).square().mean(dim=2)  # (B, N)
+            se = (out - target).square().mean(dim=2)  # (B, N)
         else:
             w = torch.tensor(self.config.channel_weights, dtype=x0.dtype, device=x0.device)
             if len(w) != c:
                 raise ValueError(f"channel_weights has {len(w)} weights for {c} channels")
-            se = ((v_hat - v).square() * w).sum(dim=2) / w.sum()
+            se = ((out - target).square() * w).sum(dim=2) / w.sum()
         if mask is None:
             per_sample = se.mean(dim=1)
         else:
             m = torch.as_tensor(mask, device=x0.device).to(x0.dtype)
             m = m.expand(b, n) if m.ndim == 1 else m.reshape(b, n)
             per_sample = (se * m).sum(dim=1) / m.sum(dim=1).clamp_min(torch.finfo(x0.dtype).tiny)
-        weight = loss_weight(logsnr.to(torch.float64), self.config.min_snr).to(x0.dtype)
+        if self.config.prediction == "x":
+            # min-SNR-gamma on the x-MSE is min(SNR, gamma) itself; None: the plain x-MSE
+            g = self.config.min_snr
+            weight = (torch.ones_like(logsnr, dtype=torch.float64) if g is None else
+                      torch.exp(logsnr.to(torch.float64)).clamp(max=g)).to(x0.dtype)
+        else:
+            weight = loss_weight(logsnr.to(torch.float64), self.config.min_snr).to(x0.dtype)
         return weight * per_sample
 
     def loss(self, model, x0: torch.Tensor, generator: torch.Generator | None = None,
@@ -210,21 +252,52 @@ class Diffusion:
         """Batch mean of `losses` (same arguments): a scalar to backpropagate."""
         return self.losses(model, x0, generator, mask, **kwargs).mean()
 
+    # -- standardisation ------------------------------------------------------------------
+    def _affine(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        cfg = self.config
+        if cfg.channel_stds is None:
+            return None
+        if len(cfg.channel_stds) != like.shape[-1]:
+            raise ValueError(f"channel_stds has {len(cfg.channel_stds)} values for "
+                             f"{like.shape[-1]} channels")
+        mu = torch.tensor(cfg.channel_means, dtype=like.dtype, device=like.device)
+        sd = torch.tensor(cfg.channel_stds, dtype=like.dtype, device=like.device)
+        return mu, sd
+
+    def standardize(self, x: torch.Tensor) -> torch.Tensor:
+        """Data (..., C) -> the process's space (x - mu) / s (x itself without channel stats)."""
+        a = self._affine(x)
+        return x if a is None else (x - a[0]) / a[1]
+
+    def unstandardize(self, y: torch.Tensor) -> torch.Tensor:
+        """Inverse of `standardize`: (..., C) -> data units."""
+        a = self._affine(y)
+        return y if a is None else y * a[1] + a[0]
+
     # -- sampling -------------------------------------------------------------------------
     def predict_x(self, model, z: torch.Tensor, logsnr: torch.Tensor) -> torch.Tensor:
-        """x_hat = alpha z - sigma v_hat, clamped to [-1, 1] when config.clip_x.
+        """x_hat = alpha z - sigma v_hat in the process's (standardised) space, clamped to
+        the image of [-1, 1] (data units) when config.clip_x.
 
         z (B, N, C), logsnr (B,) -> (B, N, C)."""
         logsnr = torch.as_tensor(logsnr, device=z.device).reshape(z.shape[0])
-        alpha, sigma = alpha_sigma(logsnr.to(torch.float64))
-        v_hat = model(z, logsnr.to(z.dtype))
-        x_hat = alpha.to(z.dtype)[:, None, None] * z - sigma.to(z.dtype)[:, None, None] * v_hat
-        return x_hat.clamp(-1.0, 1.0) if self.config.clip_x else x_hat
+        out = model(z, logsnr.to(z.dtype))
+        if self.config.prediction == "x":
+            x_hat = out
+        else:
+            alpha, sigma = alpha_sigma(logsnr.to(torch.float64))
+            x_hat = alpha.to(z.dtype)[:, None, None] * z - sigma.to(z.dtype)[:, None, None] * out
+        if not self.config.clip_x:
+            return x_hat
+        a = self._affine(x_hat)
+        if a is None:
+            return x_hat.clamp(-1.0, 1.0)
+        return torch.clamp(x_hat, (-1.0 - a[0]) / a[1], (1.0 - a[0]) / a[1])
 
     @torch.no_grad()
     def sample(self, model, shape, steps: int, generator: torch.Generator | None = None,
                noise: torch.Tensor | None = None, *, device=None,
-               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+               dtype: torch.dtype = torch.float32, eta: float = 1.0) -> torch.Tensor:
         """Ancestral sampling from z_1 = noise to x_0. -> x0 (B, N, C).
 
         shape (B, N, C); steps >= 1 uniform time steps t_i = i / steps; noise: the initial
@@ -232,11 +305,19 @@ class Diffusion:
         interpolation. Step t -> s draws z_s ~ q(z_s | z_t, x_hat) =
         N(alpha_s ((1 - c) z_t / alpha_t + c x_hat), c sigma_s^2) with
         c = 1 - SNR_t / SNR_s = -expm1(logsnr_t - logsnr_s); the step to t = 0 returns x_hat.
+        eta in [0, 1] scales that step's noise as in DDIM (Song et al. 2021): z_s =
+        alpha_s x_hat + sqrt(sigma_s^2 - var) eps_hat + sqrt(var) n with var = eta^2 c
+        sigma_s^2 and eps_hat = (z_t - alpha_t x_hat) / sigma_t; eta = 1 is the ancestral
+        step above (the same mean and variance), eta = 0 the deterministic DDIM sampler,
+        which draws no noise after z_1.
         device: where to run (default: noise's device, else the model's, else CPU).
         """
         steps = int(steps)
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
+        eta = float(eta)
+        if not 0.0 <= eta <= 1.0:
+            raise ValueError(f"eta must be in [0, 1], got {eta}")
         shape = tuple(int(s) for s in shape)
         if len(shape) != 3:
             raise ValueError(f"shape must be (B, N, C), got {shape}")
@@ -254,12 +335,19 @@ class Diffusion:
             l_t, l_s = logsnr[i], logsnr[i + 1]
             x_hat = self.predict_x(model, z, l_t.to(device).expand(b))
             if i == steps - 1:
-                return x_hat
-            alpha_t = alpha_sigma(l_t)[0].item()
+                return self.unstandardize(x_hat)
+            alpha_t, sigma_t = (a.item() for a in alpha_sigma(l_t))
             alpha_s, sigma_s = (a.item() for a in alpha_sigma(l_s))
             c = -math.expm1((l_t - l_s).item())
-            mean = alpha_s * ((1.0 - c) / alpha_t * z + c * x_hat)
-            z = mean + sigma_s * math.sqrt(c) * _randn(shape, generator, device, dtype)
+            if eta == 1.0:
+                mean = alpha_s * ((1.0 - c) / alpha_t * z + c * x_hat)
+                z = mean + sigma_s * math.sqrt(c) * _randn(shape, generator, device, dtype)
+                continue
+            var = eta * eta * c * sigma_s * sigma_s
+            eps_hat = (z - alpha_t * x_hat) / sigma_t
+            z = alpha_s * x_hat + math.sqrt(max(sigma_s * sigma_s - var, 0.0)) * eps_hat
+            if var > 0:
+                z = z + math.sqrt(var) * _randn(shape, generator, device, dtype)
         raise AssertionError("unreachable: the loop returns at its last step")
 
 

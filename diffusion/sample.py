@@ -140,11 +140,12 @@ class LoadedRun:
         self.deform_bound = float(self.data["deform_bound"])
 
     @torch.no_grad()
-    def generate(self, noise: torch.Tensor, generator: torch.Generator, steps: int) -> np.ndarray:
+    def generate(self, noise: torch.Tensor, generator: torch.Generator, steps: int,
+                 eta: float = 1.0) -> np.ndarray:
         """Raw channels (N, 7) float32 of one sample (on the full grid) from its initial
-        noise (model_vertices, 7)."""
+        noise (model_vertices, 7); eta: `Diffusion.sample`'s (1 ancestral, 0 DDIM)."""
         x = self.diffusion.sample(self.model, (1, *noise.shape), steps, generator=generator,
-                                  noise=noise[None].to(self.device))[0].cpu()
+                                  noise=noise[None].to(self.device), eta=eta)[0].cpu()
         if self.pruning is not None:
             x = self.pruning.unprune(x)       # dropped vertices: sdf sign of their region
         return denormalize(x.numpy(), self.deform_bound)
@@ -154,8 +155,11 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
            seed: int = 0, interpolate: tuple[int, int] | None = None, frames: int = 8, *,
            ema: bool = True, preview: PreviewFn | None = None, preview_tile: int = 128,
            model_factory: Callable | None = None,
-           progress: Callable[[dict], None] | None = None, device: str = "cpu") -> dict:
+           progress: Callable[[dict], None] | None = None, device: str = "cpu",
+           eta: float = 1.0) -> dict:
     """Write `count` sampled meshes (or `frames` interpolation frames) into out_dir.
+
+    eta: the sampler's noise scale (`Diffusion.sample`: 1 ancestral, 0 deterministic DDIM).
 
     preview: None or False (no preview.png), or a preview function (`PreviewFn`, e.g.
     `fitting.preview.preview_grid`), called once after sampling as
@@ -171,6 +175,8 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    if not 0.0 <= eta <= 1.0:
+        raise ValueError(f"eta must be in [0, 1], got {eta}")
     if preview is True or (preview not in (None, False) and not callable(preview)):
         raise TypeError(f"preview must be None, False or a preview function such as "
                         f"fitting.preview.preview_grid, got {preview!r}: diffusion.sample "
@@ -204,7 +210,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     t_all = time.perf_counter()
     for k, (name, tag, z, g) in enumerate(jobs):
         t0 = time.perf_counter()
-        raw = run.generate(z, g, steps)
+        raw = run.generate(z, g, steps, eta=eta)
         v, f, c = extract_mesh(raw, run.grid)
         seconds = time.perf_counter() - t0
         stem = out_dir / name
@@ -218,6 +224,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
               "faces": int(len(f))})
     elapsed = time.perf_counter() - t_all
     doc = {"run_dir": str(run.run_dir), "step": run.step, "steps": steps, "seed": seed,
+           "eta": eta,
            "interpolate": list(interpolate) if interpolate is not None else None,
            "ema": ema, "resolution": run.resolution, "samples": entries,
            "device": str(run.device),

@@ -105,6 +105,10 @@ def load_training_set(root: str | Path, split: str | None = None, sdf_band: int 
     return ds, folder
 
 
+#: smallest per-channel std of the standardisation (a constant channel stays finite)
+STD_FLOOR = 0.02
+
+
 class BatchSource:
     """Batches of normalised items, (B, N, 7) float32 (or (B, N_kept, 7) with `keep`).
 
@@ -131,6 +135,24 @@ class BatchSource:
                                                   getattr(dataset, "sdf_band", 0),
                                                   getattr(dataset, "adjacency", None))
             self.items = self._select(torch.from_numpy(x))
+
+    def channel_stats(self, floor: float = STD_FLOOR) -> tuple[list[float], list[float]]:
+        """Per-channel mean and std (each a list of 7 floats, the std at least `floor`) of
+        the normalised split on the kept vertices, in float64 (streamed when not preloaded)."""
+        total = np.zeros(7)
+        total2 = np.zeros(7)
+        count = 0
+        chunks = ([self.items] if self.items is not None else
+                  (self._select(torch.stack([self.dataset[i] for i in range(lo, min(lo + 16, self.size))]))
+                   for lo in range(0, self.size, 16)))
+        for x in chunks:
+            x = x.double().reshape(-1, 7).numpy()
+            total += x.sum(0)
+            total2 += np.square(x).sum(0)
+            count += len(x)
+        mean = total / max(count, 1)
+        var = np.maximum(total2 / max(count, 1) - np.square(mean), 0.0)
+        return mean.tolist(), np.maximum(np.sqrt(var), floor).tolist()
 
     def _select(self, x: torch.Tensor) -> torch.Tensor:
         return x if self.keep is None else x.index_select(-2, self.keep).contiguous()
@@ -475,8 +497,10 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(self.config.seed)   # the noise
         if saved is not None:
             self.load_checkpoint(saved)
-        self.write_config()
         self._timed("batches", self.setup_batches)
+        if self.config.standardize:
+            self.setup_standardization(saved)
+        self.write_config()
         self._set_up = True
         return self
 
@@ -563,6 +587,24 @@ class Trainer:
         self.batches = BatchSource(self.dataset, self.config.batch_size, self.config.seed,
                                    keep=None if self.pruning is None else self.pruning.index,
                                    preload_max_bytes=self.config.preload_max_bytes)
+
+    def setup_standardization(self, saved: dict | None = None) -> None:
+        """config.standardize: the diffusion runs on per-channel standardised data, with
+        the mean and std of the training split on the network's vertices (the kept ones when
+        pruned); a resumed run keeps its checkpoint's. Explicit channel_means / channel_stds
+        in config.diffusion win."""
+        if "channel_stds" in self.config.diffusion:
+            return
+        if saved is not None and saved["diffusion_config"].get("channel_stds") is not None:
+            d = saved["diffusion_config"]
+            mu, sd = d["channel_means"], d["channel_stds"]
+        else:
+            mu, sd = self.batches.channel_stats()
+        over = {**self.config.diffusion, "channel_means": list(mu), "channel_stds": list(sd)}
+        self.diffusion_config = diffusion_config(self.resolution, over)
+        self.diffusion = Diffusion(self.diffusion_config)
+        self.log("standardised channels: mean " + " ".join(f"{x:.3f}" for x in mu)
+                 + ", std " + " ".join(f"{x:.3f}" for x in sd))
 
     def write_config(self) -> None:
         atomic.write_json(self.run_dir / CONFIG_NAME, {

@@ -90,12 +90,14 @@ def toy(out: Path = typer.Argument(..., help="folder to write the toy ShapeNet-v
         category: Optional[str] = typer.Option(None, help="write COUNT varied members of this "
                                                "category (airplane | car | chair | motorbike) "
                                                "and OUT/split.csv instead of the toy tree"),
-        count: Optional[int] = typer.Option(None, help="members to write with --category")):
+        count: Optional[int] = typer.Option(None, help="members to write with --category"),
+        textured: bool = typer.Option(True, "--textured/--plain", help="with --category: patterned atlas textures (default) or solid part colours")):
     """Write the bundled toy dataset (procedural ShapeNet-like shapes + pymeshlab samples).
 
     With --category C --count N: N members of procedural category C, each with its own
     proportions, part counts, thicknesses and colours, plus OUT/split.csv (train/val/test
-    70/10/20 %); prints the mesh paths and the CSV path, a summary on stderr."""
+    70/10/20 %); prints the mesh paths and the CSV path, a summary on stderr. --plain: the
+    same members in solid part colours (what `tetrapipe demo` trains on)."""
     from pipeline.toy import SYNSETS, category_splits, make_category, make_toy_tree
 
     if category is None:
@@ -115,7 +117,7 @@ def toy(out: Path = typer.Argument(..., help="folder to write the toy ShapeNet-v
     if bad:
         _err("error: --bad applies to the classic toy tree only, not to --category")
         raise typer.Exit(2)
-    paths = make_category(out, category, count, seed=seed)
+    paths = make_category(out, category, count, seed=seed, textured=textured)
     for p in paths:
         typer.echo(str(p))
     typer.echo(str(Path(out) / "split.csv"))
@@ -657,6 +659,7 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                                                                          help="slerp between the noises of two seeds"),
                    frames: int = typer.Option(8, help="interpolation frames"),
                    device: str = typer.Option("cpu", help="cpu | cuda | auto"),
+                   eta: float = typer.Option(1.0, help="sampler noise: 1 ancestral (DDPM posterior), 0 deterministic DDIM"),
                    as_json: bool = typer.Option(False, "--json", help="print samples.json on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
     _quiet_prefect()
@@ -665,7 +668,7 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
     try:
         doc = sample_flow(run=str(run), out=str(out), count=count, steps=steps, seed=seed,
                           interpolate=list(interpolate) if interpolate else None, frames=frames,
-                          device=device)
+                          device=device, eta=eta)
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)

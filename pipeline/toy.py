@@ -762,8 +762,11 @@ def _recolour(rgb, hue_shift: float, sat: float, val: float) -> np.ndarray:
     return _hsv_to_rgb(hsv)
 
 
-def _member_colours(draw: _Draw, shape: ToyShape) -> tuple[dict[str, Tile], tuple[Material, ...]]:
-    """A member's atlas tiles and materials: each recoloured by its own drawn HSV transform."""
+def _member_colours(draw: _Draw, shape: ToyShape,
+                    textured: bool = True) -> tuple[dict[str, Tile], tuple[Material, ...]]:
+    """A member's atlas tiles and materials: each recoloured by its own drawn HSV transform.
+    textured=False: each textured material becomes the solid first colour of its recoloured
+    tile (the same draws, so the same geometry and the other colours)."""
     rng_keys = ("hue_shift", "saturation_scale", "value_scale")
     tiles = {}
     for name, tile in TILES.items():
@@ -773,8 +776,11 @@ def _member_colours(draw: _Draw, shape: ToyShape) -> tuple[dict[str, Tile], tupl
                                                            for c in cols), tile.periods)
     mats = []
     for m in shape.materials:
-        if m.tile is not None:
+        if m.tile is not None and textured:
             mats.append(m)
+        elif m.tile is not None:
+            kd = tuple(c / 255.0 for c in tiles[m.tile].colours[0])
+            mats.append(Material(m.name, kd, None))
         elif shape.category == "chair" and m.name == "wood":
             hsv = np.array([[draw.u(f"wood_{k}", *WOOD_HSV[k]) for k in WOOD_HSV]])
             mats.append(Material(m.name, tuple(float(x) for x in _hsv_to_rgb(hsv)[0]), None))
@@ -1086,7 +1092,8 @@ CATEGORIES = tuple(sorted(_MEMBER_BUILDERS))
 _OPTIONAL_PARTS = {"chair": {"arms": "wood"}}
 
 
-def category_member(category: str, *, seed: int = 0, index: int = 0) -> CategoryMember:
+def category_member(category: str, *, seed: int = 0, index: int = 0,
+                    textured: bool = True) -> CategoryMember:
     """Member `index` of procedural category `category` (deterministic in seed and index).
 
     Geometry parameters are named and ranged in the docstrings of `_chair_member`,
@@ -1098,6 +1105,8 @@ def category_member(category: str, *, seed: int = 0, index: int = 0) -> Category
     `.params`. Parts absent from a member (a chair without stretchers or arms, an airplane
     without engines) are left out of `.shape.parts` and of its OBJ groups. The member is
     centred and scaled to a largest extent of `NORMALISED_EXTENT`, like `toy_parts`.
+    textured=False: solid part colours instead of the atlas patterns (`_member_colours`);
+    the geometry and every drawn value are those of the textured member.
     """
     if category not in _MEMBER_BUILDERS:
         raise KeyError(f"unknown toy category {category!r}; known: {sorted(_MEMBER_BUILDERS)}")
@@ -1105,7 +1114,7 @@ def category_member(category: str, *, seed: int = 0, index: int = 0) -> Category
     draw = _Draw(np.random.default_rng([seed, zlib.crc32(category.encode()), index,
                                         _CATEGORY_TAG]))
     meshes = _MEMBER_BUILDERS[category](draw)
-    tiles, materials = _member_colours(draw, base)
+    tiles, materials = _member_colours(draw, base, textured)
     order = {**base.parts, **_OPTIONAL_PARTS.get(category, {})}
     present = {k: v for k, v in order.items() if k in meshes}
     draw.params["parts"] = len(present)
@@ -1143,8 +1152,12 @@ def _write_member(root: Path, member: CategoryMember) -> Path:
     return obj
 
 
-def make_category(root: str | Path, category: str, count: int, seed: int = 0) -> list[Path]:
+def make_category(root: str | Path, category: str, count: int, seed: int = 0,
+                  textured: bool = True) -> list[Path]:
     """Write `count` members of a procedural category and their split CSV; returns mesh paths.
+
+    textured=False: every part in a solid colour (`category_member`), e.g. for a model that
+    must learn the category in minutes (the patterns are the hardest thing to sample).
 
     Layout as `make_toy_tree`: `root/<synset>/toy_<category>_<i>/models/model_normalized.obj`
     (+ .mtl, + images/texture0.png, the member's own atlas) for i in range(count), found by
@@ -1160,7 +1173,7 @@ def make_category(root: str | Path, category: str, count: int, seed: int = 0) ->
     if int(count) < 1:
         raise ValueError(f"count must be >= 1, got {count}")
     root = Path(root)
-    paths = [_write_member(root, category_member(category, seed=seed, index=i))
+    paths = [_write_member(root, category_member(category, seed=seed, index=i, textured=textured))
              for i in range(int(count))]
     synset = SYNSETS[category]
     buf = io.StringIO()

@@ -256,10 +256,12 @@ class ConstantDenoiser:
 
 @pytest.mark.parametrize("steps", [1, 2, 7, 32])
 @pytest.mark.parametrize("clip", [True, False])
-def test_sampler_returns_constant_data(steps, clip):
+@pytest.mark.parametrize("eta", [1.0, 0.5, 0.0])
+def test_sampler_returns_constant_data(steps, clip, eta):
     c = torch.linspace(-0.95, 0.95, 40 * 7).reshape(1, 40, 7)
     diff = Diffusion(DiffusionConfig(clip_x=clip))
-    out = diff.sample(ConstantDenoiser(c), (3, 40, 7), steps, torch.Generator().manual_seed(0))
+    out = diff.sample(ConstantDenoiser(c), (3, 40, 7), steps, torch.Generator().manual_seed(0),
+                      eta=eta)
     assert out.shape == (3, 40, 7)
     np.testing.assert_allclose(out.numpy(), c.expand(3, 40, 7).numpy(), atol=1e-5)
 
@@ -320,6 +322,66 @@ def test_sampler_moments_match_exact_gaussian_recursion(steps):
         assert v == pytest.approx(s2, rel=0.08)
 
 
+def eta_sampler_moments(mu, s2, steps, cfg, eta):
+    """Mean/variance of the eta-sampler's output for x ~ N(mu, s2) and the optimal denoiser:
+    each step z_s = a_s x_hat + sqrt(s_s^2 - var) eps_hat + sqrt(var) n is linear in z_t,
+    var = eta^2 (1 - SNR_t / SNR_s) s_s^2 (Song et al.'s DDIM sigma, written with SNRs)."""
+    l = ref_logsnr(np.linspace(1, 0, steps + 1), cfg.logsnr_min, cfg.logsnr_max, cfg.noise_d, cfg.image_d)
+    a, s = ref_alpha_sigma(l)
+    m, v = 0.0, 1.0
+    for i in range(steps):
+        k = a[i] * s2 / (a[i] ** 2 * s2 + s[i] ** 2)  # x_hat = mu (1 - k a_t) + k z
+        if i == steps - 1:
+            return mu + k * (m - a[i] * mu), k ** 2 * v
+        snr_t, snr_s = a[i] ** 2 / s[i] ** 2, a[i + 1] ** 2 / s[i + 1] ** 2
+        var = eta ** 2 * (1 - snr_t / snr_s) * s[i + 1] ** 2
+        r = math.sqrt(s[i + 1] ** 2 - var) / s[i]
+        coef = a[i + 1] * k + r * (1 - a[i] * k)
+        const = mu * (1 - k * a[i]) * (a[i + 1] - r * a[i])
+        m, v = coef * m + const, coef ** 2 * v + var
+
+
+@pytest.mark.parametrize("steps", [3, 24])
+def test_eta_recursion_at_one_is_the_ancestral_posterior(steps):
+    # the two references agree: DDIM's eta = 1 is the DDPM posterior step
+    cfg = DiffusionConfig(clip_x=False)
+    m1, v1 = gaussian_sampler_moments(0.3, 0.04, steps, cfg)
+    m2, v2 = eta_sampler_moments(0.3, 0.04, steps, cfg, 1.0)
+    assert m2 == pytest.approx(m1, rel=1e-9) and v2 == pytest.approx(v1, rel=1e-9)
+
+
+@pytest.mark.parametrize("eta", [0.0, 0.5])
+@pytest.mark.parametrize("steps", [3, 24])
+def test_eta_sampler_moments_match_exact_gaussian_recursion(steps, eta):
+    mu, s2, n = 0.3, 0.04, 20_000
+    cfg = DiffusionConfig(clip_x=False)
+    out = Diffusion(cfg).sample(GaussianDenoiser(mu, s2), (1, n, 1), steps,
+                                torch.Generator().manual_seed(0), eta=eta).double().numpy().ravel()
+    m, v = eta_sampler_moments(mu, s2, steps, cfg, eta)
+    assert out.mean() == pytest.approx(m, abs=5 * math.sqrt(v / n))
+    assert out.var() == pytest.approx(v, rel=5 * math.sqrt(2 / n))
+    # the deterministic sampler keeps more of z_1's spread than the ancestral one
+    if eta == 0.0:
+        assert v > gaussian_sampler_moments(mu, s2, steps, cfg)[1]
+
+
+def test_eta_zero_is_deterministic_and_eta_one_is_the_default():
+    model = PerVertexLinear(7, 4)
+    diff = Diffusion()
+    noise = torch.randn(2, 12, 7, generator=torch.Generator().manual_seed(1))
+    a = diff.sample(model, (2, 12, 7), 8, torch.Generator().manual_seed(1), noise=noise, eta=0.0)
+    b = diff.sample(model, (2, 12, 7), 8, torch.Generator().manual_seed(2), noise=noise, eta=0.0)
+    assert torch.equal(a, b)
+    half = diff.sample(model, (2, 12, 7), 8, torch.Generator().manual_seed(2), noise=noise, eta=0.5)
+    assert not torch.equal(a, half)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    assert torch.equal(diff.sample(model, (2, 12, 7), 8, g1),
+                       diff.sample(model, (2, 12, 7), 8, g2, eta=1.0))
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="eta"):
+            diff.sample(model, (2, 12, 7), 8, eta=bad)
+
+
 def test_sampler_is_seeded_and_reproducible():
     model = PerVertexLinear(7, 4)
     diff = Diffusion()
@@ -346,9 +408,12 @@ def test_sampler_pinned_regression_number():
     out = Diffusion().sample(model, (2, 5, 7), 8, torch.Generator().manual_seed(0))
     assert out.sum().item() == pytest.approx(PINNED_SUM, abs=1e-4)
     assert out.abs().max().item() <= 1.0
+    ddim = Diffusion().sample(model, (2, 5, 7), 8, torch.Generator().manual_seed(0), eta=0.0)
+    assert ddim.sum().item() == pytest.approx(PINNED_SUM_DDIM, abs=1e-4)
 
 
 PINNED_SUM = -14.62088680267334
+PINNED_SUM_DDIM = -7.009944915771484
 
 
 def test_sampler_rejects_bad_arguments():
@@ -448,3 +513,92 @@ def test_ema_is_torchs_averaged_model_with_the_hand_written_numerics():
     # the averaged copy holds no graph and the tracked model's weights stay its own
     assert not any(p.requires_grad for p in ema.module.parameters())
     assert all(p.requires_grad for p in model.parameters())
+
+
+# -- standardisation ------------------------------------------------------------------------
+
+def test_channel_stats_validation():
+    with pytest.raises(ValueError, match="together"):
+        DiffusionConfig(channel_means=(0.0,))
+    with pytest.raises(ValueError, match="stds > 0"):
+        DiffusionConfig(channel_means=(0.0, 0.0), channel_stds=(1.0, 0.0))
+    with pytest.raises(ValueError, match="one length"):
+        DiffusionConfig(channel_means=(0.0,), channel_stds=(1.0, 2.0))
+    c = DiffusionConfig(channel_means=[0, 1], channel_stds=[1, 2])     # a checkpoint's lists
+    assert c.channel_means == (0.0, 1.0) and c.channel_stds == (1.0, 2.0)
+    diff = Diffusion(c)
+    x = torch.randn(2, 5, 2)
+    torch.testing.assert_close(diff.unstandardize(diff.standardize(x)), x)
+    torch.testing.assert_close(diff.standardize(x)[..., 1], (x[..., 1] - 1) / 2)
+    with pytest.raises(ValueError, match="channel_stds has 2 values for 3"):
+        diff.standardize(torch.zeros(1, 4, 3))
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_standardised_sampler_returns_data_units(clip):
+    # the optimal denoiser of constant data, in the standardised space, samples the data
+    mu, sd = (0.5, -0.2, 0.1), (0.3, 0.05, 0.6)
+    c = torch.linspace(-0.9, 0.9, 30 * 3).reshape(1, 30, 3)
+    diff = Diffusion(DiffusionConfig(clip_x=clip, channel_means=mu, channel_stds=sd))
+    out = diff.sample(ConstantDenoiser(diff.standardize(c)), (2, 30, 3), 6,
+                      torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(out.numpy(), c.expand(2, 30, 3).numpy(), atol=1e-5)
+    # clip_x bounds x_hat to [-1, 1] in data units
+    far = torch.full((1, 30, 3), 3.0)
+    out = diff.sample(ConstantDenoiser(diff.standardize(far)), (1, 30, 3), 3)
+    np.testing.assert_allclose(out.numpy(), 1.0 if clip else 3.0, atol=1e-5)
+
+
+def test_standardised_gaussian_moments():
+    # x ~ N(mu, s2) standardised with (mu, s) is unit-variance: the sampler's output, mapped
+    # back, has mean mu and variance s2 times the unit-variance recursion's
+    mu, s2, n, steps = 0.3, 0.04, 20_000, 24
+    cfg = DiffusionConfig(clip_x=False, channel_means=(mu,), channel_stds=(math.sqrt(s2),))
+    out = Diffusion(cfg).sample(GaussianDenoiser(0.0, 1.0), (1, n, 1), steps,
+                                torch.Generator().manual_seed(0)).double().numpy().ravel()
+    m, v = gaussian_sampler_moments(0.0, 1.0, steps, DiffusionConfig(clip_x=False))
+    assert out.mean() == pytest.approx(mu + math.sqrt(s2) * m, abs=5 * math.sqrt(s2 * v / n))
+    assert out.var() == pytest.approx(s2 * v, rel=5 * math.sqrt(2 / n))
+
+
+# -- x-prediction ---------------------------------------------------------------------------
+
+class GaussianXDenoiser(GaussianDenoiser):
+    """The same optimal denoiser, outputting x_hat instead of v_hat."""
+
+    def __call__(self, z, logsnr):
+        a, s = alpha_sigma(logsnr.double())
+        a, s = a[:, None, None], s[:, None, None]
+        v = super().__call__(z, logsnr).double()
+        return (a * z.double() - s * v).to(torch.float32)
+
+
+@pytest.mark.parametrize("eta", [1.0, 0.0])
+def test_x_prediction_samples_what_the_v_network_samples(eta):
+    # the sampler only sees x_hat: the same denoiser in either parametrisation gives the
+    # same samples for the same seed
+    mu, s2 = 0.3, 0.04
+    shape, g = (1, 500, 1), lambda: torch.Generator().manual_seed(4)
+    v = Diffusion(DiffusionConfig(clip_x=False)).sample(GaussianDenoiser(mu, s2), shape, 12, g(), eta=eta)
+    x = Diffusion(DiffusionConfig(clip_x=False, prediction="x")).sample(
+        GaussianXDenoiser(mu, s2), shape, 12, g(), eta=eta)
+    torch.testing.assert_close(x, v, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("min_snr", [None, 5.0])
+def test_x_prediction_loss_is_the_weighted_x_mse(min_snr):
+    model = PerVertexLinear(7, 3)
+    x0 = torch.rand(3, 20, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    t = torch.tensor([0.1, 0.5, 0.9])
+    eps = torch.randn(3, 20, 7, generator=torch.Generator().manual_seed(1))
+    got = Diffusion(DiffusionConfig(prediction="x", min_snr=min_snr)).losses(model, x0, t=t, noise=eps)
+    cfg = DiffusionConfig()
+    l = ref_logsnr(t.double().numpy(), noise_d=cfg.noise_d, image_d=cfg.image_d)
+    a, s = ref_alpha_sigma(l)
+    z = torch.tensor(a)[:, None, None] * x0.double() + torch.tensor(s)[:, None, None] * eps.double()
+    out = model(z.float(), torch.tensor(l, dtype=torch.float32)).double()
+    w = np.ones(3) if min_snr is None else np.minimum(np.exp(l), min_snr)
+    want = torch.tensor(w) * (out - x0.double()).square().mean(dim=(1, 2))
+    torch.testing.assert_close(got.double(), want, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="prediction"):
+        DiffusionConfig(prediction="eps")

@@ -263,6 +263,43 @@ def test_member_materials_and_texture(tmp_path):
     assert not np.array_equal(img, texture_atlas())                 # recoloured, not TILES
 
 
+@pytest.mark.parametrize("category", ["car", "chair"])
+def test_plain_members_are_the_textured_ones_in_solid_colours(tmp_path, category):
+    for i in range(3):
+        tex = category_member(category, seed=4, index=i)
+        plain = category_member(category, seed=4, index=i, textured=False)
+        assert plain.params == tex.params                           # the same draws
+        for p, q in zip(tex.parts, plain.parts):
+            assert np.array_equal(p.mesh.vertices, q.mesh.vertices)
+        assert all(m.tile is None for m in plain.shape.materials)
+        for mt, mp in zip(tex.shape.materials, plain.shape.materials):
+            want = (tuple(c / 255 for c in tex.tiles[mt.tile].colours[0]) if mt.tile else mt.kd)
+            assert mp.kd == pytest.approx(want)
+    # read back by the pipeline: the surface colour is constant on each part
+    (path,) = make_category(tmp_path, category, 1, seed=4, textured=False)
+    shape = load_shape(path)
+    rng = np.random.default_rng(0)
+    f = rng.integers(0, len(shape.faces), 4000)
+    bary = rng.dirichlet(np.ones(3), len(f))
+    col = shape.color_at(f, bary)
+    for mat in np.unique(shape.face_materials[f]):
+        c = col[shape.face_materials[f] == mat]
+        assert np.ptp(c, axis=0).max() < 1e-3
+    textured = load_shape(make_category(tmp_path / "t", category, 1, seed=4)[0])
+    tc = textured.color_at(f, bary)
+    assert max(np.ptp(tc[textured.face_materials[f] == m], axis=0).max()
+               for m in np.unique(textured.face_materials[f])) > 0.2    # the patterns
+
+
+def test_cli_plain(tmp_path):
+    from flows.cli import app
+    res = CliRunner().invoke(app, ["toy", str(tmp_path / "p"), "--category", "car", "--count",
+                                   "2", "--plain"])
+    assert res.exit_code == 0, res.output
+    make_category(tmp_path / "ref", "car", 2, textured=False)
+    assert all_files(tmp_path / "p") == all_files(tmp_path / "ref")
+
+
 # ------------------------------------------------------------------------------ split CSV
 
 def test_split_fractions_for_400():

@@ -412,3 +412,37 @@ def test_sdf_band_is_the_training_target(dataset, tmp_path):
     assert s["step"] == 4
     saved = json.loads((tmp_path / "r" / tr.CONFIG_NAME).read_text())
     assert saved["train"]["sdf_band"] == 2
+
+
+def test_standardize_uses_the_splits_channel_stats_and_resume_keeps_them(dataset, tmp_path):
+    """TrainConfig.standardize: the diffusion runs on (x - mean) / std of the training
+    batches' channels (numpy's mean / std of the same array), saved in config.json and the
+    checkpoint; a resumed run keeps them; sampling returns data units."""
+    s = run(dataset, tmp_path / "r", steps=4, standardize=True)
+    assert s["step"] == 4
+    ds, _ = tr.load_training_set(dataset)
+    x = tr.BatchSource(ds, 2, 0).items.double().reshape(-1, 7).numpy()
+    mean, std = x.mean(0), np.maximum(x.std(0), tr.STD_FLOOR)
+    saved = json.loads((tmp_path / "r" / tr.CONFIG_NAME).read_text())["diffusion"]
+    np.testing.assert_allclose(saved["channel_means"], mean, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(saved["channel_stds"], std, rtol=1e-9)
+    assert 0 < std[0] < 1 and std[1] < 0.7          # not the identity
+    ck = tr.load_checkpoint(tmp_path / "r" / tr.CHECKPOINT_NAME)
+    assert list(ck["diffusion_config"]["channel_stds"]) == saved["channel_stds"]
+    # resume with other data stats would be wrong: the checkpoint's are kept
+    s2 = run(dataset, tmp_path / "r", steps=6, standardize=True)
+    assert s2["step"] == 6 and s2["resumed_from"] == 4
+    again = json.loads((tmp_path / "r" / tr.CONFIG_NAME).read_text())["diffusion"]
+    assert again["channel_stds"] == saved["channel_stds"]
+    # the loss is the plain one on standardised data: same steps, same noise
+    t = tr.Trainer(dataset, tmp_path / "x", cfg(standardize=True), TinyConfig(),
+                   model_factory=tiny_factory).setup()
+    plain = tr.Trainer(dataset, tmp_path / "y", cfg(), TinyConfig(),
+                       model_factory=tiny_factory).setup()
+    x0 = t.batches.batch(0)
+    z = (x0 - torch.tensor(mean, dtype=x0.dtype)) / torch.tensor(std, dtype=x0.dtype)
+    tt, eps = torch.tensor([0.3, 0.7]), torch.randn(x0.shape, generator=torch.Generator().manual_seed(1))
+    t.model.eval()                                  # no dropout: one function of its input
+    a = t.diffusion.losses(t.model, x0, t=tt, noise=eps)
+    b = plain.diffusion.losses(t.model, z, t=tt, noise=eps)
+    torch.testing.assert_close(a, b)

@@ -17,6 +17,7 @@ Presets:
 - `toy`: trains on this 2-core CPU in minutes: levels [32, 24, 16], channels
   [32, 64, 64], one resblock per level, GroupNorm(8), no attention inside the levels and
   one transformer block (4 heads) at the R=16 bottleneck (790 tokens).
+- `demo`: the toy network with channels [16, 32, 64], for `tetrapipe demo`'s minutes.
 """
 from __future__ import annotations
 
@@ -116,6 +117,14 @@ class ModelConfig:
     @classmethod
     def toy(cls) -> "ModelConfig":
         return cls()
+
+    @classmethod
+    def demo(cls) -> "ModelConfig":
+        """The toy network at half its width at R=32 and R=24 (channels [16, 32, 64]) for
+        `tetrapipe demo`'s minutes of training: about 1.5x the toy model's steps per second
+        on this CPU; the full width at the bottleneck keeps each sample's colours coherent
+        (BENCHMARKS.md, "make demo")."""
+        return cls(channels=[16, 32, 64])
 
     @classmethod
     def paper128(cls) -> "ModelConfig":
@@ -288,6 +297,27 @@ class TrainConfig:
                     prune=1, lr_schedule="cosine", sdf_band=3, checkpoint_every=500,
                     log_every=100,
                     diffusion={"min_snr": None, "channel_weights": [3.0] + [1.0] * 6})
+        base.update(kw)
+        return cls(**base)
+
+    @classmethod
+    def demo(cls, **kw) -> "TrainConfig":
+        """`tetrapipe demo`'s minutes of training on a procedural category at R=32 (with
+        `ModelConfig.demo`): the category recipe (batch 4, 1-ring pruning, plain loss, the
+        sdf as a 3-edge band with 3x weight) with what makes samples whole and smooth after
+        ~1,300 steps rather than ~4,400: the network predicts x instead of v (a briefly
+        trained network's output is smooth; with v the noise of z stays in the deformation
+        and colour channels), the channels standardised to the split's mean and std, lr
+        2e-3 with 100 warm-up steps and a half-cosine to step 1,300 (what 4.5 minutes on 2
+        threads of this CPU reach, so the schedule ends inside the demo), EMA 0.995 (0.999 would
+        still average in the first minute's weights), and the schedule shifted to more noise
+        (noise_d 16 at R=32: logSNR - 1.39, where a sample's layout and colours are decided).
+        Pass steps= for a longer run."""
+        base = dict(steps=1300, batch_size=4, lr=2e-3, warmup_steps=100, ema_decay=0.995,
+                    prune=1, lr_schedule="cosine", sdf_band=3, standardize=True,
+                    checkpoint_every=500, log_every=100,
+                    diffusion={"min_snr": None, "channel_weights": [3.0] + [1.0] * 6,
+                               "prediction": "x", "noise_d": 16.0})
         base.update(kw)
         return cls(**base)
 

@@ -251,15 +251,15 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
 def demo(out: Path = typer.Argument(Path("demo-out"), help="output folder"),
          preset: str = typer.Option("toy", help="fit preset: toy | smoke | fast | paper"),
          workers: int = typer.Option(2, help="worker processes"),
-         train: bool = typer.Option(True, "--train/--no-train", help="train the toy model and sample after the build"),
-         train_minutes: float = typer.Option(3.0, "--train-minutes", help="training time limit (minutes)"),
-         train_steps: Optional[int] = typer.Option(None, "--train-steps", help="training steps (default: the toy preset's)"),
-         samples: int = typer.Option(4, help="meshes to sample"),
+         train: bool = typer.Option(True, "--train/--no-train", help="train the demo model and sample after the build"),
+         train_minutes: float = typer.Option(4.5, "--train-minutes", help="training time limit (minutes); a rerun on the same OUT trains on"),
+         train_steps: Optional[int] = typer.Option(None, "--train-steps", help="planned training steps (default: the demo preset's 1300)"),
+         samples: int = typer.Option(8, help="meshes to sample"),
          sample_steps: int = typer.Option(64, "--sample-steps", help="sampler steps"),
-         category: str = typer.Option("chair", help="procedural category the model trains on "
-                                      "(chair | car | airplane | motorbike), or 'none': the toy tree's dataset"),
+         category: str = typer.Option("car", help="procedural category the model trains on, in solid colours "
+                                      "(car | chair | airplane | motorbike), or 'none': the toy tree's dataset"),
          category_count: int = typer.Option(64, "--category-count", help="members of the category (70% train)")):
-    """Main job on the bundled toy data: toy tree -> build-dataset -> status and report; a procedural category -> build-dataset (oracle, R=32) -> train the toy model briefly -> sample meshes."""
+    """Main job on the bundled toy data: toy tree -> build-dataset -> status and report; a procedural category -> build-dataset (oracle, R=32) -> train the demo model for minutes -> sample meshes."""
     if train:
         _quiet_prefect()
     from flows.demo import run_demo
@@ -621,7 +621,7 @@ def _quiet_prefect() -> None:
 @app.command("train")
 def train_command(dataset: Path = typer.Argument(..., help="build output (consolidated first if needed) or consolidated folder"),
                   run: Path = typer.Argument(..., help="run folder (checkpoint.pt, loss.csv, loss.png); resumes if it holds a checkpoint"),
-                  preset: str = typer.Option("toy", help="toy | category | paper (training and model preset)"),
+                  preset: str = typer.Option("toy", help="toy | category | demo | paper (training and model preset)"),
                   steps: Optional[int] = typer.Option(None, help="total steps (default: the preset's)"),
                   batch: Optional[int] = typer.Option(None, help="batch size (default: the preset's)"),
                   max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this much training"),

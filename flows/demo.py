@@ -1,8 +1,9 @@
 """The README's main job (`make demo` / `tetrapipe demo`): write the toy tree, build its
 dataset with the build-dataset flow (Mitsuba fits, malformed entries failing with their
 reasons), print the status; then write a procedural category (`pipeline.toy.make_category`,
-64 chairs by default), build it with the `oracle` preset at R=32, train the toy model on its
-train split (the train flow) and sample a few meshes from it (the sample flow); and
+64 cars in solid colours by default), build it with the `oracle` preset at R=32, train the
+demo model on its train split (the train flow, preset "demo", up to 4.5 minutes on 2 threads) and
+sample a few meshes from it (the sample flow); and
 `tetrapipe oracle`, a quick per-shape table of the direct baseline (no fitting).
 
 Layout of OUT: source/ (toy tree), dataset/ (its build output, report.html),
@@ -29,27 +30,35 @@ from pipeline.store import ply_bytes
 from pipeline.surface_metrics import surface_metrics
 from pipeline.toy import CATEGORIES, make_category, make_toy_tree
 
-#: the category the demo's model trains on, its size and grid resolution
-DEMO_CATEGORY, DEMO_CATEGORY_COUNT, DEMO_CATEGORY_RESOLUTION = "chair", 64, 32
-#: the demo's training preset (flows.presets.TRAIN_PRESETS). Not "category": in the demo's 3
-#: minutes that one made 154 steps of batch 4, inside its 200 warm-up steps, and sampled noise
-#: (BENCHMARKS.md, "make demo"); the toy preset's batch 1 takes ~6x the steps
-DEMO_TRAIN_PRESET = "toy"
+#: the category the demo's model trains on, its size and grid resolution. Cars, in solid
+#: part colours: at R=32 a chair's legs, seat and slats are one or two cells thick, and a
+#: few minutes of training leave them in pieces; a car's body and cabin are 5-15 cells
+#: across (BENCHMARKS.md, "make demo")
+DEMO_CATEGORY, DEMO_CATEGORY_COUNT, DEMO_CATEGORY_RESOLUTION = "car", 64, 32
+#: the demo's training preset (flows.presets.TRAIN_PRESETS: x-prediction on standardised
+#: channels, the small network) and its torch threads (the demo has the machine to itself
+#: by then)
+DEMO_TRAIN_PRESET, DEMO_TRAIN_THREADS = "demo", 2
+#: minutes of training in the demo
+DEMO_TRAIN_MINUTES = 4.5
 
 
 def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = True,
-             train_minutes: float = 3.0, train_steps: int | None = None, samples: int = 4,
-             sample_steps: int = 64, category: str | None = DEMO_CATEGORY,
+             train_minutes: float = DEMO_TRAIN_MINUTES, train_steps: int | None = None,
+             samples: int = 8, sample_steps: int = 64, category: str | None = DEMO_CATEGORY,
              category_count: int = DEMO_CATEGORY_COUNT, echo=print, err=print) -> int:
     """Toy tree (with malformed entries) -> build-dataset -> status; then the category ->
     build-dataset (oracle, R=32) -> train -> sample.
 
     preset: the fit preset of the toy tree's build (toy | smoke | fast | paper); the model is
     always the toy one (scaled to the dataset's grid). train=False stops after the toy tree's
-    build. category: the procedural category the model trains on (`category_count` members,
-    seed 0, its train split), or None to train on the toy tree's dataset. train_minutes /
-    train_steps: training stops at whichever comes first (a rerun resumes the run and trains
-    another train_minutes, up to the preset's steps). Returns the toy build's exit status (3:
+    build. category: the procedural category the model trains on (`category_count` members
+    in solid colours, seed 0, its train split), or None to train on the toy tree's dataset.
+    train_minutes / train_steps: training stops at whichever comes first; train_steps also
+    sets the planned length of the learning-rate schedule (default: the demo preset's 1,300),
+    and a rerun resumes the run and trains another train_minutes, up to it (so
+    `--train-steps 6000 --train-minutes 20` on the same OUT trains the demo's model on).
+    Returns the toy build's exit status (3:
     the malformed entries failed, as they should; the rest is done), or 2 on bad arguments,
     or the category build's status when that one found nothing to train on.
     """
@@ -80,18 +89,20 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
             if ccode in (2, EXIT_FAILED):
                 return ccode
         train_and_sample(train_on, out / "run", out / "samples", minutes=train_minutes,
-                         steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo)
+                         steps=train_steps, count=samples, sample_steps=sample_steps, echo=echo,
+                         threads=DEMO_TRAIN_THREADS)
     echo(f"demo: done in {time.perf_counter() - t0:.0f} s")
     return code
 
 
 def build_category(src: Path, out: Path, category: str, count: int, workers: int = 2,
                    resolution: int = DEMO_CATEGORY_RESOLUTION, echo=print, err=print) -> int:
-    """`count` members of a procedural category (seed 0) and their split CSV under src, built
-    into out by the build-dataset flow with the oracle preset at `resolution`; returns the
-    build's exit status (a rerun finds the records done and fits nothing)."""
+    """`count` members of a procedural category (seed 0, solid part colours) and their split
+    CSV under src, built into out by the build-dataset flow with the oracle preset at
+    `resolution`; returns the build's exit status (a rerun finds the records done and fits
+    nothing)."""
     t0 = time.perf_counter()
-    make_category(src, category, count, seed=0)
+    make_category(src, category, count, seed=0, textured=False)
     code = run_build_cli(source=src, out=out, preset="oracle", resolution=resolution,
                          split_csv=src / "split.csv", workers=workers, echo=echo, err=err)
     echo(f"demo: {count} procedural {category}s built with the oracle preset at R={resolution} "
@@ -112,7 +123,7 @@ def train_and_sample(dataset: Path, run: Path, samples_dir: Path, minutes: float
                    max_seconds=60.0 * minutes, threads=threads)
     speed = f", {s['steps_per_second']:.2f} steps/s" if s.get("steps_per_second") else ""
     loss = f", final loss {s['final_loss']:.4f}" if s.get("final_loss") is not None else ""
-    echo(f"demo: trained the toy model ({s['parameters']:,} parameters) on {s['shapes']} shapes: "
+    echo(f"demo: trained the {preset} model ({s['parameters']:,} parameters) on {s['shapes']} shapes: "
          f"step {s['step']}/{s['steps']} ({s['steps_done']} this run{speed}{loss}) in "
          f"{time.perf_counter() - t0:.0f} s")
     echo(f"run: {run} (checkpoint {s['checkpoint']}); loss curve: {s['loss_png']}")

@@ -30,6 +30,7 @@ FIT_PRESETS: dict[str, Callable[..., FitConfig]] = {
 
 MODEL_PRESETS: dict[str, Callable[[], ModelConfig]] = {
     "toy": ModelConfig.toy,
+    "demo": ModelConfig.demo,
     "paper128": ModelConfig.paper128,
     "paper192": ModelConfig.paper192,
 }
@@ -39,6 +40,7 @@ MODEL_PRESETS: dict[str, Callable[[], ModelConfig]] = {
 TRAIN_PRESETS: dict[str, tuple[Callable[..., TrainConfig], dict[int | None, str]]] = {
     "toy": (TrainConfig.toy, {None: "toy"}),
     "category": (TrainConfig.category, {None: "toy"}),
+    "demo": (TrainConfig.demo, {None: "demo"}),
     "paper": (TrainConfig.paper, {192: "paper192", None: "paper128"}),
 }
 
@@ -56,7 +58,7 @@ def fit_config(name: str, **overrides) -> FitConfig:
 
 
 def model_config(name: str) -> ModelConfig:
-    """ModelConfig of architecture preset `name` (toy, paper128, paper192)."""
+    """ModelConfig of architecture preset `name` (toy, demo, paper128, paper192)."""
     return _lookup(MODEL_PRESETS, name, "model")()
 
 

@@ -368,7 +368,10 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     # the toy tree with the given preset, then the category (oracle, with its split CSV)
     cat_src = tmp_path / "d" / "category-source"
     assert code == 3 and calls == [("smoke", "dataset", None), ("oracle", "category", cat_src / "split.csv")]
-    assert len(list((cat_src / "03001627").iterdir())) == 6 and (cat_src / "split.csv").is_file()
+    assert len(list((cat_src / "02958343").iterdir())) == 6 and (cat_src / "split.csv").is_file()
+    # the demo's category is drawn in solid colours (no texture patterns)
+    mtl = next((cat_src / "02958343").glob("*/models/model_normalized.mtl")).read_text()
+    assert "map_Kd" not in mtl
     run, samples = tmp_path / "d" / "run", tmp_path / "d" / "samples"
     summary = json.loads((run / tr.SUMMARY_NAME).read_text())
     assert summary["step"] == 3 and summary["shapes"] == 2 and summary["resolution"] == 16
@@ -382,8 +385,12 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     assert str(run / tr.LOSS_PNG_NAME) in text and f"samples: {samples}" in text
     run_cfg = json.loads((run / tr.CONFIG_NAME).read_text())
     assert run_cfg["data"]["folder"].endswith("category/consolidated")
-    # the demo's preset (flows.demo.DEMO_TRAIN_PRESET: toy, plain v-MSE, batch 1)
-    assert run_cfg["train"]["batch_size"] == 1 and run_cfg["diffusion"]["min_snr"] is None
+    # the demo's preset (flows.demo.DEMO_TRAIN_PRESET: x-prediction on standardised channels,
+    # the small network, 2 threads)
+    assert run_cfg["train"]["standardize"] and run_cfg["diffusion"]["prediction"] == "x"
+    assert run_cfg["train"]["threads"] == demo.DEMO_TRAIN_THREADS == 2
+    assert run_cfg["model"]["channels"] == [16, 32, 64]
+    assert len(run_cfg["diffusion"]["channel_stds"]) == 7
     # category none: the model trains on the toy tree's dataset; an unknown category is refused
     calls.clear()
     assert demo.run_demo(tmp_path / "g", preset="smoke", train_steps=1, samples=1, sample_steps=1,

@@ -319,6 +319,12 @@ def test_presets():
         (4, 1e-3, 0.999, 1, "cosine", 3) and model == ModelConfig.toy()
     d = tr.diffusion_config(32, cat.diffusion)
     assert d.min_snr is None and d.channel_weights == (3.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    # the demo's: x-prediction on standardised channels, the small network
+    demo, small = train_configs("demo", 32)
+    assert demo.standardize and small.channels == [16, 32, 64] and small.resolutions == [32, 24, 16]
+    dd = tr.diffusion_config(32, demo.diffusion)
+    assert dd.prediction == "x" and dd.shift == 0.5
+    assert (demo.batch_size, demo.ema_decay, demo.steps) == (4, 0.995, 1300)
 
 
 # ---------------------------------------------------------------------------- real network

@@ -32,7 +32,6 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-
 #: DiffusionConfig.prediction values: what the network outputs
 PREDICTIONS = ("v", "x")
 

@@ -433,6 +433,9 @@ def test_standardize_uses_the_splits_channel_stats_and_resume_keeps_them(dataset
     np.testing.assert_allclose(saved["channel_means"], mean, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(saved["channel_stds"], std, rtol=1e-9)
     assert 0 < std[0] < 1 and std[1] < 0.7          # not the identity
+    streamed = tr.BatchSource(ds, 2, 0, preload_max_bytes=0)      # read item by item
+    assert streamed.items is None
+    np.testing.assert_allclose(streamed.channel_stats(), (mean, std), rtol=1e-9, atol=1e-12)
     ck = tr.load_checkpoint(tmp_path / "r" / tr.CHECKPOINT_NAME)
     assert list(ck["diffusion_config"]["channel_stds"]) == saved["channel_stds"]
     # resume with other data stats would be wrong: the checkpoint's are kept

@@ -275,8 +275,9 @@ class Diffusion:
 
     # -- sampling -------------------------------------------------------------------------
     def predict_x(self, model, z: torch.Tensor, logsnr: torch.Tensor) -> torch.Tensor:
-        """x_hat = alpha z - sigma v_hat in the process's (standardised) space, clamped to
-        the image of [-1, 1] (data units) when config.clip_x.
+        """x_hat in the process's (standardised) space: alpha z - sigma v_hat, or the network's
+        output itself with prediction "x"; clamped to the image of [-1, 1] (data units) when
+        config.clip_x.
 
         z (B, N, C), logsnr (B,) -> (B, N, C)."""
         logsnr = torch.as_tensor(logsnr, device=z.device).reshape(z.shape[0])

@@ -51,7 +51,7 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
     build-dataset (oracle, R=32) -> train -> sample.
 
     preset: the fit preset of the toy tree's build (toy | smoke | fast | paper); the model is
-    always the toy one (scaled to the dataset's grid). train=False stops after the toy tree's
+    always the `demo` training preset's (scaled to the dataset's grid). train=False stops after the toy tree's
     build. category: the procedural category the model trains on (`category_count` members
     in solid colours, seed 0, its train split), or None to train on the toy tree's dataset.
     train_minutes / train_steps: training stops at whichever comes first; train_steps also

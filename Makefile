@@ -9,7 +9,7 @@ setup:
 # toy tree -> build-dataset (toy preset, 2 workers) -> status; the build exits 3 because the
 # toy tree carries malformed entries on purpose, which `tetrapipe demo` reports and accepts
 demo: setup
-	$(PY) -m flows.cli demo $(OUT)
+	$(PY) -m tetrapipe demo $(OUT)
 
 test: setup
 	$(PY) -m pytest -q

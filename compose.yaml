@@ -27,7 +27,7 @@ x-tetrapipe: &tetrapipe
     PREFECT_API_URL: http://prefect-server:4200/api
     PREFECT_API_AUTH_STRING: ${PREFECT_SERVER_API_AUTH_STRING:?set PREFECT_SERVER_API_AUTH_STRING (user:password) in docker/.env}
     PREFECT_SERVER_ANALYTICS_ENABLED: "false"
-    # the only Dask scheduler a build-dataset run may use (flows.build.check_dask_address)
+    # the only Dask scheduler a build-dataset run may use (tetrapipe.flows.build.check_dask_address)
     TETRAPIPE_DASK_ALLOW: dask-scheduler:8786
   volumes:
     - source:/data/source
@@ -126,7 +126,7 @@ services:
     entrypoint: ["dask"]
     command: ["worker", "tcp://dask-scheduler:8786", "--nworkers", "1", "--nthreads", "1",
               "--dashboard-address", ":8789",
-              "--preload", "from flows.worker_init import init_worker; init_worker(orphan_check_s=0)"]
+              "--preload", "from tetrapipe.flows.worker_init import init_worker; init_worker(orphan_check_s=0)"]
     deploy:
       replicas: 2
     depends_on:

@@ -4,7 +4,7 @@
                                     [--workers 1 2] [--dask]
 
 --dask: instead, 2 process workers vs 2 Dask workers in one run: the process runner; the
-dask runner on the local cluster flows.build starts (no address); and the dask runner on a
+dask runner on the local cluster tetrapipe.flows.build starts (no address); and the dask runner on a
 separate LocalCluster given by address, whose workers run the one-thread preload
 (DASK_PRELOAD, as the Dask workers in compose.yaml do).
 
@@ -56,13 +56,13 @@ def task_run_seconds(flow_run_id: str) -> dict[str, float]:
 
 
 #: the Dask workers' preload (compose.yaml's dask-worker --preload): torch, drjit and BLAS on
-#: one thread per worker process, like pipeline.workers' own processes
-DASK_PRELOAD = "from flows.worker_init import init_worker\ninit_worker(orphan_check_s=0)\n"
+#: one thread per worker process, like tetrapipe.pipeline.workers' own processes
+DASK_PRELOAD = "from tetrapipe.flows.worker_init import init_worker\ninit_worker(orphan_check_s=0)\n"
 
 
 def run(src: Path, workers: int, preset: str, resolution: int | None, runner: str = "process",
         dask_address: str | None = None) -> dict:
-    from flows.build import build_dataset, progress_listener
+    from tetrapipe.flows.build import build_dataset, progress_listener
 
     outcomes = []
 
@@ -97,7 +97,7 @@ def run(src: Path, workers: int, preset: str, resolution: int | None, runner: st
 
 
 def dask_rows(src: Path, preset: str, resolution: int | None, reverse: bool = False) -> list[dict]:
-    """process x2, dask x2 (flows.build's local cluster), dask x2 by address (own cluster);
+    """process x2, dask x2 (tetrapipe.flows.build's local cluster), dask x2 by address (own cluster);
     reverse: in the opposite order. Rows are returned process first either way."""
     from distributed import LocalCluster
     from prefect.client.orchestration import get_client
@@ -131,7 +131,7 @@ def main() -> None:
 
     from prefect import flow
 
-    from pipeline.toy import make_toy_tree
+    from tetrapipe.pipeline.toy import make_toy_tree
 
     @flow(name="bench-warm-up")
     def warm_up() -> int:

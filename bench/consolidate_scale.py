@@ -4,7 +4,7 @@
 
 Writes K synthetic but valid records (random sdf signs, deform in [-2, 2] h, colour in
 [0, 1]) on the real R=128 grid's vertex count (make_grid(128): 277,794 vertices) with
-`pipeline.store.write_record` and a manifest, over 3 synsets with random hex model ids
+`tetrapipe.pipeline.store.write_record` and a manifest, over 3 synsets with random hex model ids
 (like ShapeNet's), all in split "train". Then, each in a fresh subprocess that reports its
 own VmHWM (/proc/self/status; ru_maxrss of a child is no use, Linux keeps the parent's peak
 across exec):
@@ -37,7 +37,7 @@ SYNSETS = ("02691156", "02958343", "03001627")
 CHILD = r"""
 import json, sys, time
 sys.path.insert(0, {root!r})
-from pipeline.dataset import consolidate
+from tetrapipe.pipeline.dataset import consolidate
 t = time.perf_counter()
 doc = consolidate({out!r}, dtype={dtype!r}, shard_size={shard_size})
 wall = time.perf_counter() - t
@@ -51,7 +51,7 @@ import json, sys, time
 import numpy as np
 import torch  # noqa: F401  (TetDataset imports it on the first item: not timed)
 sys.path.insert(0, {root!r})
-from pipeline.dataset import TetDataset, dataset_grid
+from tetrapipe.pipeline.dataset import TetDataset, dataset_grid
 t = time.perf_counter(); edges = dataset_grid({out!r}).edges; t_grid = time.perf_counter() - t
 res = {{"grid_s": t_grid}}
 for name, kw in (("raw", dict(normalize=False, mask_non_surface=False)),
@@ -70,9 +70,9 @@ print(json.dumps(res))
 
 
 def write_records(out: Path, k: int, seed: int, resolution: int) -> tuple[int, float]:
-    from pipeline import manifest as mf
-    from pipeline import store
-    from pipeline.grid import make_grid
+    from tetrapipe.pipeline import manifest as mf
+    from tetrapipe.pipeline import store
+    from tetrapipe.pipeline.grid import make_grid
 
     t = time.perf_counter()
     grid = make_grid(resolution)
@@ -131,9 +131,9 @@ def main(argv=None) -> None:
     ap.add_argument("--keep", action="store_true")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    from pipeline import manifest as mf
-    from pipeline import store
-    from pipeline.grid import make_grid
+    from tetrapipe.pipeline import manifest as mf
+    from tetrapipe.pipeline import store
+    from tetrapipe.pipeline.grid import make_grid
 
     out = args.work / "out"
     if out.exists():

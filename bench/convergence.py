@@ -11,7 +11,7 @@ to `--iters` in the same stage-1 : stage-2 proportion (the paper's 5000 + 5000 -
 every schedule that depends on stage progress, the SDF-regulariser decay and the Laplacian
 attenuation, is compressed with it, since both are functions of the fraction of the stage
 done). Every `--every` iterations (and at iteration 0, the initialisation) it scores the
-current surface with pipeline.surface_metrics (exact point-to-triangle) and the held-out
+current surface with tetrapipe.pipeline.surface_metrics (exact point-to-triangle) and the held-out
 views, appending one JSON line per evaluation to DIR/<shape>.jsonl, so a killed run keeps
 what it measured. A shape stops at `--minutes` of fitting (the evaluations included).
 
@@ -46,7 +46,7 @@ KEYS = ("chamfer_l1", "fscore_half_h", "fscore_h", "normal_consistency", "color_
 
 def shape_paths(root: Path) -> dict[str, Path]:
     """name -> mesh path in a toy tree written under `root`."""
-    from pipeline.toy import make_toy_tree
+    from tetrapipe.pipeline.toy import make_toy_tree
 
     paths = make_toy_tree(root, samples=True)
     out = {}
@@ -70,10 +70,10 @@ class _Stop(Exception):
 
 def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: int,
          minutes: float, out_dir: str) -> None:
-    from fitting.fit import ShapeFitter
-    from flows.presets import fit_config
-    from pipeline.grid import make_grid
-    from pipeline.ingest import load_shape
+    from tetrapipe.fitting.fit import ShapeFitter
+    from tetrapipe.flows.presets import fit_config
+    from tetrapipe.pipeline.grid import make_grid
+    from tetrapipe.pipeline.ingest import load_shape
 
     full = fit_config(preset, resolution=resolution)
     s1 = round(iters * full.iters_stage1 / full.iterations)
@@ -116,7 +116,7 @@ def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: 
         if first[0] and st.it == 0:
             import torch
 
-            from fitting.oracle import oracle_mesh
+            from tetrapipe.fitting.oracle import oracle_mesh
             ov, of, oc = oracle_mesh(fitter.shape, fitter.grid, fitter.oracle_sdf)
             oracle = fitter.evaluate(ov, of, torch.from_numpy(oc), torch.from_numpy(ov))
             first[0] = False
@@ -233,10 +233,10 @@ def plot(a) -> None:
 
 
 def _split_one(preset: str, resolution: int, iters: int, path: str, q) -> None:
-    from fitting.fit import fit_shape
-    from flows.presets import fit_config
-    from pipeline.grid import make_grid
-    from pipeline.ingest import load_shape
+    from tetrapipe.fitting.fit import fit_shape
+    from tetrapipe.flows.presets import fit_config
+    from tetrapipe.pipeline.grid import make_grid
+    from tetrapipe.pipeline.ingest import load_shape
 
     full = fit_config(preset, resolution=resolution)
     cfg = fit_config(preset, resolution=resolution, iters_stage1=iters, iters_stage2=iters,

@@ -36,12 +36,12 @@ def _vmhwm_mb() -> float:
 def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q) -> None:
     import torch
 
-    from fitting.config import FitConfig
-    from fitting.fit import ShapeFitter, fit_shape
-    from fitting.oracle import oracle_mesh
-    from flows.presets import fit_config
-    from pipeline.grid import make_grid
-    from pipeline.ingest import load_shape
+    from tetrapipe.fitting.config import FitConfig
+    from tetrapipe.fitting.fit import ShapeFitter, fit_shape
+    from tetrapipe.fitting.oracle import oracle_mesh
+    from tetrapipe.flows.presets import fit_config
+    from tetrapipe.pipeline.grid import make_grid
+    from tetrapipe.pipeline.ingest import load_shape
 
     cfg = fit_config(preset, resolution=resolution, **overrides)
     shape = load_shape(path)

@@ -21,14 +21,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from fitting.config import FitConfig  # noqa: E402
-from fitting.fit import fit_shape  # noqa: E402
-from fitting.oracle import oracle_mesh  # noqa: E402
-from fitting.render import RenderConfig  # noqa: E402
-from pipeline.grid import make_grid  # noqa: E402
-from pipeline.ingest import load_shape  # noqa: E402
-from pipeline.surface_metrics import cloud_metrics, sample_surface  # noqa: E402
-from pipeline.toy import make_toy_tree  # noqa: E402
+from tetrapipe.fitting.config import FitConfig  # noqa: E402
+from tetrapipe.fitting.fit import fit_shape  # noqa: E402
+from tetrapipe.fitting.oracle import oracle_mesh  # noqa: E402
+from tetrapipe.fitting.render import RenderConfig  # noqa: E402
+from tetrapipe.pipeline.grid import make_grid  # noqa: E402
+from tetrapipe.pipeline.ingest import load_shape  # noqa: E402
+from tetrapipe.pipeline.surface_metrics import cloud_metrics, sample_surface  # noqa: E402
+from tetrapipe.pipeline.toy import make_toy_tree  # noqa: E402
 
 PARTS = ("marching", "raycast", "shading", "antialias", "losses", "backward", "optimizer")
 

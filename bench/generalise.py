@@ -9,11 +9,11 @@
         [--min-snr G|none] [--sdf-band W] [--sdf-weight X] [--score-only]
 
 DATA: a build output whose records carry train / test splits (the category's split CSV).
-Training (diffusion.train, ModelConfig.toy) runs on the whole train split, in chunks of
+Training (tetrapipe.diffusion.train, ModelConfig.toy) runs on the whole train split, in chunks of
 --eval-minutes of training time, resumed from RUN/train each time (each chunk's checkpoint
 is kept in RUN/snapshots/m<minutes>); after each chunk --samples
 meshes are sampled (fixed seeds) and scored with `tetrapipe evaluate`'s function
-(flows.evaluate.evaluate_folders: 2048-point clouds, 1-NNA / COV / MMD with CD and EMD)
+(tetrapipe.flows.evaluate.evaluate_folders: 2048-point clouds, 1-NNA / COV / MMD with CD and EMD)
 against the first --test test members' fitted meshes, plus the samples' fragmentation
 (median components and largest component's area share, bench/sample_components.py). Three
 references, scored the same way:
@@ -21,7 +21,7 @@ references, scored the same way:
   that reproduced the training data would score);
 - `untrained`: the model at step 0 (the floor);
 - `nearest training shape`: for the final samples, the exact chamfer-L1
-  (pipeline.surface_metrics) to their nearest training member (candidates by cloud CD),
+  (tetrapipe.pipeline.surface_metrics) to their nearest training member (candidates by cloud CD),
   against the training fits' own chamfer-L1 (fit vs GT): copies would sit at the fits' error.
 Writes RUN/generalise.jsonl (one row per evaluation), RUN/generalise.json (all of it),
 RUN/plots/*.svg (curves over training time) and RUN/samples/<minutes>/preview.png. Only
@@ -45,16 +45,16 @@ from convergence import svg_plot  # bench/convergence.py (the script's folder is
 from machine import cpu_name
 from sample_components import folder_stats  # bench/sample_components.py
 
-from diffusion import sample as sm
-from diffusion import train as tr
-from diffusion.config import ModelConfig
-from fitting.preview import preview_grid
-from flows.evaluate import evaluate_folders
-from pipeline import atomic
-from pipeline.dataset import consolidate, select_records
-from pipeline.meshio import read_mesh
-from pipeline.metrics import pairwise_chamfer, sample_point_cloud
-from pipeline.surface_metrics import surface_metrics
+from tetrapipe.diffusion import sample as sm
+from tetrapipe.diffusion import train as tr
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.fitting.preview import preview_grid
+from tetrapipe.flows.evaluate import evaluate_folders
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.dataset import consolidate, select_records
+from tetrapipe.pipeline.meshio import read_mesh
+from tetrapipe.pipeline.metrics import pairwise_chamfer, sample_point_cloud
+from tetrapipe.pipeline.surface_metrics import surface_metrics
 
 
 def link_meshes(records, folder: Path) -> list[str]:

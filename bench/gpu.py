@@ -49,7 +49,7 @@ def _peak_mb(device) -> float | None:
 def _shape(name: str, tmp: str):
     from convergence import shape_paths
 
-    from pipeline.ingest import load_shape
+    from tetrapipe.pipeline.ingest import load_shape
 
     return load_shape(shape_paths(Path(tmp))[name])
 
@@ -59,8 +59,8 @@ def render_once(variant: str, device: str, tmp: str, res: int) -> dict:
     import numpy as np
     import torch
 
-    from fitting.camera import CameraConfig, fixed_cameras
-    from fitting.render import RenderConfig, Renderer, setup_mitsuba
+    from tetrapipe.fitting.camera import CameraConfig, fixed_cameras
+    from tetrapipe.fitting.render import RenderConfig, Renderer, setup_mitsuba
 
     cfg = RenderConfig(resolution=res, variant=variant)
     setup_mitsuba(cfg)
@@ -79,9 +79,9 @@ def render_once(variant: str, device: str, tmp: str, res: int) -> dict:
 
 
 def fit_bench(preset: str, device: str, tmp: str, resolution: int, quick: bool) -> dict:
-    from fitting.fit import fit_shape
-    from flows.presets import fit_config
-    from pipeline.grid import make_grid
+    from tetrapipe.fitting.fit import fit_shape
+    from tetrapipe.flows.presets import fit_config
+    from tetrapipe.pipeline.grid import make_grid
 
     kw = dict(resolution=resolution, device=device)
     if preset == "paper":   # its first iterations only: the speed, not the converged quality
@@ -106,12 +106,12 @@ def train_bench(device: str, tmp: str, resolution: int, quick: bool) -> dict:
     import numpy as np
     import torch
 
-    from diffusion.process import Diffusion
-    from diffusion.train import default_model_factory, diffusion_config, make_pruning
-    from fitting.oracle import oracle_sdf
-    from flows.presets import train_configs
-    from pipeline.dataset import normalize
-    from pipeline.grid import make_grid
+    from tetrapipe.diffusion.process import Diffusion
+    from tetrapipe.diffusion.train import default_model_factory, diffusion_config, make_pruning
+    from tetrapipe.fitting.oracle import oracle_sdf
+    from tetrapipe.flows.presets import train_configs
+    from tetrapipe.pipeline.dataset import normalize
+    from tetrapipe.pipeline.grid import make_grid
 
     dev = torch.device(device)
     grid = make_grid(resolution)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import grid as G  # noqa: E402
+from tetrapipe.pipeline import grid as G  # noqa: E402
 
 
 def timed(fn, repeat: int = 1) -> tuple[float, object]:

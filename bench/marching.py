@@ -17,8 +17,8 @@ import time
 
 import torch
 
-from pipeline.grid import make_grid
-from pipeline.marching import LOCAL_EDGES, TRIANGLE_COUNT, TRIANGLE_TABLE, MarchingTets
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.marching import LOCAL_EDGES, TRIANGLE_COUNT, TRIANGLE_TABLE, MarchingTets
 
 
 def naive_marching_tets(vertices, tets, sdf, features):

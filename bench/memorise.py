@@ -4,7 +4,7 @@ and compare each sample with its nearest training shape.
 The chain under test is data -> model -> sampler -> marching tets: a model trained on one
 (then four) fitted toy shapes must sample meshes whose chamfer-L1 to the nearest training
 shape's ground truth is at most twice the fit's own chamfer-L1 (fitted mesh vs GT, the
-record's metrics.chamfer_l1). Both numbers come from `pipeline.surface_metrics` with the
+record's metrics.chamfer_l1). Both numbers come from `tetrapipe.pipeline.surface_metrics` with the
 record's own point count and seed (metric_samples, seed of the fit config), so the ratio
 compares like with like.
 
@@ -35,15 +35,15 @@ from pathlib import Path
 import torch
 from machine import cpu_name  # bench/machine.py (the script's folder is on sys.path)
 
-from diffusion.config import ModelConfig, TrainConfig
-from diffusion.memorise import chamfer_to_training, training_shapes
-from diffusion.sample import sample
-from diffusion.train import train
-from fitting.preview import preview_grid
-from pipeline import atomic
-from pipeline import manifest as mf
-from pipeline.dataset import consolidate, select_records
-from pipeline.meshio import read_mesh
+from tetrapipe.diffusion.config import ModelConfig, TrainConfig
+from tetrapipe.diffusion.memorise import chamfer_to_training, training_shapes
+from tetrapipe.diffusion.sample import sample
+from tetrapipe.diffusion.train import train
+from tetrapipe.fitting.preview import preview_grid
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.dataset import consolidate, select_records
+from tetrapipe.pipeline.meshio import read_mesh
 
 BOUND = 2.0
 

@@ -5,7 +5,7 @@
 
 `params`: weights allocated on the meta device (no memory), the hierarchy built or read from
 its cache. `prune`: per level, the core (vertices within the receptive field of a training
-surface) and the kept vertices of the exact pruning (diffusion.prune), and of fixed-ring
+surface) and the kept vertices of the exact pruning (tetrapipe.diffusion.prune), and of fixed-ring
 dilations with --rings. DATASET: a build output OUT or OUT/consolidated.
 """
 from __future__ import annotations
@@ -14,11 +14,11 @@ import argparse
 
 import torch
 
-from diffusion.hierarchy import build_hierarchy
-from diffusion.prune import prune
-from diffusion.unet import TetUNet
-from flows.presets import MODEL_PRESETS, model_config
-from pipeline.dataset import TetDataset
+from tetrapipe.diffusion.hierarchy import build_hierarchy
+from tetrapipe.diffusion.prune import prune
+from tetrapipe.diffusion.unet import TetUNet
+from tetrapipe.flows.presets import MODEL_PRESETS, model_config
+from tetrapipe.pipeline.dataset import TetDataset
 
 
 def params(names: list[str]) -> None:

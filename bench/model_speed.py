@@ -8,7 +8,7 @@ Variants (the toy ModelConfig at the dataset's resolution, the toy TrainConfig's
 - rings-R:  the core dilated by R rings of level-0 edges (the paper's practice; lossless
             for the data, not for the network)
 
-Training: each variant is a `diffusion.train.Trainer` (set up in a scratch run folder) and
+Training: each variant is a `tetrapipe.diffusion.train.Trainer` (set up in a scratch run folder) and
 each timed call is its `train_step`, one optimiser step of the training loop (batch from the
 dataset, v-prediction loss, backward, clip, AdamW, EMA update). Variants are
 timed round-robin, one step of each per round, so the shared machine's load hits them
@@ -40,11 +40,11 @@ from pathlib import Path
 import torch
 from machine import cpu_name  # bench/machine.py (the script's folder is on sys.path)
 
-from diffusion.config import ModelConfig, TrainConfig
-from diffusion.extract import extract_mesh
-from diffusion.train import Trainer, dataset_folder, load_training_set
-from pipeline.dataset import denormalize
-from pipeline.grid import make_grid
+from tetrapipe.diffusion.config import ModelConfig, TrainConfig
+from tetrapipe.diffusion.extract import extract_mesh
+from tetrapipe.diffusion.train import Trainer, dataset_folder, load_training_set
+from tetrapipe.pipeline.dataset import denormalize
+from tetrapipe.pipeline.grid import make_grid
 
 
 def peak_rss_mb() -> float:
@@ -66,7 +66,7 @@ def rss_mb() -> float:
 
 
 class Variant:
-    """One model variant: a set-up `diffusion.train.Trainer` (the toy TrainConfig with this
+    """One model variant: a set-up `tetrapipe.diffusion.train.Trainer` (the toy TrainConfig with this
     batch and pruning, seed 0, the caller's threads) in a scratch run folder."""
 
     def __init__(self, name: str, dataset: str, batch: int, prune, run_dir: Path):

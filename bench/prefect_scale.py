@@ -121,7 +121,7 @@ def main(argv=None) -> int:
         make_tree(src, a.n)
     env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "PREFECT_HOME": str(work / "prefect")}
-    cmd = [sys.executable, "-m", "flows.cli", "build", str(src), str(out), "--preset", "oracle",
+    cmd = [sys.executable, "-m", "tetrapipe.flows.cli", "build", str(src), str(out), "--preset", "oracle",
            "--resolution", "16", "--workers", str(a.workers), "--no-progress", "--json",
            "--shapes-per-task", str(a.shapes_per_task)]
     res = run_build(cmd, env)

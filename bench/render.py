@@ -27,9 +27,9 @@ import time
 import torch
 import trimesh
 
-from fitting.camera import CameraConfig, sample_cameras
-from fitting.raycast import kernel_stats
-from fitting.render import RenderConfig, Renderer
+from tetrapipe.fitting.camera import CameraConfig, sample_cameras
+from tetrapipe.fitting.raycast import kernel_stats
+from tetrapipe.fitting.render import RenderConfig, Renderer
 
 
 def torus_meshes(faces: int, n: int = 4) -> list[tuple[torch.Tensor, torch.Tensor]]:

@@ -7,7 +7,7 @@ Builds a synthetic status document of N records (`synthetic_status`: eight Shape
 in ShapeNetCore's proportions, metrics drawn around what the toy/fast presets give, about 8%
 low quality under the default gate F@h >= 0.9, 1% failed with a few reasons, 0.2% stale, and
 some names holding `#`, `?`, `%`, `<`, `"` and a `</script>`), writes real preview.png files
-for the first few records, renders OUT/report.html with flows.report.write_report and prints
+for the first few records, renders OUT/report.html with tetrapipe.flows.report.write_report and prints
 the render time and size. Then, if Chromium is installed (`chromium` on PATH, or $CHROMIUM),
 it loads the file in headless Chromium through the DevTools protocol (a fresh tab per run):
 prints the navigation timing (responseEnd, DOMContentLoaded, loadEventEnd, all from
@@ -40,9 +40,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 # after the path set-up, so the script runs from a checkout without an install
-from flows.report import write_report  # noqa: E402
-from pipeline import manifest as mf  # noqa: E402
-from pipeline.store import PREVIEW_NAME  # noqa: E402
+from tetrapipe.flows.report import write_report  # noqa: E402
+from tetrapipe.pipeline import manifest as mf  # noqa: E402
+from tetrapipe.pipeline.store import PREVIEW_NAME  # noqa: E402
 
 #: ShapeNetCore v2 synsets and their model counts (the eight largest)
 SYNSETS = {"04379243": 8436, "03001627": 6778, "02691156": 4045, "02958343": 3514,
@@ -93,7 +93,7 @@ def _record(rng: random.Random, synset: str, model_id: str, split: str, r: float
 
 def synthetic_status(n: int, seed: int = 0) -> tuple[dict, dict]:
     """(status document, build info) of n synthetic records, shaped like
-    pipeline.manifest.summarize() and build.json."""
+    tetrapipe.pipeline.manifest.summarize() and build.json."""
     rng = random.Random(seed)
     names = list(SYNSETS)
     weights = list(SYNSETS.values())

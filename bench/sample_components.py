@@ -4,7 +4,7 @@
 
 Per folder of `sample_*.ply` (what `tetrapipe sample` and bench/generalise.py write; or any
 folder of meshes with --reference style names), the median and quartiles of
-`pipeline.surface_metrics.mesh_components` (faces joined through shared vertices) and of
+`tetrapipe.pipeline.surface_metrics.mesh_components` (faces joined through shared vertices) and of
 `largest_component_share` (area of the largest component / total area: 1.0 for one
 piece). The point-cloud metrics of `tetrapipe evaluate` barely see fragmentation (a chair in
 30 pieces and the same chair whole have nearly the same 2,048-point cloud); this does.
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.meshio import read_mesh
-from pipeline.surface_metrics import largest_component_share, mesh_components
+from tetrapipe.pipeline.meshio import read_mesh
+from tetrapipe.pipeline.surface_metrics import largest_component_share, mesh_components
 
 
 def folder_stats(folder: Path, pattern: str = "sample_*.ply") -> dict:

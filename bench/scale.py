@@ -45,7 +45,7 @@ import numpy as np
 from machine import cpu_name  # bench/machine.py
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "flows.cli"]
+CLI = [sys.executable, "-m", "tetrapipe.flows.cli"]
 SYNSETS = ("02691156", "02958343", "03001627", "03790512", "04379243")
 
 
@@ -113,8 +113,8 @@ _CTX: dict = {}
 
 
 def _synth_init(resolution: int) -> None:
-    from fitting.config import FitConfig
-    from pipeline.grid import grid_meta, make_grid
+    from tetrapipe.fitting.config import FitConfig
+    from tetrapipe.pipeline.grid import grid_meta, make_grid
 
     cfg = FitConfig.oracle(resolution=resolution)
     grid = make_grid(resolution)
@@ -122,9 +122,9 @@ def _synth_init(resolution: int) -> None:
 
 
 def _synth_one(args) -> str | None:
-    from pipeline import manifest as mf
-    from pipeline import store
-    from pipeline.surface_metrics import METRICS_VERSION
+    from tetrapipe.pipeline import manifest as mf
+    from tetrapipe.pipeline import store
+    from tetrapipe.pipeline.surface_metrics import METRICS_VERSION
 
     out, synset, model_id, mesh = args
     cfg, grid, rec_grid = _CTX["cfg"], _CTX["grid"], _CTX["rec_grid"]
@@ -155,7 +155,7 @@ def _synth_one(args) -> str | None:
 
 
 def synthesise(src: Path, out: Path, resolution: int) -> int:
-    from pipeline.shapenet import discover
+    from tetrapipe.pipeline.shapenet import discover
 
     recs = [r for r in discover(src) if r.path is not None and r.path.stat().st_size > 100]
     jobs = [(str(out), r.synset, r.model_id, str(r.path)) for r in recs]
@@ -163,7 +163,7 @@ def synthesise(src: Path, out: Path, resolution: int) -> int:
                              initargs=(resolution,)) as ex:
         done = sum(1 for _ in ex.map(_synth_one, jobs, chunksize=64))
     # the synthesised key must be the one the build computes: check a few against ingest
-    from pipeline.ingest import load_shape
+    from tetrapipe.pipeline.ingest import load_shape
 
     for r in recs[:10]:
         got = load_shape(r.path).file_hashes()

@@ -29,7 +29,7 @@ CACHE = ".statcache.json"
 
 def run_status(checkout: Path, out: Path) -> tuple[float, float, str]:
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "flows.cli", "status", str(out), "--json"],
+    p = subprocess.run([sys.executable, "-m", "tetrapipe.flows.cli", "status", str(out), "--json"],
                        cwd=checkout, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if p.returncode != 0:

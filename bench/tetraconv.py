@@ -10,7 +10,7 @@ median per variant is reported with its ratio to Conv3d in the same dtype.
 Variants:
 - conv3d:          torch.nn.functional.conv3d (oneDNN), NCDHW
 - dense:           one gather into (B, N, 16, C), one matmul, autograd backward
-- chunked:         `diffusion.tetraconv.tetra_conv` (the default), cache-sized chunks
+- chunked:         `tetrapipe.diffusion.tetraconv.tetra_conv` (the default), cache-sized chunks
 - chunked-<bytes>: the same with another chunk size
 - shuffled:        chunked, vertices numbered in a random order instead of the grid's Morton
                    order (gather locality)
@@ -31,9 +31,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from diffusion.hierarchy import build_hierarchy
-from diffusion.neighbors import lattice_coords
-from diffusion.tetraconv import CPU_CHUNK_BYTES, tetra_conv, tetra_conv_dense
+from tetrapipe.diffusion.hierarchy import build_hierarchy
+from tetrapipe.diffusion.neighbors import lattice_coords
+from tetrapipe.diffusion.tetraconv import CPU_CHUNK_BYTES, tetra_conv, tetra_conv_dense
 
 
 def relabel(table: np.ndarray, order: np.ndarray) -> np.ndarray:

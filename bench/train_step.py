@@ -4,7 +4,7 @@ operator, then variants timed round-robin in one process (same dataset, same pru
     .venv/bin/python bench/train_step.py DATASET [--rounds 12] [--batch 4] [--prune 1]
 
 DATASET: a build output (consolidated first if needed), e.g. the generalisation bench's 400
-procedural chairs at R=32. Each variant is a `diffusion.train.Trainer` (set up in a scratch
+procedural chairs at R=32. Each variant is a `tetrapipe.diffusion.train.Trainer` (set up in a scratch
 run folder) and each timed call is its `train_step`, one optimiser step of the training loop
 (batch, v-prediction loss, backward, clip, AdamW, EMA update); variants run one step each per
 round, so load changes hit them alike; medians are reported, with the throughput
@@ -28,8 +28,8 @@ import torch
 from machine import cpu_name  # bench/machine.py
 from torch.profiler import ProfilerActivity, profile
 
-from diffusion.config import ModelConfig, TrainConfig
-from diffusion.train import Trainer, load_training_set
+from tetrapipe.diffusion.config import ModelConfig, TrainConfig
+from tetrapipe.diffusion.train import Trainer, load_training_set
 
 
 def make_variant(dataset: str, run_dir: Path, mcfg: ModelConfig, prune, batch: int,

@@ -8,6 +8,6 @@
 - `prune`: lossless pruning of the hierarchy for a training set
 - `process`, `train`, `sample`: the diffusion process, training and sampling
 
-Submodules are imported on first use (``from diffusion.unet import TetUNet``), so
+Submodules are imported on first use (``from tetrapipe.diffusion.unet import TetUNet``), so
 importing this package costs nothing.
 """

@@ -34,7 +34,7 @@ def _per_level(name: str, values: list, n: int) -> list:
 
 @dataclass
 class ModelConfig:
-    """Architecture of `diffusion.unet.TetUNet`.
+    """Architecture of `tetrapipe.diffusion.unet.TetUNet`.
 
     resolutions       A15 grid R per level, strictly decreasing (multiples of 4)
     channels          feature channels per level
@@ -178,13 +178,13 @@ def _paper_network() -> dict:
 #: TrainConfig.lr_schedule values
 LR_SCHEDULES = ("constant", "cosine")
 
-#: TrainConfig.amp values (diffusion.train.AMP_DTYPES maps them to autocast dtypes)
+#: TrainConfig.amp values (tetrapipe.diffusion.train.AMP_DTYPES maps them to autocast dtypes)
 AMP_MODES = (None, "bf16")
 
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings (the model's are `diffusion.config.ModelConfig`).
+    """Optimisation settings (the model's are `tetrapipe.diffusion.config.ModelConfig`).
 
     steps: total optimiser steps of the run (a resumed run continues up to it);
     batch_size: shapes per step, drawn epoch by epoch without replacement;
@@ -198,7 +198,7 @@ class TrainConfig:
     diffusion: `DiffusionConfig` fields overriding the default for the data resolution;
     preload_max_bytes: keep the normalised split in memory up to this size, else read
     each batch from the memory map;
-    prune: None (the full grid), "exact" (diffusion.prune's receptive-field pruning:
+    prune: None (the full grid), "exact" (tetrapipe.diffusion.prune's receptive-field pruning:
     the output on the training surfaces equals the full network's) or an int r (the core
     dilated by r rings of grid edges, the paper's practice); the network, the data and the
     noise then live on the kept vertices only;
@@ -206,7 +206,7 @@ class TrainConfig:
     end of the warm-up down to `lr * lr_min_ratio` at `steps` (so `steps` must be the
     planned length of the run, not a cap);
     sdf_band: 0 (the sdf target is TetraDiffusion's +-1) or w >= 1: the signed band of
-    `pipeline.dataset.sdf_band` (sign x grid-edge distance to the surface, reaching +-1 at w
+    `tetrapipe.pipeline.dataset.sdf_band` (sign x grid-edge distance to the surface, reaching +-1 at w
     edges), a smooth target with the same sign (sampling reads only the sign);
     standardize: the diffusion runs on per-channel standardised data, (x - mean) / std
     of the training split (`DiffusionConfig.channel_means` / `channel_stds`, kept in the
@@ -234,7 +234,7 @@ class TrainConfig:
     diffusion: dict = field(default_factory=dict)
     preload_max_bytes: int = 2 << 30
     prune: str | int | None = None
-    device: str = "cpu"                  # "auto" | "cpu" | "cuda[:k]" (pipeline.devices)
+    device: str = "cpu"                  # "auto" | "cpu" | "cuda[:k]" (tetrapipe.pipeline.devices)
     amp: str | None = None
     lr_schedule: str = "constant"
     lr_min_ratio: float = 0.01

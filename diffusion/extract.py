@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pipeline.grid import TetGrid
-from pipeline.marching import marching_tets
+from tetrapipe.pipeline.grid import TetGrid
+from tetrapipe.pipeline.marching import marching_tets
 
 
 def extract_mesh(raw: np.ndarray, grid: TetGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

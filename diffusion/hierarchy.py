@@ -1,6 +1,6 @@
 """The multi-resolution A15 hierarchy the TetUNet runs on, with its kernel tables, cached.
 
-Level l is `pipeline.grid.make_grid(resolutions[l])` (cube boundary; level 0 is the
+Level l is `tetrapipe.pipeline.grid.make_grid(resolutions[l])` (cube boundary; level 0 is the
 dataset's grid, which may be an external grid file, e.g. TetraDiffusion's, passed as `base`) with its same-level neighbour table (self + 15 direction bins,
 `neighbors.neighbor_table`). Between consecutive levels l (finer) and l+1 (coarser):
 
@@ -10,10 +10,10 @@ dataset's grid, which may be an external grid file, e.g. TetraDiffusion's, passe
 - ``up[l]`` (N_l, K) int64: the K parents of each fine vertex, indices into level l+1: the
   transposed TetraConv's table.
 
--1 marks a missing entry (only pruned hierarchies have them, see `diffusion.prune`).
+-1 marks a missing entry (only pruned hierarchies have them, see `tetrapipe.diffusion.prune`).
 
 Tables are cached under ``<cache>/model/`` as .npz files keyed by the grid hash(es), the
-table options and `neighbors.NEIGHBOR_VERSION`, written atomically (pipeline.atomic); a
+table options and `neighbors.NEIGHBOR_VERSION`, written atomically (tetrapipe.pipeline.atomic); a
 file that is missing, unreadable or fails validation is rebuilt.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from diffusion.neighbors import (
+from tetrapipe.diffusion.neighbors import (
     KERNEL_SIZE,
     NEIGHBOR_VERSION,
     NeighborConfig,
@@ -35,9 +35,9 @@ from diffusion.neighbors import (
     neighbor_table,
     table_collisions,
 )
-from pipeline.atomic import save_npz
-from pipeline.grid import TetGrid, make_grid
-from pipeline.paths import cache_dir as _cache_root
+from tetrapipe.pipeline.atomic import save_npz
+from tetrapipe.pipeline.grid import TetGrid, make_grid
+from tetrapipe.pipeline.paths import cache_dir as _cache_root
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ class Level:
     """One resolution of the hierarchy.
 
     grid       the level's TetGrid (for a pruned level: the kept vertices and the tets
-               among them, see `diffusion.prune`)
+               among them, see `tetrapipe.diffusion.prune`)
     neighbors  (N, 16) int64: self + 15 direction bins, -1 = missing
     stats      the table's stats (`neighbors.neighbor_table`)
     index      pruned levels: (N,) int64 ids of these vertices in the unpruned level, else None
@@ -201,7 +201,7 @@ def build_hierarchy(resolutions: Sequence[int], cache_dir: str | Path | None = N
                     use_cache: bool = True, base: TetGrid | None = None) -> Hierarchy:
     """The A15 hierarchy at `resolutions` (fine -> coarse, strictly decreasing multiples of 4).
 
-    cache_dir: cache root (default `pipeline.paths.cache_dir()`): grids in ``grids/``, tables
+    cache_dir: cache root (default `tetrapipe.pipeline.paths.cache_dir()`): grids in ``grids/``, tables
     in ``model/``. knn: K of the children / parents tables, one value or one per transition
     (len(resolutions) - 1). use_cache: False builds everything and writes nothing. base:
     level 0's grid when it is not the generated one (a loaded grid file of R resolutions[0];

@@ -2,7 +2,7 @@
 
 `training_shapes` gathers a build output's training split as meshes in the dataset's frame
 (each record's fitted mesh and, normalised as the build normalised it, its source mesh);
-`chamfer_to_training` scores meshes against them with pipeline.surface_metrics' chamfer-L1
+`chamfer_to_training` scores meshes against them with tetrapipe.pipeline.surface_metrics' chamfer-L1
 and names each one's nearest shape. Used by bench/memorise.py and tests/test_memorise.py.
 """
 from __future__ import annotations
@@ -13,12 +13,12 @@ from typing import Sequence
 
 import numpy as np
 
-from diffusion.train import load_training_set
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.ingest import load_shape
-from pipeline.meshio import read_mesh
-from pipeline.surface_metrics import surface_metrics
+from tetrapipe.diffusion.train import load_training_set
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.meshio import read_mesh
+from tetrapipe.pipeline.surface_metrics import surface_metrics
 
 
 def training_shapes(dataset_root: str | Path, split: str | None = None, gt: bool = True) -> list[dict]:
@@ -26,7 +26,7 @@ def training_shapes(dataset_root: str | Path, split: str | None = None, gt: bool
 
     Per shape of the consolidated split (the one `train` uses): {"key", "fit": (V, F) of
     its record's mesh.ply (the fitted mesh, what the model learns), "gt": (V, F) of the
-    source mesh normalised as the build normalised it (pipeline.ingest.load_shape; None
+    source mesh normalised as the build normalised it (tetrapipe.pipeline.ingest.load_shape; None
     when gt=False), "fit_chamfer_l1": the record's own metrics.chamfer_l1 (fit vs GT),
     "h": grid spacing}. V (n, 3) float64, F (m, 3) int64.
     """
@@ -50,7 +50,7 @@ def training_shapes(dataset_root: str | Path, split: str | None = None, gt: bool
 
 def chamfer_to_training(meshes: Sequence[tuple[np.ndarray, np.ndarray]], shapes: list[dict],
                         n_samples: int = 100_000, seed: int = 0) -> list[dict]:
-    """For each mesh (V (n, 3), F (m, 3)): chamfer-L1 (pipeline.surface_metrics, same frame)
+    """For each mesh (V (n, 3), F (m, 3)): chamfer-L1 (tetrapipe.pipeline.surface_metrics, same frame)
     to every training shape's fitted mesh and GT, and the nearest one (by the GT when
     available).
 

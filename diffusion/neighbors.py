@@ -33,7 +33,7 @@ from scipy.cluster.vq import kmeans2
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from pipeline.grid import TetGrid
+from tetrapipe.pipeline.grid import TetGrid
 
 #: Bump whenever a table's content for the same grid / config changes (cache key).
 NEIGHBOR_VERSION = 2

@@ -44,16 +44,16 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from diffusion.config import ModelConfig
-from diffusion.hierarchy import Hierarchy
-from diffusion.unet import TetUNet
-from pipeline.dataset import surface_mask
-from pipeline.grid import TetGrid, build_edges
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.diffusion.hierarchy import Hierarchy
+from tetrapipe.diffusion.unet import TetUNet
+from tetrapipe.pipeline.dataset import surface_mask
+from tetrapipe.pipeline.grid import TetGrid, build_edges
 
 
 def surface_vertices(sdf, edges: np.ndarray) -> np.ndarray:
     """(N,) bool: vertices on a sign-crossing edge (sdf < 0 inside) in any shape of sdf (S, N)
-    or (N,), as `pipeline.dataset.surface_mask` decides per shape. sdf may also be an
+    or (N,), as `tetrapipe.pipeline.dataset.surface_mask` decides per shape. sdf may also be an
     iterable of such arrays (blocks of shapes, e.g. `TetDataset.channel(0)`): the same
     union, computed block by block."""
     return _surface_union(sdf, edges)[0]

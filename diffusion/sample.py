@@ -2,14 +2,14 @@
 
 `sample(run_dir, out_dir, count)` loads the run's checkpoint with its EMA weights, runs the
 ancestral sampler (`Diffusion.sample`) once per sample, maps the (N, 7) channels back from
-[-1, 1] (`pipeline.dataset.denormalize`), and extracts each mesh with the colour-carrying
-marching tets on the deformed grid (`diffusion.extract.extract_mesh`), as the fit's records
+[-1, 1] (`tetrapipe.pipeline.dataset.denormalize`), and extracts each mesh with the colour-carrying
+marching tets on the deformed grid (`tetrapipe.diffusion.extract.extract_mesh`), as the fit's records
 are made. Each sample is written as `sample_KKK.ply` and `.glb` (vertex colours,
-`pipeline.meshio.write_mesh`) and `sample_KKK.npz` (the raw channels, record layout), plus
+`tetrapipe.pipeline.meshio.write_mesh`) and `sample_KKK.npz` (the raw channels, record layout), plus
 `samples.json` and, when the caller passes a preview function, `preview.png`; all atomically.
 
 Previews: this module does not render (the model layer never imports the renderer); the
-caller passes one, e.g. `fitting.preview.preview_grid` (what `tetrapipe sample` uses).
+caller passes one, e.g. `tetrapipe.fitting.preview.preview_grid` (what `tetrapipe sample` uses).
 
 Seeds: sample k of a call with seed S draws its initial noise and its per-step noise from
 one generator seeded S + k, so it does not depend on the count or on the other samples
@@ -19,8 +19,8 @@ Interpolation (`interpolate=(A, B)`, the paper's): F frames whose initial noises
 spherical interpolation slerp(z_A, z_B, t), t = 0 .. 1, all sharing seed A's per-step noise
 stream, so the frames change smoothly and frame 0 is the plain sample of seed A.
 
-Mesh extraction, mesh files and the memorisation metrics live in diffusion.extract,
-pipeline.meshio and diffusion.memorise.
+Mesh extraction, mesh files and the memorisation metrics live in tetrapipe.diffusion.extract,
+tetrapipe.pipeline.meshio and diffusion.memorise.
 """
 from __future__ import annotations
 
@@ -31,20 +31,20 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from diffusion.extract import extract_mesh
-from diffusion.process import EMA, Diffusion, DiffusionConfig
-from diffusion.train import (
+from tetrapipe.diffusion.extract import extract_mesh
+from tetrapipe.diffusion.process import EMA, Diffusion, DiffusionConfig
+from tetrapipe.diffusion.train import (
     CHECKPOINT_NAME,
     default_model_factory,
     load_checkpoint,
     make_pruning,
     model_config_from_dict,
 )
-from pipeline import atomic
-from pipeline.dataset import denormalize
-from pipeline.devices import resolve_device
-from pipeline.grid import grid_from_doc, make_grid
-from pipeline.meshio import write_mesh
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.dataset import denormalize
+from tetrapipe.pipeline.devices import resolve_device
+from tetrapipe.pipeline.grid import grid_from_doc, make_grid
+from tetrapipe.pipeline.meshio import write_mesh
 
 SAMPLES_NAME = "samples.json"
 PREVIEW_NAME = "preview.png"
@@ -87,7 +87,7 @@ class LoadedRun:
     """A run's EMA model, diffusion, grid and facts, ready to sample.
 
     run_dir: the training run folder (checkpoint.pt). ema: load the EMA weights (default)
-    or the raw ones. model_factory: as for `diffusion.train.train`; a custom one is
+    or the raw ones. model_factory: as for `tetrapipe.diffusion.train.train`; a custom one is
     called with the checkpoint's model-config dict.
     """
 
@@ -162,7 +162,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     eta: the sampler's noise scale (`Diffusion.sample`: 1 ancestral, 0 deterministic DDIM).
 
     preview: None or False (no preview.png), or a preview function (`PreviewFn`, e.g.
-    `fitting.preview.preview_grid`), called once after sampling as
+    `tetrapipe.fitting.preview.preview_grid`), called once after sampling as
     `preview(meshes, preview_tile, columns, labels)` with one (verts (V, 3) float32,
     faces (F, 3) int64, colours (V, 3) float32 in [0, 1]) per sample, columns None (the
     function's default) or the frame count (one row for up to 8 interpolation frames), and
@@ -179,7 +179,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
         raise ValueError(f"eta must be in [0, 1], got {eta}")
     if preview is True or (preview not in (None, False) and not callable(preview)):
         raise TypeError(f"preview must be None, False or a preview function such as "
-                        f"fitting.preview.preview_grid, got {preview!r}: diffusion.sample "
+                        f"tetrapipe.fitting.preview.preview_grid, got {preview!r}: tetrapipe.diffusion.sample "
                         f"does not render")
     run = LoadedRun(run_dir, ema=ema, model_factory=model_factory, device=device)
     out_dir = Path(out_dir)

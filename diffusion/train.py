@@ -2,10 +2,10 @@
 
 `train(dataset_root, run_dir, config, model_config)` (a `Trainer`: `setup`, then `train`,
 one `train_step` per optimiser step, with `TrainerCallback`s) reads OUT/consolidated (running
-`pipeline.dataset.consolidate` first when it is missing), normalises the split to [-1, 1]
-with non-surface masking (`pipeline.dataset.TetDataset`), builds the grid hierarchy for the
+`tetrapipe.pipeline.dataset.consolidate` first when it is missing), normalises the split to [-1, 1]
+with non-surface masking (`tetrapipe.pipeline.dataset.TetDataset`), builds the grid hierarchy for the
 dataset's resolution and the TetUNet, and minimises the v-prediction diffusion loss
-(`diffusion.process.Diffusion`) with AdamW, gradient clipping and an EMA copy.
+(`tetrapipe.diffusion.process.Diffusion`) with AdamW, gradient clipping and an EMA copy.
 
 Run folder (everything written atomically except the appended loss log):
 - `checkpoint.pt`: model, EMA, optimiser, step, RNG states (torch global, the diffusion
@@ -35,16 +35,16 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw, ImageFont
 
-from diffusion.config import AMP_MODES as AMP_MODES  # `X as X`: re-exported here
-from diffusion.config import LR_SCHEDULES as LR_SCHEDULES
-from diffusion.config import ModelConfig, TrainConfig
-from diffusion.config import scaled_resolutions as scaled_resolutions
-from diffusion.hierarchy import build_hierarchy
-from diffusion.process import EMA, Diffusion, DiffusionConfig
-from diffusion.prune import prune as prune_hierarchy
-from diffusion.unet import TetUNet
-from pipeline import atomic
-from pipeline.dataset import (
+from tetrapipe.diffusion.config import AMP_MODES as AMP_MODES  # `X as X`: re-exported here
+from tetrapipe.diffusion.config import LR_SCHEDULES as LR_SCHEDULES
+from tetrapipe.diffusion.config import ModelConfig, TrainConfig
+from tetrapipe.diffusion.config import scaled_resolutions as scaled_resolutions
+from tetrapipe.diffusion.hierarchy import build_hierarchy
+from tetrapipe.diffusion.process import EMA, Diffusion, DiffusionConfig
+from tetrapipe.diffusion.prune import prune as prune_hierarchy
+from tetrapipe.diffusion.unet import TetUNet
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.dataset import (
     CONSOLIDATED_DIR,
     SPLITS_NAME,
     TetDataset,
@@ -52,8 +52,8 @@ from pipeline.dataset import (
     dataset_grid,
     normalize,
 )
-from pipeline.devices import resolve_device
-from pipeline.grid import copy_grid_file
+from tetrapipe.pipeline.devices import resolve_device
+from tetrapipe.pipeline.grid import copy_grid_file
 
 CHECKPOINT_NAME = "checkpoint.pt"
 LOSS_CSV_NAME = "loss.csv"
@@ -195,7 +195,7 @@ def _hierarchy(model_config, resolution: int, grid=None):
 
 def make_pruning(model_config, resolution: int, mode: str | int, sdf=None,
                  core0: np.ndarray | None = None, grid=None):
-    """diffusion.prune.Pruning for the training shapes' sdf (S, N) (or an iterable of
+    """tetrapipe.diffusion.prune.Pruning for the training shapes' sdf (S, N) (or an iterable of
     (B, N) blocks of it, `TetDataset.channel(0)`) or a level-0 core mask (N,) bool (a checkpoint keeps it, so sampling rebuilds the same pruning).
     mode: "exact" (receptive field) or rings (int)."""
     return prune_hierarchy(_hierarchy(model_config, resolution, grid), model_config, sdf=sdf,

@@ -20,7 +20,7 @@ torch's scaled_dot_product_attention.
 
 Global operations (GroupNorm statistics, attention keys and values) read the level's `core`
 vertices (`Level.core`; all vertices when None). The pruned network relies on this: see
-`diffusion.prune`. Every module that mixes vertices has `reach(needed) -> needed_in`,
+`tetrapipe.diffusion.prune`. Every module that mixes vertices has `reach(needed) -> needed_in`,
 and `TetUNet.reach` walks the same graph as `forward` backwards to find which vertices of
 every level the outputs at given vertices depend on.
 """
@@ -35,9 +35,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from diffusion.config import ModelConfig
-from diffusion.hierarchy import Hierarchy
-from diffusion.tetraconv import TetraConv
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.diffusion.hierarchy import Hierarchy
+from tetrapipe.diffusion.tetraconv import TetraConv
 
 
 def _core_buffers(module: nn.Module, core: np.ndarray | None) -> None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from fitting.config import CameraConfig  # noqa: F401  (the component's config lives with the others)
+from tetrapipe.fitting.config import CameraConfig  # noqa: F401  (the component's config lives with the others)
 
 #: Half extent of the normalised object cube: shapes live in [-0.95, 0.95]^3.
 OBJECT_HALF_EXTENT = 0.95

@@ -1,4 +1,4 @@
-"""FitConfig: one dataclass for the two-stage fit, with presets (named in flows.presets).
+"""FitConfig: one dataclass for the two-stage fit, with presets (named in tetrapipe.flows.presets).
 
 Presets:
 - `fast`: paper resolution (R=128) at CPU cost: both stages, every loss of the paper plus an
@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
-#: RenderConfig.backend values (fitting.render implements them)
+#: RenderConfig.backend values (tetrapipe.fitting.render implements them)
 BACKENDS = ("torch", "drjit")
 
 
@@ -75,7 +75,7 @@ class LossWeights:
 class RenderConfig:
     """resolution: H = W of the output; spp: samples per pixel on a regular k x k sub-grid
     (k^2 = spp; rendered at k x resolution, antialiased there, box-filtered down);
-    variant: Mitsuba variant or 'auto' (see fitting.raycast.resolve_variant);
+    variant: Mitsuba variant or 'auto' (see tetrapipe.fitting.raycast.resolve_variant);
     backend: 'torch' | 'drjit'; threads: Dr.Jit and torch pool sizes (None: leave alone);
     set_torch_threads: also set torch's; antialias: the edge pass (silhouette gradients);
     aa_max_walk: triangles the antialias silhouette search may cross per pixel pair;

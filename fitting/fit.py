@@ -13,7 +13,7 @@ surface (least squares), so the stage switch does not throw the fit back.
 
 The fast preset (FitConfig.fast) adds: an odd-winding inside and a band around open sheets at
 the start; a stage-2 hand-over that projects the surface onto the GT and solves colours by least
-squares (fitting.presolve); an exact point-to-surface loss and cosine learning-rate decay; and
+squares (tetrapipe.fitting.presolve); an exact point-to-surface loss and cosine learning-rate decay; and
 keep-best, which ends on the pre-solved geometry where the refinement made it worse.
 """
 from __future__ import annotations
@@ -34,10 +34,10 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import ConvexHull, cKDTree
 
-from fitting import presolve
-from fitting.camera import fixed_cameras, sample_cameras
-from fitting.config import FitConfig
-from fitting.losses import (
+from tetrapipe.fitting import presolve
+from tetrapipe.fitting.camera import fixed_cameras, sample_cameras
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.losses import (
     chamfer_loss,
     image_losses,
     sample_mesh_points,
@@ -46,15 +46,15 @@ from fitting.losses import (
     umbrella_laplacian,
     weighted_sum,
 )
-from fitting.oracle import oracle_mesh, oracle_sdf
-from fitting.render import Renderer, RenderOutput, setup_mitsuba
-from fitting.targets import TargetViews, load_or_render_targets
-from pipeline import atomic
-from pipeline.devices import resolve_device
-from pipeline.errors import ShapeError
-from pipeline.grid import TetGrid
-from pipeline.marching import MarchingTets
-from pipeline.surface_metrics import TriangleIndex, image_metrics, surface_metrics
+from tetrapipe.fitting.oracle import oracle_mesh, oracle_sdf
+from tetrapipe.fitting.render import Renderer, RenderOutput, setup_mitsuba
+from tetrapipe.fitting.targets import TargetViews, load_or_render_targets
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.devices import resolve_device
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.grid import TetGrid
+from tetrapipe.pipeline.marching import MarchingTets
+from tetrapipe.pipeline.surface_metrics import TriangleIndex, image_metrics, surface_metrics
 
 CKPT_NAME = "checkpoint.pt"
 

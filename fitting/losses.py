@@ -11,9 +11,9 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from trimesh.triangles import closest_point
 
-from fitting.config import LossWeights  # noqa: F401  (the component's config lives with the others)
-from pipeline.surface_metrics import TriangleIndex, point_mesh_distance
-from pipeline.texture import barycentric
+from tetrapipe.fitting.config import LossWeights  # noqa: F401  (the component's config lives with the others)
+from tetrapipe.pipeline.surface_metrics import TriangleIndex, point_mesh_distance
+from tetrapipe.pipeline.texture import barycentric
 
 
 def sdf_reg_loss(sdf: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:

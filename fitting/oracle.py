@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pipeline.grid import TetGrid
-from pipeline.marching import marching_tets
-from pipeline.sdf import signed_distance
+from tetrapipe.pipeline.grid import TetGrid
+from tetrapipe.pipeline.marching import marching_tets
+from tetrapipe.pipeline.sdf import signed_distance
 
 
 def oracle_sdf(shape, grid: TetGrid) -> np.ndarray:

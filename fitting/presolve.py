@@ -24,9 +24,9 @@ import scipy.sparse.linalg as spla
 import torch
 from trimesh.triangles import closest_point
 
-from pipeline.sdf import unsigned_distance, winding_number
-from pipeline.surface_metrics import point_mesh_distance
-from pipeline.texture import barycentric
+from tetrapipe.pipeline.sdf import unsigned_distance, winding_number
+from tetrapipe.pipeline.surface_metrics import point_mesh_distance
+from tetrapipe.pipeline.texture import barycentric
 
 
 def parity_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -103,7 +103,7 @@ def project_deformation(grid_vertices: np.ndarray, edges: np.ndarray, inside: np
     surface (fixed barycentrics in its triangle, linear in the six grid vertices), which pulls
     triangle interiors, not only vertices, onto the GT; it needs `surface_faces` (F, 3), the
     sign-fixed marched faces, whose vertex k is crossing edge k in ascending edge order (as
-    pipeline.marching numbers them). Smoothness runs over grid edges
+    tetrapipe.pipeline.marching numbers them). Smoothness runs over grid edges
     between those vertices; D0 is the deformation the round starts from. Returns D and the mean
     |m_e - c_e| before each round's solve (and once after the last).
     """

@@ -1,6 +1,6 @@
 """Preview sheets of coloured meshes: one render per mesh from a fixed view, tiled into a PNG.
 
-`preview_grid` is the preview function `diffusion.sample.sample(..., preview=...)` takes
+`preview_grid` is the preview function `tetrapipe.diffusion.sample.sample(..., preview=...)` takes
 (the sampler does not import the renderer; its callers in flows/ and bench/ pass this).
 """
 from __future__ import annotations
@@ -13,10 +13,10 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from fitting.camera import look_at
-from fitting.config import RenderConfig
-from fitting.render import Renderer
-from pipeline.store import quantize_colors
+from tetrapipe.fitting.camera import look_at
+from tetrapipe.fitting.config import RenderConfig
+from tetrapipe.fitting.render import Renderer
+from tetrapipe.pipeline.store import quantize_colors
 
 #: direction of the preview camera (elevated three-quarter view), at PREVIEW_RADIUS
 PREVIEW_DIR = (0.55, 0.45, 0.70)

@@ -15,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import torch
 
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline.errors import ShapeError
 
 #: Environment variable that overrides the automatic variant choice.
 VARIANT_ENV = "TETRAPIPE_MI_VARIANT"
@@ -77,7 +77,7 @@ def init_mitsuba(variant: str = "auto", threads: int | None = 1,
 
 def _ensure_variant() -> None:
     """Set a variant if nobody did (Dr.Jit's pool to 1 thread; torch's is left alone:
-    call fitting.render.setup_mitsuba for the full per-process setting)."""
+    call tetrapipe.fitting.render.setup_mitsuba for the full per-process setting)."""
     if mi.variant() is None:
         init_mitsuba(torch_threads=False)
 

@@ -9,13 +9,13 @@ import numpy as np
 import torch
 from PIL import Image
 
-from fitting.camera import fixed_cameras
-from fitting.config import FitConfig
-from fitting.fit import FitResult
-from fitting.render import Renderer, RenderOutput
-from pipeline import atomic, store
-from pipeline.grid import TetGrid, grid_meta
-from pipeline.surface_metrics import METRICS_VERSION
+from tetrapipe.fitting.camera import fixed_cameras
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.fit import FitResult
+from tetrapipe.fitting.render import Renderer, RenderOutput
+from tetrapipe.pipeline import atomic, store
+from tetrapipe.pipeline.grid import TetGrid, grid_meta
+from tetrapipe.pipeline.surface_metrics import METRICS_VERSION
 
 
 def build_meta(shape, grid: TetGrid, config: FitConfig, result: FitResult, **extra) -> dict:
@@ -28,7 +28,7 @@ def build_meta(shape, grid: TetGrid, config: FitConfig, result: FitResult, **ext
         "config_hash": config.hash(),
         "key": store.record_key(hashes, config.hash(), grid.hash),
         "metrics": {**result.metrics, "oracle": result.oracle},
-        "metrics_version": METRICS_VERSION,     # fitting.rescore re-scores older records
+        "metrics_version": METRICS_VERSION,     # tetrapipe.fitting.rescore re-scores older records
         "timings": result.timings,
         "warnings": list(result.warnings),
         "iterations": result.iterations,

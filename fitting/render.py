@@ -4,7 +4,7 @@ Replaces nvdiffrast in a DMTet-style fit whose mesh changes its vertex and face 
 iteration. Per camera and layer (0: first hit, 1: next hit behind it along the same ray) it
 produces colour (interpolated per-vertex features), smooth normal (interpolated
 area-weighted vertex normals, normalised), flat normal (face normal), metric depth (distance
-from the eye), mask and the triangle id; then an edge antialias pass (fitting.antialias)
+from the eye), mask and the triangle id; then an edge antialias pass (tetrapipe.fitting.antialias)
 gives silhouette and occlusion-edge gradients w.r.t. vertex positions.
 
 Backends (same outputs; tested against each other):
@@ -30,10 +30,10 @@ import mitsuba as mi
 import numpy as np
 import torch
 
-from fitting.antialias import antialias, edge_adjacency
-from fitting.camera import Camera, rays
-from fitting.config import BACKENDS, RenderConfig  # noqa: F401  (the component's config lives with the others)
-from fitting.raycast import (
+from tetrapipe.fitting.antialias import antialias, edge_adjacency
+from tetrapipe.fitting.camera import Camera, rays
+from tetrapipe.fitting.config import BACKENDS, RenderConfig  # noqa: F401  (the component's config lives with the others)
+from tetrapipe.fitting.raycast import (
     LAYER2_EPS,
     Hits,
     RayCaster,

@@ -1,17 +1,17 @@
 """Re-score a record's surface metrics with the current metric code, without a refit.
 
-A record's meta.json carries `metrics_version` (pipeline.surface_metrics.METRICS_VERSION at
+A record's meta.json carries `metrics_version` (tetrapipe.pipeline.surface_metrics.METRICS_VERSION at
 the time it was scored; missing = 1). When the metric definitions change, `rescore_record`
 recomputes the surface-metric keys (`SURFACE_METRIC_KEYS`) of the fit (from the record's
-mesh.ply) and of the oracle (fitting.oracle.oracle_mesh on the record's grid) against the GT
+mesh.ply) and of the oracle (tetrapipe.fitting.oracle.oracle_mesh on the record's grid) against the GT
 (re-ingested from meta["source"] as the build does), with the record's config
 (`metric_samples`, `seed`) and grid spacing, exactly as the fit scored them
-(fitting.fit.ShapeFitter.evaluate). Image metrics (silhouette_iou, depth_l1, color_psnr) do
+(tetrapipe.fitting.fit.ShapeFitter.evaluate). Image metrics (silhouette_iou, depth_l1, color_psnr) do
 not depend on the surface-metric version and are kept, as is every other field. sample.npz,
 mesh.ply and preview.png are not touched, so the record key and `sample_sha256` still hold:
-a re-scored record is as done as before (pipeline.manifest.is_done).
+a re-scored record is as done as before (tetrapipe.pipeline.manifest.is_done).
 
-No Prefect here: `tetrapipe rescore` (flows.cli) and the build (flows.shape_job.process_shape)
+No Prefect here: `tetrapipe rescore` (tetrapipe.flows.cli) and the build (tetrapipe.flows.shape_job.process_shape)
 call it.
 """
 from __future__ import annotations
@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from fitting.oracle import oracle_mesh
-from pipeline import atomic, store
-from pipeline.grid import grid_from_doc
-from pipeline.ingest import load_shape
-from pipeline.surface_metrics import METRICS_VERSION, SURFACE_METRIC_KEYS, surface_metrics
+from tetrapipe.fitting.oracle import oracle_mesh
+from tetrapipe.pipeline import atomic, store
+from tetrapipe.pipeline.grid import grid_from_doc
+from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, SURFACE_METRIC_KEYS, surface_metrics
 
 
 class RescoreError(ValueError):
@@ -139,9 +139,9 @@ def rescore_record(folder: str | Path, *, shape=None, grid=None, source: str | P
     """Re-score the record in `folder` and rewrite its meta.json (atomically). Returns the new
     meta.
 
-    shape: the ingested GT (default: pipeline.ingest.load_shape of `source`, else of
+    shape: the ingested GT (default: tetrapipe.pipeline.ingest.load_shape of `source`, else of
     meta["source"], as the build's loader does); grid: the record's grid (default: the
-    cached grid of meta["grid"]["resolution"], pipeline.grid.make_grid); its hash must equal
+    cached grid of meta["grid"]["resolution"], tetrapipe.pipeline.grid.make_grid); its hash must equal
     meta["grid"]["hash"]. Records already at METRICS_VERSION are re-scored only with
     `force`, else returned as they are. Adds "rescored": {"from_version", "to_version",
     "at"}. Raises RescoreError (record problems), ShapeError (the GT no longer ingests).

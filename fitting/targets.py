@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fitting.camera import Camera, rays
-from fitting.render import RenderConfig, Renderer, RenderOutput
-from pipeline import atomic
+from tetrapipe.fitting.camera import Camera, rays
+from tetrapipe.fitting.render import RenderConfig, Renderer, RenderOutput
+from tetrapipe.pipeline import atomic
 
 _FIELDS16 = ("color", "normal", "flat_normal")
 _FIELDS32 = ("depth", "mask")
@@ -74,7 +74,7 @@ def load_or_render_targets(shape, cameras: list[Camera], config: RenderConfig,
                            source_hash: str | None = None) -> TargetViews:
     """Target views for `cameras`, from `workdir/targets_<key>.npz` when present.
 
-    `source_hash` (fitting.fit.shape_source_hash) keys the cache by the shape's source; without
+    `source_hash` (tetrapipe.fitting.fit.shape_source_hash) keys the cache by the shape's source; without
     it the key hashes `shape.file_hashes()`."""
     renderer = renderer or Renderer(config)
     out = None

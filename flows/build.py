@@ -1,15 +1,15 @@
 """The `build-dataset` Prefect flow: a folder of meshes -> a validated dataset of fitted grids.
 
 discover -> one `fit-shape` task per shape (ingest -> target views -> fit -> validate ->
-write, in flows.shape_job.process_shape) -> manifest -> report. The output folder is the
-source of truth (pipeline.manifest): done shapes are skipped without a fit (a done record with
-older metrics is re-scored from its mesh.ply in a worker, fitting.rescore: still "skipped",
+write, in tetrapipe.flows.shape_job.process_shape) -> manifest -> report. The output folder is the
+source of truth (tetrapipe.pipeline.manifest): done shapes are skipped without a fit (a done record with
+older metrics is re-scored from its mesh.ply in a worker, tetrapipe.fitting.rescore: still "skipped",
 counted in the summary's "rescored"), interrupted fits resume from their checkpoint, failures
 are recorded per shape and never stop the batch.
 
 This module holds the flow and its tasks only: the parameters are checked by
-flows.build_config.BuildConfig, the per-shape work is flows.shape_job, the markdown and table
-artifacts are flows.build_summary, the command-line driver (progress bar, SIGTERM, exit
+flows.build_config.BuildConfig, the per-shape work is tetrapipe.flows.shape_job, the markdown and table
+artifacts are tetrapipe.flows.build_summary, the command-line driver (progress bar, SIGTERM, exit
 status) is flows.build_cli. The tasks carry their retries in their decorators; the flow
 orchestrates.
 
@@ -57,8 +57,8 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 from prefect_dask import DaskTaskRunner
 
-from flows.artifacts import safe_artifact
-from flows.build_config import (  # noqa: F401  (re-exported: the names tests and callers use)
+from tetrapipe.flows.artifacts import safe_artifact
+from tetrapipe.flows.build_config import (  # noqa: F401  (re-exported: the names tests and callers use)
     DASK_ALLOW_ENV,
     PRESETS,
     RUNNERS,
@@ -75,17 +75,17 @@ from flows.build_config import (  # noqa: F401  (re-exported: the names tests an
     grid_for,
     make_config,
 )
-from flows.build_summary import METRICS_TABLE_ROWS, metrics_table, summary_markdown
-from flows.report import write_report
-from flows.shape_job import ShapeJob, needs_rescore_at, process_shape, skip_if_done
-from flows.worker_init import WORKER_INITIALIZERS
-from pipeline import atomic
-from pipeline import manifest as mf
-from pipeline.grid import copy_grid_file, grid_meta
-from pipeline.lock import BuildLock, BuildLocked  # noqa: F401  (re-exported)
-from pipeline.shapenet import discover
-from pipeline.surface_metrics import METRICS_VERSION
-from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
+from tetrapipe.flows.build_summary import METRICS_TABLE_ROWS, metrics_table, summary_markdown
+from tetrapipe.flows.report import write_report
+from tetrapipe.flows.shape_job import ShapeJob, needs_rescore_at, process_shape, skip_if_done
+from tetrapipe.flows.worker_init import WORKER_INITIALIZERS
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.grid import copy_grid_file, grid_meta
+from tetrapipe.pipeline.lock import BuildLock, BuildLocked  # noqa: F401  (re-exported)
+from tetrapipe.pipeline.shapenet import discover
+from tetrapipe.pipeline.surface_metrics import METRICS_VERSION
+from tetrapipe.pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 FLOW_NAME = "build-dataset"
 TRANSIENT = (WorkerDied, OSError, TimeoutError, MemoryError)
@@ -103,7 +103,7 @@ EXIT_FAILED = 4
 PARTIAL_STATE = "Partial"
 REPORT_NAME = "report.html"
 #: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
-WORKER_PRELOAD = ("flows.shape_job", "fitting.fit", "fitting.record")
+WORKER_PRELOAD = ("tetrapipe.flows.shape_job", "tetrapipe.fitting.fit", "tetrapipe.fitting.record")
 
 __all__ = ["build_dataset", "BuildArgumentError", "BuildConfig", "BuildLocked",
            "BuildInterrupted", "progress_listener", "FLOW_NAME", "RUNNERS"]
@@ -703,9 +703,9 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; grid: fit on this grid
     file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid, its R
     and vertex order kept (copied to OUT/grid.npz; its hash is part of every record key);
-    boundary: the generated grid's, "cube" or "quartet" (flows.build_config.BuildConfig); verify:
+    boundary: the generated grid's, "cube" or "quartet" (tetrapipe.flows.build_config.BuildConfig); verify:
     re-hash every source file and re-validate every record in full, ignoring the stat cache
-    (OUT/.statcache.json, pipeline.statcache; by default a file whose size, mtime, ctime
+    (OUT/.statcache.json, tetrapipe.pipeline.statcache; by default a file whose size, mtime, ctime
     and inode are unchanged is not read again); follow_symlinks: read through symlinks that
     lead outside SOURCE (default: such shapes fail with reason outside_source); max_failed:
     the largest fraction of failed shapes (of those with a mesh) that still ends Partial;

@@ -1,6 +1,6 @@
 """`tetrapipe build`'s driver: check the parameters (BuildConfig) and the lock before
 Prefect starts, run the build-dataset flow with a progress bar and SIGTERM handling, print
-the summary and return the exit status. flows.cli's `build` verb calls `run_build_cli`."""
+the summary and return the exit status. tetrapipe.flows.cli's `build` verb calls `run_build_cli`."""
 from __future__ import annotations
 
 import json
@@ -23,10 +23,10 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-import flows.build as build_flow
-from flows.build import EXIT_TERMINATED, BuildInterrupted, progress_listener
-from flows.build_config import BuildArgumentError, BuildConfig
-from pipeline.lock import BuildLock, BuildLocked
+import tetrapipe.flows.build as build_flow
+from tetrapipe.flows.build import EXIT_TERMINATED, BuildInterrupted, progress_listener
+from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
+from tetrapipe.pipeline.lock import BuildLock, BuildLocked
 
 
 def split_list(values: list[str] | None) -> list[str] | None:

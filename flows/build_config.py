@@ -3,7 +3,7 @@
 One frozen dataclass whose fields are the `build-dataset` flow's parameters (same names, same
 defaults), shared by the three places that take them: the CLI (`tetrapipe build`, checked
 before Prefect starts), the flow itself (a deployment run passes them by name) and
-`tetrapipe deploy` (a deployment's defaults, flows.deploy.build_defaults). Every refusal is a
+`tetrapipe deploy` (a deployment's defaults, tetrapipe.flows.deploy.build_defaults). Every refusal is a
 `BuildArgumentError` (a ValueError; the CLI exits 2) whose message names the parameter.
 
 Three levels of checks:
@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-from flows.presets import FIT_PRESETS, fit_config
-from pipeline import manifest as mf
-from pipeline.grid import BOUNDARIES, load_grid, make_grid, resolve_grid
-from pipeline.lock import LOCK_NAME, read_lock
+from tetrapipe.flows.presets import FIT_PRESETS, fit_config
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.grid import BOUNDARIES, load_grid, make_grid, resolve_grid
+from tetrapipe.pipeline.lock import LOCK_NAME, read_lock
 
 RUNNERS = ("thread", "process", "dask")
 PRESETS = tuple(FIT_PRESETS)
@@ -208,7 +208,7 @@ def _tuple(values) -> tuple[str, ...] | None:
 # ------------------------------------------------------------------------- the config
 @dataclass(frozen=True)
 class BuildConfig:
-    """The build-dataset flow's parameters (see flows.build.build_dataset for each one),
+    """The build-dataset flow's parameters (see tetrapipe.flows.build.build_dataset for each one),
     value-checked on construction (BuildArgumentError). source / out are None only in a
     deployment's defaults, whose runs pass them."""
 

@@ -1,12 +1,12 @@
 """The build's Prefect views as plain data: the per-shape metrics table artifact and the
-markdown summary artifact (flows.build._finish creates both from these)."""
+markdown summary artifact (tetrapipe.flows.build._finish creates both from these)."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from flows.artifacts import md_code, md_escape  # names and messages as literal text
-from flows.report import synset_table_markdown
-from pipeline import manifest as mf
+from tetrapipe.flows.artifacts import md_code, md_escape  # names and messages as literal text
+from tetrapipe.flows.report import synset_table_markdown
+from tetrapipe.pipeline import manifest as mf
 
 #: rows of the per-shape metrics table artifact: beyond this the artifact (one API request,
 #: one DB row) holds the failed, stale and low-quality shapes first; report.html has them all

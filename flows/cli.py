@@ -98,7 +98,7 @@ def toy(out: Path = typer.Argument(..., help="folder to write the toy ShapeNet-v
     proportions, part counts, thicknesses and colours, plus OUT/split.csv (train/val/test
     70/10/20 %); prints the mesh paths and the CSV path, a summary on stderr. --plain: the
     same members in solid part colours (what `tetrapipe demo` trains on)."""
-    from pipeline.toy import SYNSETS, category_splits, make_category, make_toy_tree
+    from tetrapipe.pipeline.toy import SYNSETS, category_splits, make_category, make_toy_tree
 
     if category is None:
         if count is not None:
@@ -137,7 +137,7 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
     """List the shapes a build would process."""
     import csv
 
-    from pipeline.shapenet import discover as _discover
+    from tetrapipe.pipeline.shapenet import discover as _discover
 
     if not root.is_dir():
         _err(f"error: {root}: not a folder" if root.exists() else f"error: {root}: no such folder")
@@ -168,8 +168,8 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
 def inspect(mesh: Path = typer.Argument(..., help="mesh file (OBJ/GLB/GLTF/PLY/OFF/STL)"),
             as_json: bool = typer.Option(False, "--json")):
     """Load one mesh as the pipeline does and print what was found."""
-    from pipeline.errors import ShapeError
-    from pipeline.ingest import load_shape
+    from tetrapipe.pipeline.errors import ShapeError
+    from tetrapipe.pipeline.ingest import load_shape
 
     try:
         s = load_shape(mesh)
@@ -185,7 +185,7 @@ def inspect(mesh: Path = typer.Argument(..., help="mesh file (OBJ/GLB/GLTF/PLY/O
 def grid(resolution: int = typer.Argument(32, help="grid resolution R (divisible by 4)"),
          cache_dir: Optional[Path] = typer.Option(None, help="grid cache folder")):
     """Generate (or load from the cache) the A15 grid and print its statistics."""
-    from pipeline.grid import make_grid
+    from tetrapipe.pipeline.grid import make_grid
 
     t0 = time.perf_counter()
     try:
@@ -211,13 +211,13 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
         boundary: str = typer.Option("cube", help="generated grid's boundary: cube | quartet"),
         as_json: bool = typer.Option(False, "--json", help="print meta.json on stdout")):
     """Fit one mesh onto the A15 grid (or --grid FILE; two-stage, Mitsuba renderer) and write its record."""
-    from fitting.fit import fit_shape
-    from fitting.record import write_fit_record
-    from flows.presets import fit_config
-    from pipeline.devices import resolve_device
-    from pipeline.errors import ShapeError
-    from pipeline.grid import resolve_grid
-    from pipeline.ingest import load_shape
+    from tetrapipe.fitting.fit import fit_shape
+    from tetrapipe.fitting.record import write_fit_record
+    from tetrapipe.flows.presets import fit_config
+    from tetrapipe.pipeline.devices import resolve_device
+    from tetrapipe.pipeline.errors import ShapeError
+    from tetrapipe.pipeline.grid import resolve_grid
+    from tetrapipe.pipeline.ingest import load_shape
 
     try:
         cfg = fit_config(preset, seed=seed, device=device)
@@ -262,7 +262,7 @@ def demo(out: Path = typer.Argument(Path("demo-out"), help="output folder"),
     """Main job on the bundled toy data: toy tree -> build-dataset -> status and report; a procedural category -> build-dataset (oracle, R=32) -> train the demo model for minutes -> sample meshes."""
     if train:
         _quiet_prefect()
-    from flows.demo import run_demo
+    from tetrapipe.flows.demo import run_demo
 
     code = run_demo(out, preset=preset, workers=workers, train=train, train_minutes=train_minutes,
                     train_steps=train_steps, samples=samples, sample_steps=sample_steps,
@@ -276,7 +276,7 @@ def oracle(source: Path = typer.Argument(..., help="ShapeNet tree or folder of m
            resolution: int = typer.Option(32, help="grid resolution"),
            out: Optional[Path] = typer.Option(None, help="write the oracle meshes (PLY) here")):
     """Direct baseline per shape (GT signed distance at the grid + marching tets): no fitting."""
-    from flows.demo import run_oracle_table
+    from tetrapipe.flows.demo import run_oracle_table
 
     run_oracle_table(source, resolution=resolution, out=out, echo=typer.echo)
 
@@ -315,7 +315,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
     done (Failed); 2 bad arguments or OUT locked by another build; 143 stopped by SIGTERM.
     Model folders without a mesh are skipped (skipped_no_mesh), not failed.
     """
-    from flows.build_cli import run_build_cli
+    from tetrapipe.flows.build_cli import run_build_cli
 
     code = run_build_cli(source=source, out=out, resolution=resolution, preset=preset, synsets=synsets,
                          split_csv=split_csv, split=split, limit=limit, workers=workers, runner=runner,
@@ -333,7 +333,7 @@ def status(out: Path = typer.Argument(..., help="dataset output folder"),
            source: Optional[Path] = typer.Option(None, help="source tree (default: the last build's)"),
            as_json: bool = typer.Option(False, "--json", help="the stable JSON document on stdout")):
     """Counts of done / failed / stale / pending shapes and per-shape details (fits nothing)."""
-    from flows.status import StatusError, build_status, format_status, status_json
+    from tetrapipe.flows.status import StatusError, build_status, format_status, status_json
 
     try:
         doc = build_status(out, source)
@@ -348,7 +348,7 @@ def rescore(out: Path = typer.Argument(..., help="dataset output folder"),
             force: bool = typer.Option(False, "--force", help="re-score every record, current ones too"),
             as_json: bool = typer.Option(False, "--json", help="the outcome as JSON on stdout")):
     """Re-score records whose metrics are older than the metric code's, from their mesh.ply (no refit). Exit 0 all fine, 1 some failed, 2 bad arguments or OUT being built."""
-    from pipeline.lock import BuildLock, BuildLocked
+    from tetrapipe.pipeline.lock import BuildLock, BuildLocked
 
     if not out.is_dir():
         _err(f"error: {out} is not a folder")
@@ -370,16 +370,16 @@ def _rescore_all(out: Path, force: bool) -> dict:
     """Re-score the records under OUT (the caller holds the build lock): {"rescored": [...],
     "current": [...], "failed": [{"shape", "folder", "error"}]}. One bad record never stops
     the others; the manifest's low_quality flags follow the new metrics."""
-    from fitting.rescore import (
+    from tetrapipe.fitting.rescore import (
         RescoreError,
         metrics_version,
         needs_rescore,
         read_meta,
         rescore_record,
     )
-    from pipeline import manifest as mf
-    from pipeline import store
-    from pipeline.grid import grid_from_doc
+    from tetrapipe.pipeline import manifest as mf
+    from tetrapipe.pipeline import store
+    from tetrapipe.pipeline.grid import grid_from_doc
 
     info = mf.read_build_info(out) or {}
     gate = mf.QualityGate.from_dict(info.get("quality"))
@@ -437,8 +437,8 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
                 shard_size: int = typer.Option(256, "--shard-size", min=1,
                                                help="records per shard file")):
     """Sharded memory-mappable arrays OUT/consolidated/<split>/<synset>/shard_*.npy (n,N,7) + splits.json; unchanged shards are kept."""
-    from pipeline.dataset import CONSOLIDATED_DIR
-    from pipeline.dataset import consolidate as _consolidate
+    from tetrapipe.pipeline.dataset import CONSOLIDATED_DIR
+    from tetrapipe.pipeline.dataset import consolidate as _consolidate
 
     try:
         doc = _consolidate(out, include_low_quality=include_low_quality, dtype=dtype,
@@ -461,7 +461,7 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
            td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match)"),
            include_low_quality: bool = typer.Option(False, "--include-low-quality")):
     """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's)."""
-    from pipeline.dataset import export_td
+    from tetrapipe.pipeline.dataset import export_td
 
     if fmt != "td":
         _err(f"error: unknown format {fmt!r} (td)")
@@ -485,7 +485,7 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
             meshes: Optional[Path] = typer.Option(None, "--meshes", help="source mesh tree (e.g. ShapeNet) to score each record against"),
             as_json: bool = typer.Option(False, "--json", help="print the import summary as JSON on stdout")):
     """Read a TD-fitted dataset into tetrapipe records (status / consolidate / train / sample / export work on OUT). Exit 0 all imported, 3 some failed, 2 bad arguments."""
-    from pipeline.td import TDError, import_td
+    from tetrapipe.pipeline.td import TDError, import_td
 
     if fmt != "td":
         _err(f"error: unknown format {fmt!r} (td)")
@@ -525,9 +525,9 @@ def serve(source: Path = typer.Argument(..., help="source tree"),
           runner: str = typer.Option("process"),
           dask_address: Optional[str] = typer.Option(None, "--dask-address")):
     """Serve build-dataset as a Prefect deployment (optional cron): each run picks up new shapes only."""
-    from flows.build import build_dataset
-    from flows.build_cli import split_list
-    from flows.build_config import BuildArgumentError, BuildConfig
+    from tetrapipe.flows.build import build_dataset
+    from tetrapipe.flows.build_cli import split_list
+    from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
 
     params = dict(source=str(source.resolve()), out=str(out.resolve()), resolution=resolution,
                   preset=preset, synsets=split_list(synsets),
@@ -584,8 +584,8 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
     """Register build-dataset, train, sample, evaluate as deployments on PREFECT_API_URL's server."""
     import httpx
 
-    from flows.build_cli import split_list
-    from flows.deploy import DeployError, register_deployments
+    from tetrapipe.flows.build_cli import split_list
+    from tetrapipe.flows.deploy import DeployError, register_deployments
 
     build = dict(source=source, out=out, preset=preset, resolution=resolution,
                  synsets=split_list(synsets), split_csv=split_csv, split=split, limit=limit,
@@ -632,7 +632,7 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
                   as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
     _quiet_prefect()
-    from flows.train import train as train_flow
+    from tetrapipe.flows.train import train as train_flow
 
     try:
         s = train_flow(dataset=str(dataset), run=str(run), preset=preset, steps=steps, batch=batch,
@@ -663,7 +663,7 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    as_json: bool = typer.Option(False, "--json", help="print samples.json on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
     _quiet_prefect()
-    from flows.sample import sample as sample_flow
+    from tetrapipe.flows.sample import sample as sample_flow
 
     try:
         doc = sample_flow(run=str(run), out=str(out), count=count, steps=steps, seed=seed,
@@ -688,9 +688,9 @@ def evaluate_command(samples: Path = typer.Argument(..., help="folder of sampled
                      as_json: bool = typer.Option(False, "--json", help="the metrics as JSON on stdout")):
     """1-NNA, MMD and COV with CD and EMD of samples against references: the Prefect flow evaluate."""
     _quiet_prefect()
-    from flows.evaluate import evaluate as evaluate_flow
-    from flows.evaluate import format_metrics
-    from pipeline.errors import ShapeError
+    from tetrapipe.flows.evaluate import evaluate as evaluate_flow
+    from tetrapipe.flows.evaluate import format_metrics
+    from tetrapipe.pipeline.errors import ShapeError
 
     try:
         doc = evaluate_flow(samples=str(samples), reference=str(reference), n_points=points,

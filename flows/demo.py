@@ -1,6 +1,6 @@
 """The README's main job (`make demo` / `tetrapipe demo`): write the toy tree, build its
 dataset with the build-dataset flow (Mitsuba fits, malformed entries failing with their
-reasons), print the status; then write a procedural category (`pipeline.toy.make_category`,
+reasons), print the status; then write a procedural category (`tetrapipe.pipeline.toy.make_category`,
 64 cars in solid colours by default), build it with the `oracle` preset at R=32, train the
 demo model on its train split (the train flow, preset "demo", up to 4.5 minutes on 2 threads) and
 sample a few meshes from it (the sample flow); and
@@ -15,27 +15,27 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from fitting.oracle import oracle_mesh, oracle_sdf
-from flows.build import EXIT_FAILED
-from flows.build_cli import run_build_cli
-from flows.sample import sample as sample_flow
-from flows.status import build_status, format_status
-from flows.train import train as train_flow
-from pipeline import atomic
-from pipeline.errors import ShapeError
-from pipeline.grid import make_grid
-from pipeline.ingest import load_record
-from pipeline.shapenet import discover
-from pipeline.store import ply_bytes
-from pipeline.surface_metrics import surface_metrics
-from pipeline.toy import CATEGORIES, make_category, make_toy_tree
+from tetrapipe.fitting.oracle import oracle_mesh, oracle_sdf
+from tetrapipe.flows.build import EXIT_FAILED
+from tetrapipe.flows.build_cli import run_build_cli
+from tetrapipe.flows.sample import sample as sample_flow
+from tetrapipe.flows.status import build_status, format_status
+from tetrapipe.flows.train import train as train_flow
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.ingest import load_record
+from tetrapipe.pipeline.shapenet import discover
+from tetrapipe.pipeline.store import ply_bytes
+from tetrapipe.pipeline.surface_metrics import surface_metrics
+from tetrapipe.pipeline.toy import CATEGORIES, make_category, make_toy_tree
 
 #: the category the demo's model trains on, its size and grid resolution. Cars, in solid
 #: part colours: at R=32 a chair's legs, seat and slats are one or two cells thick, and a
 #: few minutes of training leave them in pieces; a car's body and cabin are 5-15 cells
 #: across (BENCHMARKS.md, "make demo")
 DEMO_CATEGORY, DEMO_CATEGORY_COUNT, DEMO_CATEGORY_RESOLUTION = "car", 64, 32
-#: the demo's training preset (flows.presets.TRAIN_PRESETS: x-prediction on standardised
+#: the demo's training preset (tetrapipe.flows.presets.TRAIN_PRESETS: x-prediction on standardised
 #: channels, the small network) and its torch threads (the demo has the machine to itself
 #: by then)
 DEMO_TRAIN_PRESET, DEMO_TRAIN_THREADS = "demo", 2

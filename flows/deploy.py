@@ -1,13 +1,13 @@
 """Deployments of the tetrapipe flows on a Prefect server, run by a process work pool.
 
-`tetrapipe deploy --pool NAME` (flows.cli) calls `register_deployments`: against the server
+`tetrapipe deploy --pool NAME` (tetrapipe.flows.cli) calls `register_deployments`: against the server
 in PREFECT_API_URL it creates the process work pool NAME if it is missing, registers one
 deployment per flow (build-dataset, train, sample, evaluate; `<flow>/<name>`, name
 "tetrapipe" by default) and an automation that marks lost runs Crashed. A worker started
 with `prefect worker start --pool NAME` from the project's environment runs them.
 
 Why code and not prefect.yaml: the deployments use module-path entrypoints
-(`flows.build.build_dataset`) with no storage and no pull steps, so the flow code is the
+(`tetrapipe.flows.build.build_dataset`) with no storage and no pull steps, so the flow code is the
 package installed in the worker's environment (the checkout's editable install, or the
 Docker image), wherever the worker runs; a prefect.yaml names files relative to a project
 folder and gets a `set_working_directory` pull step pinned to the deploying machine's path.
@@ -44,7 +44,12 @@ from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
 from prefect.settings import PREFECT_API_URL
 from prefect.workers.process import ProcessWorker
 
-from flows.build_config import BUILD_PARAMETERS, DASK_ALLOW_ENV, BuildArgumentError, BuildConfig
+from tetrapipe.flows.build_config import (
+    BUILD_PARAMETERS,
+    DASK_ALLOW_ENV,
+    BuildArgumentError,
+    BuildConfig,
+)
 
 log = logging.getLogger("tetrapipe.deploy")
 
@@ -77,10 +82,10 @@ class FlowSpec:
 
 
 FLOWS: tuple[FlowSpec, ...] = (
-    FlowSpec("build-dataset", "flows.build", "build_dataset"),
-    FlowSpec("train", "flows.train", "train"),
-    FlowSpec("sample", "flows.sample", "sample"),
-    FlowSpec("evaluate", "flows.evaluate", "evaluate"),
+    FlowSpec("build-dataset", "tetrapipe.flows.build", "build_dataset"),
+    FlowSpec("train", "tetrapipe.flows.train", "train"),
+    FlowSpec("sample", "tetrapipe.flows.sample", "sample"),
+    FlowSpec("evaluate", "tetrapipe.flows.evaluate", "evaluate"),
 )
 
 
@@ -109,7 +114,7 @@ class DeployResult:
 # ----------------------------------------------------------------------------- parameters
 def build_defaults(cron: str | None = None, dask_allow: str | None = None, **params: Any) -> dict:
     """Validated build-dataset parameter defaults (None values dropped), checked by the
-    build's own BuildConfig (flows.build_config).
+    build's own BuildConfig (tetrapipe.flows.build_config).
 
     Paths are made absolute (a worker runs the flow in a temporary folder, so a relative
     path would mean nothing there) but need not exist here: the workers must see them, the

@@ -4,7 +4,7 @@ SAMPLES is a folder of meshes (what `tetrapipe sample` writes: one mesh per stem
 preferred over GLB, SUFFIX_PREFERENCE); REFERENCE is a built dataset folder (its done
 records' mesh.ply, the fitted meshes, in the same normalised frame as the samples) or a
 folder of meshes. Each mesh becomes a 2048-point area-weighted cloud
-(pipeline.metrics.sample_point_cloud, seeded per mesh), and pipeline.metrics.evaluate_sets
+(tetrapipe.pipeline.metrics.sample_point_cloud, seeded per mesh), and tetrapipe.pipeline.metrics.evaluate_sets
 computes the scores; its "emd" entry states whether EMD was exact (linear assignment on
 every pair) or on point subsets. Clouds stay in the dataset's frame (no per-cloud
 rescaling). Meshes without faces (a sample whose SDF never changes sign) cannot be sampled:
@@ -19,18 +19,18 @@ from pathlib import Path
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.dataset import select_records
-from pipeline.errors import ShapeError
-from pipeline.formats import MESH_SUFFIXES
-from pipeline.meshio import read_mesh
-from pipeline.metrics import EMD_MAX_PAIRS, evaluate_sets, sample_point_cloud
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.dataset import select_records
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.formats import MESH_SUFFIXES
+from tetrapipe.pipeline.meshio import read_mesh
+from tetrapipe.pipeline.metrics import EMD_MAX_PAIRS, evaluate_sets, sample_point_cloud
 
 FLOW_NAME = "evaluate"
 #: which file of a stem is read when one stem has several (all of MESH_SUFFIXES): the PLY
 #: first, since `tetrapipe sample` writes STEM.ply and STEM.glb of the same mesh and the PLY
-#: is the plain copy (one mesh, no scene graph); other ties follow pipeline.formats' order
+#: is the plain copy (one mesh, no scene graph); other ties follow tetrapipe.pipeline.formats' order
 SUFFIX_PREFERENCE = (".ply",) + tuple(s for s in MESH_SUFFIXES if s != ".ply")
 
 
@@ -86,9 +86,9 @@ def evaluate_folders(samples: str | Path, reference: str | Path, n_points: int =
                      emd_max_pairs: int | None = None, seed: int = 0) -> dict:
     """Metrics of the SAMPLES meshes against the REFERENCE meshes (module docstring).
 
-    Returns pipeline.metrics.evaluate_sets' dict plus "samples_dir", "reference_dir",
+    Returns tetrapipe.pipeline.metrics.evaluate_sets' dict plus "samples_dir", "reference_dir",
     "sample_files", "reference_files", "skipped_samples", "skipped_references".
-    emd_max_pairs: None = pipeline.metrics' default budget.
+    emd_max_pairs: None = tetrapipe.pipeline.metrics' default budget.
     """
     s_clouds, s_used, s_skip = point_clouds(mesh_files(samples), n_points, seed)
     # references draw from another seed range: a mesh in both sets gives two independent clouds

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 from typing import Callable
 
-from diffusion.config import ModelConfig, TrainConfig
-from fitting.config import FitConfig
+from tetrapipe.diffusion.config import ModelConfig, TrainConfig
+from tetrapipe.fitting.config import FitConfig
 
 FIT_PRESETS: dict[str, Callable[..., FitConfig]] = {
     "toy": FitConfig.toy,          # R=32, 128^2 views: about a minute per shape on one core

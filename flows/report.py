@@ -29,10 +29,10 @@ from urllib.parse import quote
 import jinja2
 from markupsafe import Markup
 
-from flows.artifacts import md_escape
-from pipeline import atomic
-from pipeline import manifest as mf
-from pipeline.store import PREVIEW_NAME
+from tetrapipe.flows.artifacts import md_escape
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.store import PREVIEW_NAME
 
 #: metric columns of the table: (key in meta metrics, header, format, higher is better)
 COLUMNS = (("fscore_h", "F@h", "{:.3f}", True), ("fscore_half_h", "F@h/2", "{:.3f}", True),
@@ -454,7 +454,7 @@ def _note(st) -> str:
 
 
 def render_report(out: str | Path, status: dict, info: dict | None = None) -> str:
-    """The report's HTML. status: pipeline.manifest.summarize() output; info: build.json."""
+    """The report's HTML. status: tetrapipe.pipeline.manifest.summarize() output; info: build.json."""
     out = Path(out)
     info = info or {}
     summary = info.get("summary") or {}

@@ -1,4 +1,4 @@
-"""The `sample` Prefect flow: diffusion.sample.sample with progress and summary artifacts.
+"""The `sample` Prefect flow: tetrapipe.diffusion.sample.sample with progress and summary artifacts.
 
 `tetrapipe sample RUN OUT [--count K] [--steps 32] [--seed S] [--eta 1]
 [--interpolate SEED_A SEED_B --frames F]` runs it: coloured meshes (PLY and GLB), the raw
@@ -13,9 +13,9 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from diffusion.sample import sample as _sample
-from fitting.preview import preview_grid
-from flows.artifacts import safe_artifact
+from tetrapipe.diffusion.sample import sample as _sample
+from tetrapipe.fitting.preview import preview_grid
+from tetrapipe.flows.artifacts import safe_artifact
 
 FLOW_NAME = "sample"
 
@@ -38,7 +38,7 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
            interpolate: list[int] | None = None, frames: int = 8, device: str = "cpu",
            eta: float = 1.0) -> dict:
     """Sample `count` meshes (or `frames` slerp frames between the two `interpolate` seeds)
-    from the EMA weights of `run` into `out`, with preview.png (fitting.preview.preview_grid);
+    from the EMA weights of `run` into `out`, with preview.png (tetrapipe.fitting.preview.preview_grid);
     eta: the sampler's noise (1 ancestral, 0 deterministic DDIM); returns the samples.json
     document."""
     log = get_run_logger()

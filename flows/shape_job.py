@@ -1,6 +1,6 @@
 """The per-shape unit of work of a dataset build, as plain functions (no Prefect here).
 
-`process_shape(job)` runs in a worker process (pipeline.workers), a Dask worker or, for
+`process_shape(job)` runs in a worker process (tetrapipe.pipeline.workers), a Dask worker or, for
 debugging, a thread: ingest -> target views -> fit (resuming from the shape's checkpoint) ->
 validate -> write the record. It returns a small JSON-able outcome (paths, checksums and
 timings only). Deterministic failures (ShapeError: bad input, diverged fits; and any other
@@ -9,7 +9,7 @@ failure.json and returned as failed outcomes; transient ones (OSError, a dying p
 propagate so the caller can retry them.
 
 A done record whose metrics are older than the metric code's (meta.json `metrics_version`,
-fitting.rescore) is re-scored from its mesh.ply instead of being refitted: the outcome is
+tetrapipe.fitting.rescore) is re-scored from its mesh.ply instead of being refitted: the outcome is
 "skipped" (the record was done and stays done, nothing is fitted) with `rescored: true`; a
 re-score that fails leaves the record as it was, "skipped" with `rescore_error` set.
 
@@ -17,10 +17,10 @@ A job is a `ShapeJob`, a frozen dataclass: it crosses process boundaries by pick
 worker pool's spawned processes, Prefect's Dask runner), never as JSON, so it has no
 to_dict / from_dict.
 
-The fitting code (fitting.fit, fitting.record, fitting.rescore, pipeline.ingest) is imported
-in the functions that use it: flows.build imports this module in the flow process, which
+The fitting code (tetrapipe.fitting.fit, tetrapipe.fitting.record, tetrapipe.fitting.rescore, tetrapipe.pipeline.ingest) is imported
+in the functions that use it: tetrapipe.flows.build imports this module in the flow process, which
 with the process runner never fits, and those imports cost ~4 s there (torch, Mitsuba,
-trimesh; measured). Worker processes preload them (flows.build.WORKER_PRELOAD).
+trimesh; measured). Worker processes preload them (tetrapipe.flows.build.WORKER_PRELOAD).
 """
 from __future__ import annotations
 
@@ -32,11 +32,11 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.build_config import grid_for, make_config
-from pipeline import manifest as mf
-from pipeline.errors import ShapeError
-from pipeline.shapenet import ShapeRecord
-from pipeline.workers import worker_info
+from tetrapipe.flows.build_config import grid_for, make_config
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.shapenet import ShapeRecord
+from tetrapipe.pipeline.workers import worker_info
 
 FIT_LOG = "fit.log"
 
@@ -115,7 +115,7 @@ def needs_rescore_at(folder: str | Path) -> bool:
 
 
 def _needs_rescore(meta: dict) -> bool:
-    from fitting.rescore import needs_rescore  # torch: see the module docstring
+    from tetrapipe.fitting.rescore import needs_rescore  # torch: see the module docstring
 
     return needs_rescore(meta)
 
@@ -130,7 +130,10 @@ def _read_meta(folder: Path) -> dict | None:
 
 def _rescore(job: ShapeJob, folder: Path, key: str, meta: dict) -> dict:
     """Re-score a done record (no refit); the record stays done either way."""
-    from fitting.rescore import metrics_version, rescore_record  # see the module docstring
+    from tetrapipe.fitting.rescore import (  # see the module docstring
+        metrics_version,
+        rescore_record,
+    )
 
     t0 = time.perf_counter()
     old = metrics_version(meta)
@@ -149,7 +152,7 @@ def _rescore(job: ShapeJob, folder: Path, key: str, meta: dict) -> dict:
 
 
 def _load(job: ShapeJob):
-    from pipeline.ingest import load_record  # trimesh: see the module docstring
+    from tetrapipe.pipeline.ingest import load_record  # trimesh: see the module docstring
 
     return load_record(ShapeRecord.from_dict(job.record))
 
@@ -181,8 +184,8 @@ def process_shape(job: ShapeJob) -> dict:
 
     work.mkdir(parents=True, exist_ok=True)
     try:
-        from fitting.fit import fit_shape  # see the module docstring
-        from fitting.record import write_fit_record
+        from tetrapipe.fitting.fit import fit_shape  # see the module docstring
+        from tetrapipe.fitting.record import write_fit_record
 
         shape = _load(job)
         with open(work / FIT_LOG, "a") as log:

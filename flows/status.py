@@ -12,10 +12,10 @@ from pathlib import Path
 
 import orjson
 
-from flows.build_config import grid_for, make_config
-from pipeline import manifest as mf
-from pipeline.grid import grid_from_doc
-from pipeline.shapenet import discover
+from tetrapipe.flows.build_config import grid_for, make_config
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.grid import grid_from_doc
+from tetrapipe.pipeline.shapenet import discover
 
 # numpy scalars too, as json.dumps took float64 (orjson refuses them without the option)
 _SORTED = orjson.OPT_SORT_KEYS | orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
@@ -27,9 +27,9 @@ class StatusError(ValueError):
 
 def build_status(out: str | Path, source: str | Path | None = None) -> dict:
     """The status document {"done", "failed", "stale", "pending", "low_quality", "shapes": [...]}
-    (pipeline.manifest.summarize) plus "out", "source", "config_hash", "grid_hash".
+    (tetrapipe.pipeline.manifest.summarize) plus "out", "source", "config_hash", "grid_hash".
 
-    Source files and records are checked through OUT's stat cache (pipeline.statcache): only
+    Source files and records are checked through OUT's stat cache (tetrapipe.pipeline.statcache): only
     files whose stat changed are read."""
     with mf.stat_cache(out):
         return _build_status(Path(out), source)

@@ -1,4 +1,4 @@
-"""The `train` Prefect flow: diffusion.train.train with progress and loss artifacts
+"""The `train` Prefect flow: tetrapipe.diffusion.train.train with progress and loss artifacts
 (the `TrainArtifacts` callback of the Trainer).
 
 `tetrapipe train DATASET RUN [--preset toy] [--steps N] [--batch B]` runs it. DATASET is a
@@ -23,7 +23,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from diffusion.train import (
+from tetrapipe.diffusion.train import (
     LOSS_CSV_NAME,
     Trainer,
     TrainerCallback,
@@ -32,9 +32,9 @@ from diffusion.train import (
     moving_average,
     read_loss_log,
 )
-from diffusion.train import train as _train
-from flows.artifacts import safe_artifact
-from flows.presets import TRAIN_PRESETS, train_configs
+from tetrapipe.diffusion.train import train as _train
+from tetrapipe.flows.artifacts import safe_artifact
+from tetrapipe.flows.presets import TRAIN_PRESETS, train_configs
 
 FLOW_NAME = "train"
 PRESETS = tuple(TRAIN_PRESETS)

@@ -44,7 +44,7 @@ that marching tets reads, is unchanged. `blocks()` and
 without holding it.
 
 `export_td(out, dest)` writes the layout TetraDiffusion's loader reads (see its docstring
-and `pipeline.td`).
+and `tetrapipe.pipeline.td`).
 """
 from __future__ import annotations
 
@@ -60,9 +60,9 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from pipeline import atomic, store, td
-from pipeline import manifest as mf
-from pipeline.grid import GRID_FILE_NAME, copy_grid_file, grid_from_doc, make_grid
+from tetrapipe.pipeline import atomic, store, td
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.grid import GRID_FILE_NAME, copy_grid_file, grid_from_doc, make_grid
 
 CHANNELS = ("sdf", "deform_x", "deform_y", "deform_z", "r", "g", "b")
 CONSOLIDATED_DIR = "consolidated"
@@ -564,7 +564,7 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
     DEST/<synset>/<model_id>/mesh_data/sample.pth per done record: ``[sdf, deform, color]``
     float32 tensors in the grid file's vertex order, deform in TD's units (ours / 2), colour
     linear RGB; DEST/all.csv (split from the build's split CSV, else train);
-    DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `pipeline.td`).
+    DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `tetrapipe.pipeline.td`).
 
     The dataset's grid must be a grid file (``build --grid FILE``), or with `td_grid` the
     generated ``make_grid(R, "quartet")``, which is mapped onto that file's order by exact

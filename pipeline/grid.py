@@ -55,8 +55,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import save_npz, write_bytes
-from pipeline.paths import cache_dir as _cache_root
+from tetrapipe.pipeline.atomic import save_npz, write_bytes
+from tetrapipe.pipeline.paths import cache_dir as _cache_root
 
 log = logging.getLogger(__name__)
 
@@ -363,7 +363,7 @@ def build_grid(resolution: int, boundary: str = "cube") -> TetGrid:
 # --------------------------------------------------------------------------- cache
 def cache_path(resolution: int, cache_dir: str | Path | None = None, boundary: str = "cube") -> Path:
     """Cache file of a grid: ``<cache>/grids/a15_r064_v1.npz`` (``a15quartet_...`` for
-    the Quartet boundary); the default folder is `pipeline.paths.cache_dir() / "grids"`."""
+    the Quartet boundary); the default folder is `tetrapipe.pipeline.paths.cache_dir() / "grids"`."""
     folder = Path(cache_dir) if cache_dir is not None else _cache_root() / "grids"
     stem = "a15" if boundary == "cube" else "a15quartet"
     return folder / f"{stem}_r{int(resolution):03d}_v{GENERATOR_VERSION}.npz"
@@ -426,7 +426,7 @@ def make_grid(resolution: int, cache_dir: str | Path | None = None, use_cache: b
               boundary: str = "cube") -> TetGrid:
     """The A15 grid at resolution R (a positive multiple of 4), from the on-disk cache.
 
-    `cache_dir`: folder of the cache files (default `pipeline.paths.cache_dir() / "grids"`).
+    `cache_dir`: folder of the cache files (default `tetrapipe.pipeline.paths.cache_dir() / "grids"`).
     With `use_cache` a valid cached file is read, a missing / corrupt / stale one is
     (re)generated and written atomically; without it the grid is generated and nothing is
     read or written. `boundary`: "cube" (default, covers [-1,1]^3) or "quartet".

@@ -45,12 +45,19 @@ import numpy as np
 import trimesh
 from trimesh.visual.material import PBRMaterial, SimpleMaterial
 
-from pipeline.errors import ShapeError
-from pipeline.formats import MESH_SUFFIXES
-from pipeline.obj import ObjSyntaxError, decode_text, parse_mtl, parse_obj, parse_off, quote_ref
-from pipeline.shapenet import ShapeRecord, mesh_refusal
-from pipeline.store import NotRegularFile, file_kind, hash_source_file, read_regular
-from pipeline.texture import (
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.formats import MESH_SUFFIXES
+from tetrapipe.pipeline.obj import (
+    ObjSyntaxError,
+    decode_text,
+    parse_mtl,
+    parse_obj,
+    parse_off,
+    quote_ref,
+)
+from tetrapipe.pipeline.shapenet import ShapeRecord, mesh_refusal
+from tetrapipe.pipeline.store import NotRegularFile, file_kind, hash_source_file, read_regular
+from tetrapipe.pipeline.texture import (
     MAX_DECODE_PIXELS,
     SurfaceIndex,
     barycentric,

@@ -1,7 +1,7 @@
 """The state of a dataset output folder: per-shape status, failure records, the manifest.
 
 Layout under OUT (the folder is the source of truth; Prefect's database is not):
-- `<synset>/<model_id>/`: the record (pipeline.store: sample.npz, meta.json, mesh.ply,
+- `<synset>/<model_id>/`: the record (tetrapipe.pipeline.store: sample.npz, meta.json, mesh.ply,
   preview.png) and/or `failure.json` for a shape whose last attempt failed.
 - `.work/<synset>/<model_id>/`: fit checkpoints and target views while a shape is in flight
   (removed once its record is written; kept after a failure, for debugging).
@@ -13,7 +13,7 @@ Layout under OUT (the folder is the source of truth; Prefect's database is not):
   consistent with them. Readers take the last line per shape.
 
 A shape is
-- `done`: its record validates (pipeline.store.validate_record) and its key equals the key
+- `done`: its record validates (tetrapipe.pipeline.store.validate_record) and its key equals the key
   the current sources, config and grid give;
 - `failed`: no such record, and `failure.json` was written for the same inputs (same source
   bytes, config and grid);
@@ -37,9 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from pipeline import atomic, store
-from pipeline.lock import flock_open
-from pipeline.statcache import CACHE_NAME, StatCache
+from tetrapipe.pipeline import atomic, store
+from tetrapipe.pipeline.lock import flock_open
+from tetrapipe.pipeline.statcache import CACHE_NAME, StatCache
 
 STATUSES = ("done", "failed", "stale", "pending")
 #: the failure reason of a model folder without its mesh (some ShapeNet folders, e.g. in
@@ -82,7 +82,7 @@ def active_stat_cache() -> StatCache | None:
 
 @contextlib.contextmanager
 def stat_cache(out: str | Path, verify: bool = False) -> Iterator[StatCache]:
-    """Use OUT/.statcache.json (pipeline.statcache) for every source hash and record check in
+    """Use OUT/.statcache.json (tetrapipe.pipeline.statcache) for every source hash and record check in
     this process while the block runs; saved at the end. verify: ignore it (re-hash and
     re-validate everything) and write it anew."""
     global _ACTIVE_CACHE
@@ -300,7 +300,7 @@ class ShapeState:
     synset: str
     model_id: str
     status: str                         # one of STATUSES
-    reason: str | None = None           # failure reason (pipeline.errors.REASONS, ...) / "stale"
+    reason: str | None = None           # failure reason (tetrapipe.pipeline.errors.REASONS, ...) / "stale"
     message: str | None = None
     warnings: list[str] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)

@@ -17,7 +17,7 @@ a zero end puts the output vertex exactly on that grid vertex. The SDF gradient 
 ``1 / |s_b - s_a|``, the true derivative: large where both ends are near zero.
 
 Orientation: tets must be positively oriented (det[v1-v0, v2-v0, v3-v0] > 0, as
-`pipeline.grid.make_grid` builds them); faces are then wound counter-clockwise seen from
+`tetrapipe.pipeline.grid.make_grid` builds them); faces are then wound counter-clockwise seen from
 outside (normals point from negative to positive SDF).
 
 Cost: the per-grid index structures (edge table, tet -> edge map, case tables) are built once
@@ -163,7 +163,7 @@ class MarchingTets:
 
     @classmethod
     def from_grid(cls, grid, device: torch.device | str | None = None) -> "MarchingTets":
-        """From a `pipeline.grid.TetGrid` (uses its edges / tet_edges, no rebuild)."""
+        """From a `tetrapipe.pipeline.grid.TetGrid` (uses its edges / tet_edges, no rebuild)."""
         return cls(grid.tets, grid.edges, grid.tet_edges, device=device)
 
     @staticmethod

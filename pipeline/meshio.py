@@ -1,7 +1,7 @@
 """Mesh files as stored: coloured PLY + GLB out, vertices and faces back in.
 
 No normalisation either way: sampled meshes and fitted records share the dataset's frame,
-so what is written is what is read. Colours are quantised by `pipeline.store.quantize_colors`
+so what is written is what is read. Colours are quantised by `tetrapipe.pipeline.store.quantize_colors`
 (the one rule for PLY, GLB and previews).
 """
 from __future__ import annotations
@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from pipeline import atomic
-from pipeline.errors import ShapeError
-from pipeline.store import ply_bytes, quantize_colors
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.store import ply_bytes, quantize_colors
 
 
 def glb_bytes(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> bytes:

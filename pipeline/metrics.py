@@ -5,7 +5,7 @@ Conventions (all distances Euclidean, in the dataset's normalised [-1, 1]^3 fram
 - Clouds: `sample_point_cloud` draws n points area-weighted from a mesh (seeded; default
   n = 2048, as PointFlow and TetraDiffusion evaluate).
 - CD (PointFlow's): mean over a of the squared distance to its nearest point in b, plus the
-  same from b to a (the sum, not halved; pipeline.surface_metrics' chamfer_l2 is half this).
+  same from b to a (the sum, not halved; tetrapipe.pipeline.surface_metrics' chamfer_l2 is half this).
 - EMD: exact, for equal-size clouds: the optimal one-to-one matching minimising the summed
   Euclidean distance (scipy.optimize.linear_sum_assignment), reported as the mean matched
   distance (not squared). PointFlow's code uses an approximate matching (CUDA approxmatch),
@@ -32,10 +32,10 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline.errors import ShapeError
 
 # the same face validation surface_metrics applies (one rule for both)
-from pipeline.surface_metrics import clean_faces, sample_surface
+from tetrapipe.pipeline.surface_metrics import clean_faces, sample_surface
 
 NORMALIZE_MODES = (None, "unit_sphere", "bbox")
 #: Default EMD budget: pairs computed exactly at full size (0.2-0.9 s each at 2048 points).

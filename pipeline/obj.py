@@ -15,7 +15,7 @@ Why hand-written rather than trimesh's OBJ loader (trimesh.exchange.obj.load_obj
 - materials: it reads the first `mtllib` record only (`text.find("mtllib")`) and takes that
   whole line as one file name; ShapeNet models reference several MTL files (several records,
   or several names on one line), and materials defined in the others would be lost.
-  `ObjData.mtllibs` keeps every argument, and pipeline.ingest resolves each one.
+  `ObjData.mtllibs` keeps every argument, and tetrapipe.pipeline.ingest resolves each one.
 - warnings as data: it reports a missing MTL, an undefined material, out-of-range UV indices
   or faces with fewer than 3 corners only through `log.debug`, so nothing reaches the caller;
   here they are `ObjData` counts and `warnings`, which ingest writes into the shape's (and

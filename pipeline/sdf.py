@@ -32,7 +32,7 @@ from pathlib import Path
 import igl as _igl
 import numpy as np
 
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline.errors import ShapeError
 
 METHODS = ("exact", "fast", "numpy")
 

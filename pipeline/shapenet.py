@@ -7,7 +7,7 @@ Layouts recognised while walking the tree (os.scandir, one visit per folder):
   relative to the root ("" at the top), its model id the file stem made filesystem-safe and
   unique within the synset.
 Every sub-folder of an 8-digit synset folder is a model folder, so one without its mesh still
-yields a record (path None) that fails later with reason `missing_mesh` (see `pipeline.ingest.load_record`).
+yields a record (path None) that fails later with reason `missing_mesh` (see `tetrapipe.pipeline.ingest.load_record`).
 
 Symlinks: real paths are resolved, and an entry (file or folder) whose real path lies outside
 the root yields a record that fails with reason `outside_source`; nothing behind it is listed,
@@ -28,8 +28,8 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.formats import is_mesh_name as _is_mesh
-from pipeline.store import NotRegularFile, file_kind, read_regular
+from tetrapipe.pipeline.formats import is_mesh_name as _is_mesh
+from tetrapipe.pipeline.store import NotRegularFile, file_kind, read_regular
 
 log = logging.getLogger(__name__)
 

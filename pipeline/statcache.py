@@ -35,8 +35,8 @@ from pathlib import Path
 
 import orjson
 
-from pipeline import atomic
-from pipeline.store import hash_source_file
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.store import hash_source_file
 
 CACHE_NAME = ".statcache.json"
 VERSION = 1

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import atomic
+from tetrapipe.pipeline import atomic
 
 FORMAT_VERSION = 1
 SAMPLE_NAME, META_NAME, MESH_NAME, PREVIEW_NAME = "sample.npz", "meta.json", "mesh.ply", "preview.png"
@@ -114,7 +114,7 @@ def quantize_colors(colors) -> np.ndarray:
 
 def ply_bytes(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> bytes:
     """Binary PLY with optional uint8 vertex colours. vertices (M,3), faces (F,3), colors (M,3)."""
-    # deferred, not optional: status imports this module (through pipeline.manifest) and
+    # deferred, not optional: status imports this module (through tetrapipe.pipeline.manifest) and
     # stays trimesh-free, about 1 s less at start-up; only record writers pay for it
     import trimesh
 

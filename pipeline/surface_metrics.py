@@ -43,7 +43,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline.errors import ShapeError
 
 #: Bumped whenever a metric's definition changes; records scored with an older version are
 #: re-scored from their mesh.ply (`tetrapipe rescore`, and automatically by `build`).

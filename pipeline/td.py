@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline import atomic, store
-from pipeline import manifest as mf
-from pipeline.grid import TetGrid, copy_grid_file, grid_meta, load_grid
-from pipeline.ingest import load_shape
-from pipeline.marching import marching_tets
-from pipeline.shapenet import discover
-from pipeline.surface_metrics import METRICS_VERSION, surface_metrics
+from tetrapipe.pipeline import atomic, store
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.grid import TetGrid, copy_grid_file, grid_meta, load_grid
+from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.marching import marching_tets
+from tetrapipe.pipeline.shapenet import discover
+from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, surface_metrics
 
 try:
     from numpy._core.multiarray import _reconstruct

@@ -17,7 +17,7 @@ import igl
 import numpy as np
 from PIL import Image
 
-from pipeline.store import read_regular
+from tetrapipe.pipeline.store import read_regular
 
 #: Images above this many pixels (width x height from the header) are refused before
 #: decoding. Below Pillow's own guard (Image.MAX_IMAGE_PIXELS, about 89.5M, which only warns

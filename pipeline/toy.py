@@ -30,7 +30,7 @@ import pymeshlab
 import trimesh
 from PIL import Image
 
-from pipeline.atomic import write_bytes, write_text
+from tetrapipe.pipeline.atomic import write_bytes, write_text
 
 __all__ = [
     "ATLAS_SIZE", "BAD_CASES", "BAD_SYNSET", "CATEGORIES", "CATEGORY_SPLIT", "COLOUR_RANGES",
@@ -1161,7 +1161,7 @@ def make_category(root: str | Path, category: str, count: int, seed: int = 0,
 
     Layout as `make_toy_tree`: `root/<synset>/toy_<category>_<i>/models/model_normalized.obj`
     (+ .mtl, + images/texture0.png, the member's own atlas) for i in range(count), found by
-    `pipeline.shapenet.discover`; `root/split.csv` (columns `SPLIT_COLUMNS`) lists exactly
+    `tetrapipe.pipeline.shapenet.discover`; `root/split.csv` (columns `SPLIT_COLUMNS`) lists exactly
     these members, split train/val/test by `assign_splits` with `CATEGORY_SPLIT` (0.7 / 0.1 /
     0.2: N = 400 gives 280 / 40 / 80) from a rng seeded by (seed, synset), in the rows'
     sorted model-id order, as `make_split_csv` would for this tree alone. Deterministic in

@@ -2,7 +2,7 @@
 
 Each slot is its own one-process `ProcessPoolExecutor` (spawn start method, initialised with
 one thread for torch / BLAS, plus whatever `WorkerConfig.initializers` the caller adds, e.g.
-flows.worker_init's Dr.Jit limit: this library names no renderer). Recycling after
+tetrapipe.flows.worker_init's Dr.Jit limit: this library names no renderer). Recycling after
 `max_tasks_per_worker` calls is the executor's own `max_tasks_per_child`.
 
 What the standard library cannot do, and this module does by hand:

@@ -12,7 +12,7 @@ class Interrupt(Exception):
 
 def interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
     """Run a fit in `workdir` that dies (as a kill would) at iteration `stop_at`."""
-    from fitting.fit import ShapeFitter
+    from tetrapipe.fitting.fit import ShapeFitter
 
     def hook(it, loss):
         if it == stop_at:

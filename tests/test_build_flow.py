@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 from helpers import wait_for as _wait_for
 
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 
 # ----------------------------------------------------------------------------- stand-ins
@@ -140,7 +140,7 @@ def _env(name):
 
 
 def test_initializers_run_in_each_worker_and_flows_limits_drjit():
-    from flows.worker_init import WORKER_INITIALIZERS
+    from tetrapipe.flows.worker_init import WORKER_INITIALIZERS
 
     with WorkerPool(WorkerConfig(workers=1, initializers=(_mark_initialized,))) as pool:
         assert pool.run(_env, _INIT_MARK) == str(pool.pids()[0])
@@ -163,12 +163,12 @@ def _has_module(name):
 
 
 def test_start_spawns_all_workers_with_preloaded_modules():
-    with WorkerPool(WorkerConfig(workers=2, preload=("pipeline.dataset",))).start() as pool:
+    with WorkerPool(WorkerConfig(workers=2, preload=("tetrapipe.pipeline.dataset",))).start() as pool:
         deadline = time.time() + 60
         while len(pool.pids()) < 2:
             assert time.time() < deadline
             time.sleep(0.05)
-        assert pool.run(_has_module, "pipeline.dataset")
+        assert pool.run(_has_module, "tetrapipe.pipeline.dataset")
 
 
 def test_pool_rejects_zero_workers():
@@ -183,9 +183,9 @@ def test_build_config_is_the_flow_signature():
     import dataclasses
     import inspect
 
-    import flows.build as fb
-    from flows.build_config import BuildArgumentError, BuildConfig
-    from flows.deploy import DeployError
+    import tetrapipe.flows.build as fb
+    from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
+    from tetrapipe.flows.deploy import DeployError
 
     sig = inspect.signature(fb.build_dataset.fn).parameters
     flds = dataclasses.fields(BuildConfig)
@@ -209,7 +209,7 @@ def test_build_config_is_the_flow_signature():
 def test_shape_job_pickles_and_names_its_folders(tmp_path):
     import pickle
 
-    from flows.shape_job import ShapeJob
+    from tetrapipe.flows.shape_job import ShapeJob
 
     job = ShapeJob(out=str(tmp_path), synset="s", model_id="m", path=None, split="train",
                    record={"synset": "s"}, preset="smoke", overrides={"resolution": 16},
@@ -237,7 +237,7 @@ def _done_keys(out):
 @pytest.fixture(scope="module")
 def full_build(procedural_tree, tmp_path_factory, prefect_harness):
     """One uninterrupted process-runner build of N_SHAPES shapes with 2 workers."""
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     out = tmp_path_factory.mktemp("build") / "out"
     summary = build_dataset(source=str(procedural_tree), out=str(out), limit=N_SHAPES,
@@ -255,7 +255,7 @@ def _clean_env(tmp_path):
 
 
 def _cli(*args):
-    return [sys.executable, "-m", "flows.cli", *map(str, args)]
+    return [sys.executable, "-m", "tetrapipe.flows.cli", *map(str, args)]
 
 
 @pytest.mark.slow
@@ -308,7 +308,7 @@ def test_build_publishes_prefect_artifacts(full_build):
 
 @pytest.mark.slow
 def test_rerun_does_no_fitting(full_build, procedural_tree, prefect_harness):
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     out, _ = full_build
     before = {k: (_meta(out, k)["computed_at"], (out / k / "meta.json").stat().st_mtime_ns,
@@ -331,8 +331,8 @@ def test_rerun_does_no_fitting(full_build, procedural_tree, prefect_harness):
 @pytest.mark.slow
 def test_config_change_recomputes_only_stale_shapes(full_build, procedural_tree, tmp_path,
                                                     prefect_harness):
-    from flows.build import build_dataset
-    from flows.status import build_status
+    from tetrapipe.flows.build import build_dataset
+    from tetrapipe.flows.status import build_status
 
     src_out, _ = full_build
     out = tmp_path / "out"
@@ -361,15 +361,15 @@ def test_config_change_recomputes_only_stale_shapes(full_build, procedural_tree,
 
 def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
     """Each bad mesh fails with its reason, the good one is done, exit status 3."""
-    from flows.build_cli import run_build_cli
-    from pipeline.toy import BAD_CASES, BAD_SYNSET
+    from tetrapipe.flows.build_cli import run_build_cli
+    from tetrapipe.pipeline.toy import BAD_CASES, BAD_SYNSET
 
     out = tmp_path / "out"
     lines = []
     code = run_build_cli(source=toy_tree_bad, out=out, synsets=[BAD_SYNSET], workers=2,
                          runner="thread", progress=False, err=lines.append, **SMOKE)
     assert code == 3
-    from flows.status import build_status
+    from tetrapipe.flows.status import build_status
 
     doc = build_status(out)
     st = {s["model_id"]: s for s in doc["shapes"]}
@@ -402,8 +402,8 @@ def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
 
 
 def test_fail_fast_stops_at_first_failure(toy_tree_bad, tmp_path, prefect_harness):
-    from flows.build import build_dataset
-    from pipeline.toy import BAD_CASES, BAD_SYNSET
+    from tetrapipe.flows.build import build_dataset
+    from tetrapipe.pipeline.toy import BAD_CASES, BAD_SYNSET
 
     src = tmp_path / "bad_only"
     for model_id in BAD_CASES:
@@ -418,7 +418,7 @@ def test_fail_fast_stops_at_first_failure(toy_tree_bad, tmp_path, prefect_harnes
 
 
 def test_bad_arguments_exit_2(procedural_tree, tmp_path):
-    from flows.build_cli import run_build_cli
+    from tetrapipe.flows.build_cli import run_build_cli
 
     msgs = []
     kw = dict(progress=False, err=msgs.append)
@@ -437,13 +437,13 @@ def test_bad_arguments_exit_2(procedural_tree, tmp_path):
 
 def test_concurrent_build_refused(procedural_tree, tmp_path, prefect_harness):
     """A build holding OUT/.lock in another process refuses a second one (exit 2)."""
-    from flows.build import BuildLocked, build_dataset
-    from flows.build_cli import run_build_cli
+    from tetrapipe.flows.build import BuildLocked, build_dataset
+    from tetrapipe.flows.build_cli import run_build_cli
 
     out = tmp_path / "out"
     ready = tmp_path / "ready"
     holder = subprocess.Popen([sys.executable, "-c",
-                               "import time, pathlib; from pipeline.lock import BuildLock\n"
+                               "import time, pathlib; from tetrapipe.pipeline.lock import BuildLock\n"
                                f"with BuildLock({str(out)!r}, command='tetrapipe build'):\n"
                                f"    pathlib.Path({str(ready)!r}).write_text('x'); time.sleep(120)"])
     try:
@@ -467,7 +467,7 @@ def test_concurrent_build_refused(procedural_tree, tmp_path, prefect_harness):
 @pytest.mark.slow
 def test_kill_9_mid_fit_resumes_from_checkpoint(full_build, procedural_tree, tmp_path,
                                                 prefect_harness):
-    from flows.build_cli import run_build_cli
+    from tetrapipe.flows.build_cli import run_build_cli
 
     ref_out, _ = full_build
     keys = sorted(_done_keys(ref_out))[:2]
@@ -520,7 +520,7 @@ def test_kill_9_mid_fit_resumes_from_checkpoint(full_build, procedural_tree, tmp
 @pytest.mark.slow
 def test_dead_worker_is_retried_and_resumes(procedural_tree, tmp_path, prefect_harness):
     """kill -9 of a worker process mid-fit: the task is retried (transient) and resumes."""
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     out = tmp_path / "out"
     src = tmp_path / "one"
@@ -576,7 +576,7 @@ def test_status_consolidate_export_cli(full_build, tmp_path):
     splits = json.loads((out / "consolidated" / "splits.json").read_text())
     keys = [k for ks in splits["splits"].values() for k in ks]
     assert sorted(keys) == sorted(_done_keys(out))
-    from pipeline.dataset import TetDataset
+    from tetrapipe.pipeline.dataset import TetDataset
 
     first = TetDataset(out, next(iter(splits["splits"])), normalize=False, mask_non_surface=False)
     rec = store.read_record(out / first.keys[0])

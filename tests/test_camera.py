@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from fitting.camera import (
+from tetrapipe.fitting.camera import (
     OBJECT_HALF_EXTENT,
     Camera,
     CameraConfig,

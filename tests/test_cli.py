@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from flows.cli import app
+from tetrapipe.flows.cli import app
 
 runner = CliRunner()
 
@@ -30,7 +30,7 @@ def test_every_command_has_help():
 
 def test_console_script_is_installed():
     """The installed `tetrapipe` entry point (pyproject [project.scripts]) itself, not
-    `python -m flows.cli`, which would not see a broken entry point."""
+    `python -m tetrapipe.flows.cli`, which would not see a broken entry point."""
     exe = Path(sys.executable).with_name("tetrapipe")
     assert exe.is_file(), f"no console script {exe}: pip install -e . first"
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
@@ -56,7 +56,7 @@ def test_grid_and_discover(tmp_path, toy_tree_bad):
 def test_fit_writes_a_record_and_prints_meta(tmp_path, procedural_meshes):
     mesh = procedural_meshes["chair"]
     out = tmp_path / "rec"
-    res = subprocess.run([sys.executable, "-m", "flows.cli", "fit", str(mesh), str(out),
+    res = subprocess.run([sys.executable, "-m", "tetrapipe.flows.cli", "fit", str(mesh), str(out),
                           "--preset", "smoke", "--resolution", "16", "--json"],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
@@ -75,7 +75,7 @@ def test_fit_writes_a_record_and_prints_meta(tmp_path, procedural_meshes):
 def test_fit_of_a_bad_mesh_exits_2_with_reason(tmp_path):
     bad = tmp_path / "bad.obj"
     bad.write_bytes(b"\x00\x01garbage\xff" * 50)
-    res = subprocess.run([sys.executable, "-m", "flows.cli", "fit", str(bad), str(tmp_path / "o"),
+    res = subprocess.run([sys.executable, "-m", "tetrapipe.flows.cli", "fit", str(bad), str(tmp_path / "o"),
                           "--preset", "smoke"], capture_output=True, text=True)
     assert res.returncode == 2
     assert "unreadable" in res.stderr and str(bad) in res.stderr

@@ -92,7 +92,7 @@ def _parse_cli(argv: list[str]) -> None:
     if exe == "tetrapipe":
         import typer.main
 
-        from flows.cli import app
+        from tetrapipe.flows.cli import app
 
         group = typer.main.get_command(app)
         sub = group.commands.get(args[0])
@@ -355,7 +355,7 @@ def test_api_auth_string_required_and_passed(compose):
 
 
 def test_builds_in_compose_take_only_the_compose_dask_scheduler(compose, monkeypatch):
-    from flows.build import BuildArgumentError, check_dask_address
+    from tetrapipe.flows.build import BuildArgumentError, check_dask_address
 
     s = _services(compose)
     allow = s["worker"]["environment"]["TETRAPIPE_DASK_ALLOW"]

@@ -3,7 +3,7 @@ process runner gives.
 
 One build per runner of the same 3 toy shapes (smoke preset, R=16): the process runner with
 2 worker processes, and the dask runner on a local cluster of 2 worker processes of one
-thread each (no address: flows.build starts it). The fit is deterministic for a seed on one
+thread each (no address: tetrapipe.flows.build starts it). The fit is deterministic for a seed on one
 thread, so the arrays must agree bit for bit.
 """
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import manifest as mf
-from pipeline import store
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
 
 SMOKE = dict(preset="smoke", resolution=16)
 N = 3
@@ -27,7 +27,7 @@ def _records(out: Path) -> dict[str, store.Record]:
 
 @pytest.mark.slow
 def test_dask_local_cluster_gives_the_process_runners_records(procedural_tree, tmp_path, prefect_harness):
-    from flows.build import build_dataset, progress_listener
+    from tetrapipe.flows.build import build_dataset, progress_listener
 
     outs, pids = {}, {}
     for runner in ("process", "dask"):

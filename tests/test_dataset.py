@@ -8,10 +8,10 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from pipeline import dataset as ds
-from pipeline import manifest as mf
-from pipeline import store, td
-from pipeline.grid import make_grid
+from tetrapipe.pipeline import dataset as ds
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store, td
+from tetrapipe.pipeline.grid import make_grid
 
 R = 8
 
@@ -358,9 +358,9 @@ def test_shard_not_matching_splits_json_is_refused(tmp_path, grid):
 
 
 def test_streamed_pruning_equals_the_array_one(tmp_path, grid):
-    from diffusion.config import ModelConfig
-    from diffusion.hierarchy import build_hierarchy
-    from diffusion.prune import prune, surface_vertices
+    from tetrapipe.diffusion.config import ModelConfig
+    from tetrapipe.diffusion.hierarchy import build_hierarchy
+    from tetrapipe.diffusion.prune import prune, surface_vertices
 
     out, _ = _many(tmp_path, grid, {"s1": 5, "s2": 2})
     ds.consolidate(out, shard_size=2)

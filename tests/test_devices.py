@@ -1,10 +1,10 @@
-"""Device selection (pipeline.devices) and the device fields of the fit and training configs."""
+"""Device selection (tetrapipe.pipeline.devices) and the device fields of the fit and training configs."""
 import pytest
 import torch
 
-from diffusion.train import TrainConfig
-from flows.presets import fit_config
-from pipeline.devices import resolve_device
+from tetrapipe.diffusion.train import TrainConfig
+from tetrapipe.flows.presets import fit_config
+from tetrapipe.pipeline.devices import resolve_device
 
 
 def test_resolve_device_rules():

@@ -1,4 +1,4 @@
-"""Diffusion schedule, loss, ancestral sampler and EMA (diffusion.process).
+"""Diffusion schedule, loss, ancestral sampler and EMA (tetrapipe.diffusion.process).
 
 References are written independently here in float64 numpy/math (the textbook forms, not the
 module's stable rewrites), and full sampler loops are checked against closed-form denoisers.
@@ -13,7 +13,7 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
-from diffusion.process import (
+from tetrapipe.diffusion.process import (
     EMA,
     Diffusion,
     DiffusionConfig,

@@ -12,14 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import manifest as mf
-from pipeline import store
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
 
 pytestmark = pytest.mark.slow
 
 
 def _cli(*args):
-    return [sys.executable, "-m", "flows.cli", *map(str, args)]
+    return [sys.executable, "-m", "tetrapipe.flows.cli", *map(str, args)]
 
 
 def _clean_env(tmp_path):
@@ -47,7 +47,7 @@ def test_fit_cli_fast_preset_json(procedural_tree, tmp_path):
 
 
 def test_build_fast_preset_with_workers_and_gate(procedural_tree, tmp_path, prefect_harness):
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     out = tmp_path / "out"
     s = build_dataset(source=str(procedural_tree), out=str(out), preset="fast", resolution=16,

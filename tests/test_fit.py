@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from helpers import interrupt_at as _interrupt_at
 
-from fitting import fit as fit_mod
-from fitting.config import FitConfig
-from fitting.fit import ShapeFitter, fit_shape
-from pipeline.errors import ShapeError
-from pipeline.grid import make_grid
-from pipeline.ingest import load_shape
+from tetrapipe.fitting import fit as fit_mod
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.fit import ShapeFitter, fit_shape
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.ingest import load_shape
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""The build flow forgets each task run once its result is read (flows.build.forget_task_run).
+"""The build flow forgets each task run once its result is read (tetrapipe.flows.build.forget_task_run).
 
 Prefect 3 keeps, for the flow's life, a cancel event per task run in the thread pool runner
 and a link from each result (and its items) to its state in the flow run context; at 50,000
@@ -14,7 +14,7 @@ from prefect import flow, task
 from prefect.context import FlowRunContext
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.build import forget_task_run
+from tetrapipe.flows.build import forget_task_run
 
 
 @task

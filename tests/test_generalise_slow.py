@@ -3,8 +3,8 @@ control on 1-NNA (chamfer), judged the way `tetrapipe evaluate` judges: 1024-poi
 the sampled meshes against the category's fitted meshes.
 
 The whole loop runs for real: `make_category` -> the build-dataset flow (oracle preset,
-R=16) -> `diffusion.train.train` (the toy model at R=16, pruned to one ring) ->
-`diffusion.sample.sample` -> pipeline.metrics. The untrained control is the same
+R=16) -> `tetrapipe.diffusion.train.train` (the toy model at R=16, pruned to one ring) ->
+`tetrapipe.diffusion.sample.sample` -> pipeline.metrics. The untrained control is the same
 model at step 0 (same seeds), sampled the same way. Brief training cannot reach the
 held-out members yet (bench/generalise.py measures that over an hour), so the reference set
 is the training split: the model must have learnt the shapes it saw, which an untrained
@@ -17,14 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffusion import sample as sm
-from diffusion import train as tr
-from diffusion.config import ModelConfig
-from flows.build import build_dataset
-from pipeline.dataset import consolidate, select_records
-from pipeline.meshio import read_mesh
-from pipeline.metrics import mmd_cov, nna_accuracy, pairwise_chamfer, sample_point_cloud
-from pipeline.toy import make_category
+from tetrapipe.diffusion import sample as sm
+from tetrapipe.diffusion import train as tr
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.flows.build import build_dataset
+from tetrapipe.pipeline.dataset import consolidate, select_records
+from tetrapipe.pipeline.meshio import read_mesh
+from tetrapipe.pipeline.metrics import mmd_cov, nna_accuracy, pairwise_chamfer, sample_point_cloud
+from tetrapipe.pipeline.toy import make_category
 
 pytestmark = pytest.mark.slow
 

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from pipeline import grid as G
+from tetrapipe.pipeline import grid as G
 
 # Quartet's cube (`quartet cube.obj 1/R`), as the project notes record them
 QUARTET = {16: (742, 3108), 32: (5034, 24444), 48: (15950, 81684), 64: (36562, 192492),

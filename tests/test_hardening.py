@@ -24,14 +24,14 @@ import pytest
 import torch
 from helpers import interrupt_at as _interrupt_at
 
-from fitting import fit as fit_mod
-from fitting.config import FitConfig
-from fitting.fit import fit_shape
-from pipeline import atomic
-from pipeline import manifest as mf
-from pipeline.grid import make_grid
-from pipeline.ingest import load_shape
-from pipeline.toy import make_toy_tree
+from tetrapipe.fitting import fit as fit_mod
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.fit import fit_shape
+from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.toy import make_toy_tree
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -170,8 +170,8 @@ def test_every_loader_refuses_pickles():
 def test_cached_targets_with_an_object_array_are_rendered_again(chair, grid, tmp_path):
     import dataclasses
 
-    from fitting import targets as tg
-    from fitting.camera import sample_cameras
+    from tetrapipe.fitting import targets as tg
+    from tetrapipe.fitting.camera import sample_cameras
 
     cfg = _cfg()
     cams = sample_cameras(cfg.views, dataclasses.replace(cfg.camera, resolution=cfg.render.resolution),
@@ -292,8 +292,8 @@ def test_new_folders_and_renames_are_fsynced_in_their_parent(tmp_path, synced):
 
 
 def test_a_record_folder_is_fsynced_in_its_parent(chair, grid, tmp_path, synced, monkeypatch):
-    from fitting import record
-    from fitting.fit import FitResult
+    from tetrapipe.fitting import record
+    from tetrapipe.fitting.fit import FitResult
 
     n = len(grid.vertices)
     sdf = np.where(np.arange(n) % 2 == 0, -1.0, 1.0).astype(np.float32)
@@ -334,7 +334,7 @@ class _Links(html.parser.HTMLParser):
 
 
 def test_report_links_are_quoted_relative_paths(tmp_path):
-    from flows.report import render_report
+    from tetrapipe.flows.report import render_report
 
     out = tmp_path / "out"
     shapes, real = [], set()
@@ -362,7 +362,7 @@ def test_report_links_are_quoted_relative_paths(tmp_path):
 
 
 def test_markdown_summary_escapes_names_and_messages(tmp_path):
-    from flows.build_summary import summary_markdown as _summary_markdown
+    from tetrapipe.flows.build_summary import summary_markdown as _summary_markdown
 
     summary = {"out": "out](javascript:alert(1))", "source": "/src`x", "preset": "toy",
                "config_hash": "c" * 16, "resolution": 16, "grid_hash": "g" * 16, "shapes": 1,
@@ -384,9 +384,9 @@ def test_markdown_summary_escapes_names_and_messages(tmp_path):
 def test_artifacts_stay_bounded_at_scale():
     # at 50k shapes the table artifact and the markdown summary hold the shapes that need a
     # look first, capped (report.html holds them all)
-    from flows.build_summary import MARKDOWN_FAILED_ROWS, METRICS_TABLE_ROWS
-    from flows.build_summary import metrics_table as _metrics_table
-    from flows.build_summary import summary_markdown as _summary_markdown
+    from tetrapipe.flows.build_summary import MARKDOWN_FAILED_ROWS, METRICS_TABLE_ROWS
+    from tetrapipe.flows.build_summary import metrics_table as _metrics_table
+    from tetrapipe.flows.build_summary import summary_markdown as _summary_markdown
 
     states = [mf.ShapeState(synset="s", model_id=f"m{i:05d}",
                             status="failed" if i % 50 == 0 else "done", reason="unreadable")

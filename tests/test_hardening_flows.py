@@ -18,16 +18,16 @@ import pytest
 from helpers import wait_for as _wait_for
 from typer.testing import CliRunner
 
-from flows.cli import app
-from pipeline import manifest as mf
-from pipeline.workers import WorkerConfig, WorkerDied, WorkerPool, WorkerTimeout
+from tetrapipe.flows.cli import app
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.workers import WorkerConfig, WorkerDied, WorkerPool, WorkerTimeout
 
 cli = CliRunner()
 SMOKE = dict(preset="smoke", resolution=16)
 
 
 def _cli(*args):
-    return [sys.executable, "-m", "flows.cli", *map(str, args)]
+    return [sys.executable, "-m", "tetrapipe.flows.cli", *map(str, args)]
 
 
 def _clean_env(tmp_path):
@@ -98,7 +98,7 @@ def _oom_killed_job(job):
 
 # ----------------------------------------------------------------------------- item 2
 def test_dask_address_allow_list(monkeypatch):
-    from flows.build import BuildArgumentError, check_dask_address
+    from tetrapipe.flows.build import BuildArgumentError, check_dask_address
 
     monkeypatch.delenv("TETRAPIPE_DASK_ALLOW", raising=False)
     check_dask_address("tcp://127.0.0.1:8786")                  # the CLI user's own choice
@@ -119,9 +119,9 @@ def test_dask_address_allow_list(monkeypatch):
 
 def test_dask_address_refused_by_build_flow_and_deploy(procedural_tree, tmp_path, monkeypatch,
                                                        prefect_harness):
-    from flows.build import BuildArgumentError, build_dataset
-    from flows.build_cli import run_build_cli
-    from flows.deploy import DeployError, build_defaults
+    from tetrapipe.flows.build import BuildArgumentError, build_dataset
+    from tetrapipe.flows.build_cli import run_build_cli
+    from tetrapipe.flows.deploy import DeployError, build_defaults
 
     monkeypatch.setenv("TETRAPIPE_DASK_ALLOW", "dask-scheduler:8786")
     msgs = []
@@ -167,8 +167,8 @@ def test_pool_timeout_kills_the_worker_and_replaces_it():
 
 
 def test_default_task_timeout_scales_with_the_preset():
-    from flows.build import default_task_timeout
-    from flows.build_config import BuildConfig
+    from tetrapipe.flows.build import default_task_timeout
+    from tetrapipe.flows.build_config import BuildConfig
 
     t = {p: default_task_timeout(p) for p in ("smoke", "toy", "fast", "paper")}
     assert 0 < t["smoke"] < t["toy"] < t["fast"] < t["paper"]
@@ -180,7 +180,7 @@ def test_default_task_timeout_scales_with_the_preset():
 
 def test_task_timeout_fails_as_timeout_after_one_retry(procedural_tree, tmp_path, monkeypatch,
                                                        prefect_harness):
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     src, out = tmp_path / "src", tmp_path / "out"
     key = _one_shape(procedural_tree, src)
@@ -205,8 +205,8 @@ def test_task_timeout_fails_as_timeout_after_one_retry(procedural_tree, tmp_path
 
 @pytest.mark.slow
 def test_sigterm_stops_the_build_within_30_s_and_a_rerun_completes(procedural_tree, tmp_path):
-    from pipeline import atomic
-    from pipeline.lock import BuildLock
+    from tetrapipe.pipeline import atomic
+    from tetrapipe.pipeline.lock import BuildLock
 
     out = tmp_path / "out"
     env = _clean_env(tmp_path)
@@ -253,7 +253,7 @@ def test_sigterm_stops_the_build_within_30_s_and_a_rerun_completes(procedural_tr
 
 # ----------------------------------------------------------------------------- item 4
 def test_worker_memory_limit():
-    from pipeline.workers import default_memory_limit_mb, physical_memory_mb
+    from tetrapipe.pipeline.workers import default_memory_limit_mb, physical_memory_mb
 
     with WorkerPool(WorkerConfig(workers=1, memory_limit_mb=3072)) as pool:
         assert pool.run(_rlimit_as) == 3072 * 2**20
@@ -272,7 +272,7 @@ def test_worker_memory_limit():
 @pytest.mark.parametrize("job", [_alloc_job, _oom_killed_job], ids=["MemoryError", "SIGKILL"])
 def test_out_of_memory_is_too_large_after_one_retry(job, procedural_tree, tmp_path, monkeypatch,
                                                     prefect_harness):
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     src, out = tmp_path / "src", tmp_path / "out"
     key = _one_shape(procedural_tree, src)
@@ -300,7 +300,7 @@ def test_worker_died_keeps_its_exit_status():
 
 # ----------------------------------------------------------------------------- item 8
 def _build_code(source, out, **kw):
-    from flows.build_cli import run_build_cli
+    from tetrapipe.flows.build_cli import run_build_cli
 
     msgs = []
     code = run_build_cli(source=source, out=out, progress=False, err=msgs.append, **SMOKE, **kw)
@@ -308,7 +308,7 @@ def _build_code(source, out, **kw):
 
 
 def test_out_inside_source_refused(procedural_tree, tmp_path, monkeypatch):
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     monkeypatch.setattr(fb, "build_dataset", lambda **kw: pytest.fail("the flow started"))
     src = tmp_path / "src"
@@ -324,7 +324,7 @@ def test_out_inside_source_refused(procedural_tree, tmp_path, monkeypatch):
 
 
 def test_out_containing_source_refused(procedural_tree, tmp_path, monkeypatch):
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     monkeypatch.setattr(fb, "build_dataset", lambda **kw: pytest.fail("the flow started"))
     src = tmp_path / "top" / "src"
@@ -334,7 +334,7 @@ def test_out_containing_source_refused(procedural_tree, tmp_path, monkeypatch):
 
 
 def test_out_around_or_inside_another_build_refused(procedural_tree, tmp_path, monkeypatch):
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     monkeypatch.setattr(fb, "build_dataset", lambda **kw: pytest.fail("the flow started"))
     other = tmp_path / "all" / "other-build"
@@ -346,12 +346,12 @@ def test_out_around_or_inside_another_build_refused(procedural_tree, tmp_path, m
     assert code == 2 and "inside another build's output" in msg
     # a running build's lock alone marks it too (before its build.json is written)
     (other / mf.BUILD_INFO_NAME).unlink()
-    from pipeline.lock import BuildLock
+    from tetrapipe.pipeline.lock import BuildLock
 
     with BuildLock(other, command="tetrapipe build"):
         code, msg = _build_code(procedural_tree, tmp_path / "all")
     assert code == 2 and "another build" in msg
-    from flows.build import check_out_path
+    from tetrapipe.flows.build import check_out_path
 
     (other / ".lock").write_text("12345\n")     # somebody else's lock file: not a build
     check_out_path(procedural_tree, tmp_path / "all")
@@ -363,7 +363,7 @@ def test_out_around_or_inside_another_build_refused(procedural_tree, tmp_path, m
 
 
 def test_deploy_refuses_overlapping_source_and_out(tmp_path):
-    from flows.deploy import DeployError, build_defaults
+    from tetrapipe.flows.deploy import DeployError, build_defaults
 
     with pytest.raises(DeployError, match="inside source"):
         build_defaults(source=str(tmp_path / "s"), out=str(tmp_path / "s" / "o"))
@@ -395,7 +395,7 @@ def _deny_writes(monkeypatch, path: Path) -> None:
 
 @pytest.mark.parametrize("where", ["out", "parent"])
 def test_read_only_out_is_a_message_and_exit_2(where, procedural_tree, tmp_path, monkeypatch):
-    import flows.build as fb
+    import tetrapipe.flows.build as fb
 
     monkeypatch.setattr(fb, "build_dataset", lambda **kw: pytest.fail("the flow started"))
     ro = tmp_path / "ro"

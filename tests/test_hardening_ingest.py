@@ -18,11 +18,11 @@ import PIL.Image
 import pytest
 import trimesh
 
-from pipeline import store
-from pipeline.errors import REASONS, ShapeError
-from pipeline.ingest import IngestConfig, IngestLimits, load_record, load_shape
-from pipeline.shapenet import ShapeRecord, discover, read_split_csv
-from pipeline.texture import MAX_DECODE_PIXELS, sample_bilinear
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.errors import REASONS, ShapeError
+from tetrapipe.pipeline.ingest import IngestConfig, IngestLimits, load_record, load_shape
+from tetrapipe.pipeline.shapenet import ShapeRecord, discover, read_split_csv
+from tetrapipe.pipeline.texture import MAX_DECODE_PIXELS, sample_bilinear
 
 TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
 SECRET = "root:*:19000:0:99999:7:::SECRETTOKEN"
@@ -490,7 +490,7 @@ def test_manifest_hash_file_never_blocks_on_a_fifo(tmp_path):
     # discovery must give an OSError at once (source_fingerprint -> None), not block in open()
     import threading
 
-    from pipeline import manifest as mf
+    from tetrapipe.pipeline import manifest as mf
 
     fifo = tmp_path / "model_normalized.obj"
     os.mkfifo(fifo)
@@ -510,7 +510,7 @@ def test_cli_follow_symlinks_flag_reaches_discovery(tmp_path, procedural_tree):
 
     from typer.testing import CliRunner
 
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
 
     elsewhere = procedural_tree        # read-only: only linked to
     src = tmp_path / "src"
@@ -533,8 +533,8 @@ def test_cli_follow_symlinks_flag_reaches_discovery(tmp_path, procedural_tree):
 def test_out_of_memory_while_reading_is_too_large(tmp_path, monkeypatch):
     # a MemoryError inside the readers (the worker's address-space limit) is the mesh being
     # too large for a worker, not an unreadable file
-    from pipeline import ingest
-    from pipeline.errors import ShapeError
+    from tetrapipe.pipeline import ingest
+    from tetrapipe.pipeline.errors import ShapeError
 
     mesh = tmp_path / "m.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")

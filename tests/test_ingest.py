@@ -11,9 +11,15 @@ import pytest
 import trimesh
 from PIL import Image
 
-from pipeline.ingest import IngestConfig, clean_mesh, load_shape, model_root, normalise_transform
-from pipeline.obj import parse_map_statement, parse_mtl, parse_obj
-from pipeline.texture import SurfaceIndex, barycentric, sample_bilinear
+from tetrapipe.pipeline.ingest import (
+    IngestConfig,
+    clean_mesh,
+    load_shape,
+    model_root,
+    normalise_transform,
+)
+from tetrapipe.pipeline.obj import parse_map_statement, parse_mtl, parse_obj
+from tetrapipe.pipeline.texture import SurfaceIndex, barycentric, sample_bilinear
 
 SAMPLES = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes"
 

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from pipeline.lock import (
+from tetrapipe.pipeline.lock import (
     LOCK_NAME,
     BuildLock,
     BuildLocked,
@@ -54,7 +54,7 @@ def test_second_lock_in_another_process_is_refused(tmp_path):
     ready = tmp_path / "ready"
     code = textwrap.dedent(f"""
         import time, pathlib
-        from pipeline.lock import BuildLock
+        from tetrapipe.pipeline.lock import BuildLock
         with BuildLock({str(tmp_path)!r}, command="holder"):
             pathlib.Path({str(ready)!r}).write_text("x")
             time.sleep(60)

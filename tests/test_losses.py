@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from fitting.losses import (
+from tetrapipe.fitting.losses import (
     chamfer_loss,
     sample_mesh_points,
     sdf_reg_loss,

@@ -11,8 +11,8 @@ import PIL.Image
 import pytest
 import trimesh
 
-from pipeline.errors import REASONS, ShapeError
-from pipeline.ingest import IngestLimits, load_shape
+from tetrapipe.pipeline.errors import REASONS, ShapeError
+from tetrapipe.pipeline.ingest import IngestLimits, load_shape
 
 CUBE_OBJ = "\n".join(
     [f"v {x} {y} {z}" for x in (0, 1) for y in (0, 1) for z in (0, 1)]

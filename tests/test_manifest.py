@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline import manifest as mf
-from pipeline import store
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
 
 CFG, GRID = "c" * 16, "g" * 64
 

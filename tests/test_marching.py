@@ -6,9 +6,9 @@ import pymeshlab
 import pytest
 import torch
 
-from pipeline import marching
-from pipeline.grid import make_grid
-from pipeline.marching import (
+from tetrapipe.pipeline import marching
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.marching import (
     CUT_EDGES,
     LOCAL_EDGES,
     TRIANGLE_COUNT,

@@ -13,19 +13,19 @@ import json
 
 import pytest
 
-from diffusion import sample as sm
-from diffusion import train as tr
-from diffusion.config import ModelConfig
-from diffusion.memorise import chamfer_to_training, training_shapes
-from fitting.config import FitConfig
-from fitting.fit import fit_shape
-from fitting.record import write_fit_record
-from pipeline import manifest as mf
-from pipeline.dataset import consolidate
-from pipeline.grid import make_grid
-from pipeline.ingest import load_shape
-from pipeline.meshio import read_mesh
-from pipeline.toy import SYNSETS
+from tetrapipe.diffusion import sample as sm
+from tetrapipe.diffusion import train as tr
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.diffusion.memorise import chamfer_to_training, training_shapes
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.fit import fit_shape
+from tetrapipe.fitting.record import write_fit_record
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline.dataset import consolidate
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.meshio import read_mesh
+from tetrapipe.pipeline.toy import SYNSETS
 
 pytestmark = pytest.mark.slow
 

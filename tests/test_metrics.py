@@ -1,4 +1,4 @@
-"""Generation metrics (pipeline.metrics) against brute-force references written here."""
+"""Generation metrics (tetrapipe.pipeline.metrics) against brute-force references written here."""
 from __future__ import annotations
 
 import itertools
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.errors import ShapeError
-from pipeline.metrics import (
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.metrics import (
     chamfer_distance,
     emd,
     evaluate_sets,

@@ -6,8 +6,8 @@ import logging
 import numpy as np
 import pytest
 
-from diffusion.hierarchy import build_hierarchy
-from diffusion.neighbors import (
+from tetrapipe.diffusion.hierarchy import build_hierarchy
+from tetrapipe.diffusion.neighbors import (
     KERNEL_SIZE,
     assign_bins,
     knn_table,
@@ -16,7 +16,7 @@ from diffusion.neighbors import (
     neighbor_table,
     table_collisions,
 )
-from pipeline.grid import make_grid
+from tetrapipe.pipeline.grid import make_grid
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def test_hierarchy_tables_and_cache(tmp_path, caplog):
     # a corrupt cache file is rebuilt, with a warning, to the same content
     victim = next(f for f in files if f.name.startswith("nbr_r012"))
     victim.write_bytes(b"garbage")
-    with caplog.at_level(logging.WARNING, logger="diffusion.hierarchy"):
+    with caplog.at_level(logging.WARNING, logger="tetrapipe.diffusion.hierarchy"):
         h3 = build_hierarchy([16, 12, 8], cache_dir=tmp_path)
     assert any("rebuilding" in r.message for r in caplog.records)
     assert np.array_equal(h3.levels[1].neighbors, h.levels[1].neighbors)

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from diffusion.config import ModelConfig
-from diffusion.hierarchy import build_hierarchy
-from diffusion.prune import dilate, prune, push_down, surface_vertices
-from diffusion.unet import TetUNet
-from pipeline.dataset import normalize, surface_mask
-from pipeline.marching import marching_tets
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.diffusion.hierarchy import build_hierarchy
+from tetrapipe.diffusion.prune import dilate, prune, push_down, surface_vertices
+from tetrapipe.diffusion.unet import TetUNet
+from tetrapipe.pipeline.dataset import normalize, surface_mask
+from tetrapipe.pipeline.marching import marching_tets
 
 #: Two levels, every kind of block (linear attention, self-attention, transformer), on a
 #: grid large enough against the receptive field that the exact pruning drops vertices.

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from diffusion.config import ModelConfig
-from diffusion.hierarchy import build_hierarchy
-from diffusion.tetraconv import TetraConv, tetra_conv, tetra_conv_dense
-from diffusion.unet import TetUNet
-from flows.presets import model_config
+from tetrapipe.diffusion.config import ModelConfig
+from tetrapipe.diffusion.hierarchy import build_hierarchy
+from tetrapipe.diffusion.tetraconv import TetraConv, tetra_conv, tetra_conv_dense
+from tetrapipe.diffusion.unet import TetUNet
+from tetrapipe.flows.presets import model_config
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_tetraconv_under_bf16_autocast_runs_in_bf16_with_float32_grads(small):
 
 
 def test_groupnorm_statistics_stay_float32_under_bf16(small):
-    from diffusion.unet import GroupNorm
+    from tetrapipe.diffusion.unet import GroupNorm
 
     gn = GroupNorm(4, 16)
     gen = torch.Generator().manual_seed(5)
@@ -214,7 +214,7 @@ def test_unet_rejects_mismatched_hierarchy(toy, small):
 def test_reach_covers_the_gradient_support(toy):
     """The outputs at a vertex depend (autograd) only on inputs `reach` marks, with core
     masks in place (with none, everything is reached through the global operations)."""
-    from diffusion.prune import push_down
+    from tetrapipe.diffusion.prune import push_down
 
     cfg, h = toy
     n0 = h.levels[0].num_vertices

@@ -1,9 +1,9 @@
-"""The OBJ parser (pipeline/obj.py, through pipeline.ingest.load_shape) against trimesh's OBJ
-loader, on pymeshlab's bundled sample meshes (pipeline.toy.sample_mesh_dir).
+"""The OBJ parser (pipeline/obj.py, through tetrapipe.pipeline.ingest.load_shape) against trimesh's OBJ
+loader, on pymeshlab's bundled sample meshes (tetrapipe.pipeline.toy.sample_mesh_dir).
 
 Documented differences, both before cleaning only: trimesh drops vertices no face uses
 (airplane.obj: 1617 of them) and duplicates a vertex for each distinct UV it carries
-(bunny10k_textured.obj: 5051 -> 6451); pipeline.obj keeps the vertex list as written.
+(bunny10k_textured.obj: 5051 -> 6451); tetrapipe.pipeline.obj keeps the vertex list as written.
 ingest's cleaning (merge coincident vertices, drop unused ones) and normalisation, applied
 to trimesh's arrays as well, make the two identical, order included.
 """
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.ingest import clean_mesh, load_shape, normalise_transform
-from pipeline.obj import decode_text, parse_obj
-from pipeline.toy import sample_mesh_dir
+from tetrapipe.pipeline.ingest import clean_mesh, load_shape, normalise_transform
+from tetrapipe.pipeline.obj import decode_text, parse_obj
+from tetrapipe.pipeline.toy import sample_mesh_dir
 
 SAMPLES = sorted(sample_mesh_dir().glob("*.obj"))
 

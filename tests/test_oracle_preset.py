@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitting.config import FitConfig
-from fitting.fit import fit_shape
-from flows.presets import FIT_PRESETS as PRESETS
-from flows.presets import fit_config
-from pipeline.grid import make_grid
-from pipeline.ingest import load_shape
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.fit import fit_shape
+from tetrapipe.flows.presets import FIT_PRESETS as PRESETS
+from tetrapipe.flows.presets import fit_config
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.ingest import load_shape
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +45,6 @@ def test_oracle_preset_hash_is_its_own():
 
 
 def test_build_knows_every_fit_preset():
-    from flows import build
+    from tetrapipe.flows import build
 
     assert set(build.PRESETS) == set(PRESETS) and set(build.TASK_TIMEOUTS) == set(PRESETS)

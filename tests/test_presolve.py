@@ -4,14 +4,14 @@ import pytest
 import torch
 import trimesh
 
-from fitting import presolve as ps
-from fitting.config import FitConfig
-from fitting.losses import surface_loss
-from fitting.oracle import oracle_mesh
-from pipeline.grid import make_grid
-from pipeline.marching import MarchingTets
-from pipeline.sdf import signed_distance
-from pipeline.surface_metrics import surface_metrics
+from tetrapipe.fitting import presolve as ps
+from tetrapipe.fitting.config import FitConfig
+from tetrapipe.fitting.losses import surface_loss
+from tetrapipe.fitting.oracle import oracle_mesh
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.marching import MarchingTets
+from tetrapipe.pipeline.sdf import signed_distance
+from tetrapipe.pipeline.surface_metrics import surface_metrics
 
 R_SPHERE = 0.6
 
@@ -137,7 +137,7 @@ def test_surface_loss_is_the_mean_distance_both_ways_and_pulls_towards_the_gt():
     same = torch.tensor(sv, dtype=torch.float64, requires_grad=True)
     assert float(surface_loss(same, torch.from_numpy(sf), plane_v, plane_f, gt_pts, trim=0.1)) < 1e-5
     # a prebuilt GT index gives the very same loss (the fit builds it once)
-    from pipeline.surface_metrics import TriangleIndex
+    from tetrapipe.pipeline.surface_metrics import TriangleIndex
     again = surface_loss(verts.detach().requires_grad_(True), torch.from_numpy(sf), plane_v,
                          plane_f, gt_pts, trim=0.1, gt_index=TriangleIndex(plane_v, plane_f))
     assert float(again.detach()) == float(loss.detach())

@@ -9,10 +9,10 @@ import pytest
 import torch
 import trimesh
 
-from fitting.antialias import antialias, edge_adjacency
-from fitting.camera import look_at, rays
-from fitting.raycast import RayCaster, init_mitsuba, kernel_stats, resolve_variant
-from fitting.render import (
+from tetrapipe.fitting.antialias import antialias, edge_adjacency
+from tetrapipe.fitting.camera import look_at, rays
+from tetrapipe.fitting.raycast import RayCaster, init_mitsuba, kernel_stats, resolve_variant
+from tetrapipe.fitting.render import (
     RenderConfig,
     Renderer,
     face_normals,
@@ -20,7 +20,7 @@ from fitting.render import (
     shade_hits,
     vertex_normals,
 )
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline.errors import ShapeError
 
 REPO = Path(__file__).resolve().parents[1]
 BACKENDS = ["torch", "drjit"]
@@ -122,8 +122,8 @@ def test_threads_and_clean_exit_with_drjit_backend(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(textwrap.dedent("""
         import torch, trimesh, drjit as dr
-        from fitting.render import Renderer, RenderConfig
-        from fitting.camera import look_at
+        from tetrapipe.fitting.render import Renderer, RenderConfig
+        from tetrapipe.fitting.camera import look_at
         r = Renderer(RenderConfig(resolution=16, backend="drjit"))
         m = trimesh.creation.icosphere(2)
         v = torch.tensor(m.vertices, dtype=torch.float32, requires_grad=True)

@@ -17,7 +17,7 @@ from urllib.parse import unquote
 
 import pytest
 
-from flows.report import (
+from tetrapipe.flows.report import (
     EXAMPLES,
     HIST_BINS,
     HIST_METRICS,
@@ -30,7 +30,7 @@ from flows.report import (
     synset_table_markdown,
     write_report,
 )
-from pipeline import manifest as mf
+from tetrapipe.pipeline import manifest as mf
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("report_scale", ROOT / "bench" / "report_scale.py")
@@ -353,14 +353,14 @@ def test_page_renders_in_headless_chromium(page, tmp_path):
 
 @pytest.mark.slow
 def test_build_finish_publishes_report_link_and_synset_table(tmp_path, prefect_harness):
-    """flows.build._finish (against a real Prefect API): the link artifact `build-report`
+    """tetrapipe.flows.build._finish (against a real Prefect API): the link artifact `build-report`
     points at OUT/report.html, and the markdown summary carries the per-synset table."""
     from prefect import flow
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
 
-    from flows import build
-    from pipeline.shapenet import ShapeRecord
+    from tetrapipe.flows import build
+    from tetrapipe.pipeline.shapenet import ShapeRecord
 
     src, out = tmp_path / "src", tmp_path / "out"
     out.mkdir()

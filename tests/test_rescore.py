@@ -1,4 +1,4 @@
-"""Re-scoring records with older metrics (fitting.rescore, `tetrapipe rescore`, and the build's
+"""Re-scoring records with older metrics (tetrapipe.fitting.rescore, `tetrapipe rescore`, and the build's
 automatic re-score): new surface metrics from mesh.ply, no refit, the record stays done.
 
 One real smoke build (R=16, two procedural shapes, thread runner) under the Prefect test
@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.surface_metrics import METRICS_VERSION, SURFACE_METRIC_KEYS, surface_metrics
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, SURFACE_METRIC_KEYS, surface_metrics
 
 SMOKE = dict(preset="smoke", resolution=16)
 N_SHAPES = 2
@@ -51,7 +51,7 @@ def downgrade(folder: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def built(procedural_tree, tmp_path_factory, prefect_harness):
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     out = tmp_path_factory.mktemp("rescore") / "out"
     summary = build_dataset(source=str(procedural_tree), out=str(out), limit=N_SHAPES,
@@ -76,7 +76,7 @@ def _is_done(out: Path, folder: Path) -> str | None:
 # ----------------------------------------------------------------------------- the library
 @pytest.mark.slow
 def test_new_records_carry_the_metrics_version(built):
-    from fitting.rescore import needs_rescore
+    from tetrapipe.fitting.rescore import needs_rescore
 
     for folder in _folders(built):
         meta = _meta(folder)
@@ -87,11 +87,11 @@ def test_new_records_carry_the_metrics_version(built):
 
 @pytest.mark.slow
 def test_rescore_record_recomputes_surface_metrics_only(out):
-    from fitting.oracle import oracle_mesh
-    from fitting.rescore import needs_rescore, read_mesh, rescore_record
-    from flows.status import build_status
-    from pipeline.grid import make_grid
-    from pipeline.ingest import load_shape
+    from tetrapipe.fitting.oracle import oracle_mesh
+    from tetrapipe.fitting.rescore import needs_rescore, read_mesh, rescore_record
+    from tetrapipe.flows.status import build_status
+    from tetrapipe.pipeline.grid import make_grid
+    from tetrapipe.pipeline.ingest import load_shape
 
     folder, other = _folders(out)
     fitted = downgrade(folder)
@@ -159,7 +159,7 @@ def test_rescore_record_recomputes_surface_metrics_only(out):
 @pytest.mark.slow
 def test_rescore_refuses_another_grid_a_changed_source_and_a_corrupt_record(out,
                                                                             procedural_tree):
-    from fitting.rescore import RescoreError, rescore_record
+    from tetrapipe.fitting.rescore import RescoreError, rescore_record
 
     folder, other = _folders(out)
     downgrade(folder)
@@ -184,14 +184,14 @@ def test_rescore_refuses_another_grid_a_changed_source_and_a_corrupt_record(out,
 
 # ----------------------------------------------------------------------------- the CLI
 def _cli(*args):
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
 
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
 @pytest.mark.slow
 def test_cli_rescore_reports_a_bad_record_and_goes_on(out):
-    from pipeline.lock import BuildLock
+    from tetrapipe.pipeline.lock import BuildLock
 
     good, bad = _folders(out)
     fitted = downgrade(good)
@@ -237,7 +237,7 @@ def test_cli_rescore_reports_a_bad_record_and_goes_on(out):
 # ----------------------------------------------------------------------------- the build
 @pytest.mark.slow
 def test_build_rescores_older_records_without_refitting(out, procedural_tree):
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     first, second = _folders(out)
     fitted = downgrade(first)

@@ -14,14 +14,14 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from flows.build import (
+from tetrapipe.flows.build import (
     EXIT_FAILED,
     EXIT_PARTIAL,
     BuildArgumentError,
     build_verdict,
     check_max_failed,
 )
-from flows.cli import app, package_version
+from tetrapipe.flows.cli import app, package_version
 
 SMOKE = ["--preset", "smoke", "--resolution", "16", "--runner", "thread", "--no-progress"]
 runner = CliRunner()
@@ -47,7 +47,7 @@ def test_max_failed_must_be_a_fraction(bad):
 
 
 def test_deploy_defaults_take_max_failed():
-    from flows.deploy import DeployError, build_defaults
+    from tetrapipe.flows.deploy import DeployError, build_defaults
 
     assert build_defaults(max_failed=0.05)["max_failed"] == 0.05
     with pytest.raises(DeployError, match="max_failed"):
@@ -89,7 +89,7 @@ def _cli_build(src, out, *extra):
 def car_tree(toy_tree_bad, tmp_path):
     """A source of one good car, one malformed car (unreadable) and one model folder
     without its mesh, copied from the toy tree (so a test may remove entries)."""
-    from pipeline.toy import BAD_SYNSET
+    from tetrapipe.pipeline.toy import BAD_SYNSET
 
     src = tmp_path / "src"
     for model_id in ("toy_car_0", "toy_garbage_0", "toy_missing_0"):
@@ -103,7 +103,7 @@ def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect
     exit 0; the mesh-less folder is skipped throughout, never failed."""
     from prefect.client.schemas.objects import StateType
 
-    from pipeline.toy import BAD_SYNSET
+    from tetrapipe.pipeline.toy import BAD_SYNSET
 
     out = tmp_path / "out"
     res, s = _cli_build(car_tree, out)
@@ -156,9 +156,9 @@ def test_zero_done_is_failed_and_python_callers_get_the_summary(toy_tree_bad, tm
     result, and run_build_cli exits 4."""
     from prefect.client.schemas.objects import StateType
 
-    from flows.build import build_dataset
-    from flows.build_cli import run_build_cli
-    from pipeline.toy import BAD_SYNSET
+    from tetrapipe.flows.build import build_dataset
+    from tetrapipe.flows.build_cli import run_build_cli
+    from tetrapipe.pipeline.toy import BAD_SYNSET
 
     src, out = tmp_path / "src", tmp_path / "out"
     shutil.copytree(toy_tree_bad / BAD_SYNSET / "toy_noface_0", src / BAD_SYNSET / "toy_noface_0")
@@ -181,7 +181,7 @@ def test_zero_done_is_failed_and_python_callers_get_the_summary(toy_tree_bad, tm
 def test_all_done_is_completed(procedural_tree, tmp_path, prefect_harness):
     from prefect.client.schemas.objects import StateType
 
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     state = build_dataset(source=str(procedural_tree), out=str(tmp_path / "out"), limit=1,
                           preset="smoke", resolution=16, runner="thread", return_state=True)

@@ -1,5 +1,5 @@
-"""diffusion.sample (noise, slerp, the sample call and its preview function),
-diffusion.extract (mesh extraction), pipeline.meshio (mesh files), fitting.preview (the
+"""tetrapipe.diffusion.sample (noise, slerp, the sample call and its preview function),
+tetrapipe.diffusion.extract (mesh extraction), tetrapipe.pipeline.meshio (mesh files), tetrapipe.fitting.preview (the
 preview sheet) and the evaluate flow's mesh collection and metrics (flows/evaluate.py)."""
 from __future__ import annotations
 
@@ -16,18 +16,18 @@ from scipy.optimize import linear_sum_assignment
 from test_train import R, TinyConfig, tiny_factory, write_dataset
 from typer.testing import CliRunner
 
-from diffusion import sample as sm
-from diffusion import train as tr
-from diffusion.extract import extract_mesh
-from fitting.preview import preview_grid
-from flows import demo
-from flows.cli import app
-from flows.evaluate import evaluate_folders, mesh_files, point_clouds
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.errors import ShapeError
-from pipeline.grid import make_grid
-from pipeline.meshio import glb_bytes, read_mesh, write_mesh
+from tetrapipe.diffusion import sample as sm
+from tetrapipe.diffusion import train as tr
+from tetrapipe.diffusion.extract import extract_mesh
+from tetrapipe.fitting.preview import preview_grid
+from tetrapipe.flows import demo
+from tetrapipe.flows.cli import app
+from tetrapipe.flows.evaluate import evaluate_folders, mesh_files, point_clouds
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.grid import make_grid
+from tetrapipe.pipeline.meshio import glb_bytes, read_mesh, write_mesh
 
 
 # ---------------------------------------------------------------------------- noise
@@ -226,7 +226,7 @@ def test_sample_hands_its_meshes_to_the_preview_function_it_is_given(trained_run
     assert doc["preview"] is None and not (tmp_path / "n" / sm.PREVIEW_NAME).exists()
     # the sampler has no renderer of its own: True (or any non-function) is refused up front
     for bad in (True, "yes"):
-        with pytest.raises(TypeError, match="fitting.preview.preview_grid"):
+        with pytest.raises(TypeError, match="tetrapipe.fitting.preview.preview_grid"):
             _sample(trained_run, tmp_path / "t", count=1, preview=bad)
     assert not (tmp_path / "t").exists()
 
@@ -385,7 +385,7 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     assert str(run / tr.LOSS_PNG_NAME) in text and f"samples: {samples}" in text
     run_cfg = json.loads((run / tr.CONFIG_NAME).read_text())
     assert run_cfg["data"]["folder"].endswith("category/consolidated")
-    # the demo's preset (flows.demo.DEMO_TRAIN_PRESET: x-prediction on standardised channels,
+    # the demo's preset (tetrapipe.flows.demo.DEMO_TRAIN_PRESET: x-prediction on standardised channels,
     # the small network, 2 threads)
     assert run_cfg["train"]["standardize"] and run_cfg["diffusion"]["prediction"] == "x"
     assert run_cfg["train"]["threads"] == demo.DEMO_TRAIN_THREADS == 2

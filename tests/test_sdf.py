@@ -6,8 +6,8 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
-from pipeline import sdf
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline import sdf
+from tetrapipe.pipeline.errors import ShapeError
 
 R = 0.6
 

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import pytest
 
-from flows.deploy import AUTOMATION_NAME
-from pipeline import manifest as mf
-from pipeline import store
+from tetrapipe.flows.deploy import AUTOMATION_NAME
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
 
 PREFECT = str(Path(sys.executable).with_name("prefect"))
 SMOKE = {"preset": "smoke", "resolution": 16}
@@ -235,7 +235,7 @@ def cli(env: dict, *args, timeout: float = 180) -> subprocess.CompletedProcess:
 
 
 def deploy(env: dict, pool: str, *args) -> dict:
-    r = cli(env, sys.executable, "-m", "flows.cli", "deploy", "--pool", pool, "--json", *args)
+    r = cli(env, sys.executable, "-m", "tetrapipe.flows.cli", "deploy", "--pool", pool, "--json", *args)
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads(r.stdout)
 
@@ -279,7 +279,7 @@ def check_dataset(out: Path, expected: set[str]) -> dict:
 
 
 def first_keys(tree: Path, n: int) -> set[str]:
-    from pipeline.shapenet import discover
+    from tetrapipe.pipeline.shapenet import discover
 
     return {f"{r.synset}/{r.model_id}" for r in discover(tree, limit=n)}
 
@@ -320,7 +320,7 @@ def deploy_build_and_check(api: str, env: dict, tmp: Path, tree: Path, pool: str
         from prefect.client.schemas.actions import WorkPoolCreate
 
         c.create_work_pool(WorkPoolCreate(name="not-process", type="docker"))
-    r = cli(env, sys.executable, "-m", "flows.cli", "deploy", "--pool", "not-process")
+    r = cli(env, sys.executable, "-m", "tetrapipe.flows.cli", "deploy", "--pool", "not-process")
     assert r.returncode == 2 and "work pool 'not-process' has type 'docker'" in r.stderr, r.stderr
     with worker(env, pool, tmp / "worker.log") as w:
         run_id = trigger(env, "build-dataset/tetrapipe")     # the deployment's defaults
@@ -345,7 +345,7 @@ def deploy_build_and_check(api: str, env: dict, tmp: Path, tree: Path, pool: str
 # ----------------------------------------------------------------------------- tests
 def test_deploy_refuses_bad_options_before_contacting_a_server(tmp_path):
     env = _clean_env(tmp_path / "home", PREFECT_API_URL="http://127.0.0.1:9/api")
-    py = [sys.executable, "-m", "flows.cli", "deploy", "--pool", "p"]
+    py = [sys.executable, "-m", "tetrapipe.flows.cli", "deploy", "--pool", "p"]
     for args, msg in ((["--preset", "huge"], "unknown preset 'huge'"),
                       (["--cron", "0 2 * * *"], "cron schedule needs default source and out"),
                       (["--cron", "not a cron", "--source", "/a", "--out", "/b"], "bad cron"),
@@ -365,7 +365,7 @@ def test_deploy_refuses_bad_options_before_contacting_a_server(tmp_path):
 
 
 def test_build_defaults_are_absolute_and_checked(tmp_path, monkeypatch):
-    from flows.deploy import DeployError, build_defaults
+    from tetrapipe.flows.deploy import DeployError, build_defaults
 
     monkeypatch.chdir(tmp_path)
     p = build_defaults(source="src", out="out", preset="smoke", limit=None)

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.errors import ShapeError
-from pipeline.ingest import load_record
-from pipeline.shapenet import SYNSETS, ShapeRecord, discover, safe_id, synset_id
+from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.ingest import load_record
+from tetrapipe.pipeline.shapenet import SYNSETS, ShapeRecord, discover, safe_id, synset_id
 
 TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
 
@@ -190,7 +190,7 @@ def test_clean_v2_fast_path_agrees_with_the_general_checks(tmp_path, monkeypatch
     way. Discovery gives the same records with the fast path switched off."""
     import os
 
-    from pipeline import shapenet as sn
+    from tetrapipe.pipeline import shapenet as sn
 
     root = tmp_path / "src"
     syn = root / "02691156"
@@ -225,7 +225,7 @@ def test_discovery_of_a_relative_root_gives_normalised_paths(tmp_path, monkeypat
     """The fast path keeps mesh and folder paths as strs until read: they must equal
     str(Path(...)) (scandir's paths under "." start with "./"), the same as the general path
     gives, and the same records either way; mesh_text reads them without making a Path."""
-    from pipeline import shapenet as sn
+    from tetrapipe.pipeline import shapenet as sn
 
     put(tmp_path / "02691156" / "a" / "models" / "model_normalized.obj")
     put(tmp_path / "02691156" / "b" / "models" / "model_normalized.obj")

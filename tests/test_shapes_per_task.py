@@ -8,10 +8,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from flows import build as fb
-from flows.build import BuildArgumentError, build_dataset, check_shapes_per_task
-from flows.cli import app
-from pipeline import manifest as mf
+from tetrapipe.flows import build as fb
+from tetrapipe.flows.build import BuildArgumentError, build_dataset, check_shapes_per_task
+from tetrapipe.flows.cli import app
+from tetrapipe.pipeline import manifest as mf
 
 KW = dict(preset="smoke", resolution=16, workers=2, runner="thread")
 
@@ -45,7 +45,7 @@ def test_chunks_give_the_same_records_with_fewer_task_runs(procedural_tree, tmp_
 
 
 def test_a_bad_mesh_in_a_chunk_fails_alone(toy_tree_bad, tmp_path, prefect_harness):
-    from pipeline.toy import BAD_SYNSET
+    from tetrapipe.pipeline.toy import BAD_SYNSET
 
     s = build_dataset(source=str(toy_tree_bad), out=str(tmp_path / "out"), synsets=[BAD_SYNSET],
                       shapes_per_task=3, **KW)
@@ -88,7 +88,7 @@ def test_shapes_per_task_must_be_a_positive_integer(bad):
 
 
 def test_cli_and_deploy_take_the_option(tmp_path):
-    from flows.deploy import DeployError, build_defaults
+    from tetrapipe.flows.deploy import DeployError, build_defaults
 
     res = CliRunner().invoke(app, ["build", str(tmp_path), str(tmp_path / "o"), "--shapes-per-task", "0"])
     assert res.exit_code == 2

@@ -1,4 +1,4 @@
-"""pipeline.statcache and its use by the done-check (issue 12: cheap reruns)."""
+"""tetrapipe.pipeline.statcache and its use by the done-check (issue 12: cheap reruns)."""
 from __future__ import annotations
 
 import json
@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import manifest as mf
-from pipeline import statcache as sc
-from pipeline import store
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import statcache as sc
+from tetrapipe.pipeline import store
 
 
 def _old(path, seconds=10):
@@ -175,7 +175,7 @@ def test_build_rerun_reads_only_what_changed(procedural_tree, tmp_path, prefect_
     everything."""
     import shutil
 
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     src = tmp_path / "src"
     shutil.copytree(procedural_tree, src)
@@ -213,7 +213,7 @@ def test_build_rerun_reads_only_what_changed(procedural_tree, tmp_path, prefect_
 def test_rerun_removes_the_work_folder_of_a_done_shape(procedural_tree, tmp_path, prefect_harness):
     # killed between its record's meta.json and the work folder's removal: the next build
     # finds the shape done and removes the leftover checkpoints (no task run needed)
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     out = tmp_path / "out"
     kw = dict(source=str(procedural_tree), out=str(out), preset="smoke", limit=1, workers=1,
@@ -236,8 +236,8 @@ def test_status_memo_rereads_exactly_the_changed_shapes(procedural_tree, tmp_pat
     classifies everything again; the memo equals a classification without it."""
     import shutil
 
-    from flows.build import build_dataset
-    from flows.status import build_status
+    from tetrapipe.flows.build import build_dataset
+    from tetrapipe.flows.status import build_status
 
     src = tmp_path / "src"
     shutil.copytree(procedural_tree, src)
@@ -281,7 +281,7 @@ def test_status_memo_rereads_exactly_the_changed_shapes(procedural_tree, tmp_pat
 
 
 def test_status_json_round_trips_with_one_shape_per_line():
-    from flows.status import status_json
+    from tetrapipe.flows.status import status_json
 
     shapes = [{"synset": "s", "model_id": f"m{i}", "status": "done", "metrics": {"cd": i / 3},
                "warnings": ["a \"quoted\"\nline"]} for i in range(5)]
@@ -303,7 +303,7 @@ def test_status_json_round_trips_with_one_shape_per_line():
 def test_stat_cache_saves_numpy_scalars_in_a_memo(tmp_path):
     import numpy as np
 
-    from pipeline.statcache import StatCache
+    from tetrapipe.pipeline.statcache import StatCache
 
     c = StatCache(tmp_path / "c.json")
     c.remember_state("s/m", "ctx", [], [], {"metrics": {"cd": np.float64(0.5)}})

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import store
+from tetrapipe.pipeline import store
 
 
 def _arrays(n=10):
@@ -74,7 +74,7 @@ def test_record_key_changes_with_each_input():
 
 
 def test_atomic_write_leaves_no_temp_on_error_and_sweep_removes_only_temps(tmp_path):
-    from pipeline import atomic
+    from tetrapipe.pipeline import atomic
 
     target = tmp_path / "a" / "x.json"
     atomic.write_json(target, {"v": 1})

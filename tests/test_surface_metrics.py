@@ -8,8 +8,8 @@ import pytest
 import torch
 import trimesh
 
-from pipeline import surface_metrics as sm
-from pipeline.errors import ShapeError
+from tetrapipe.pipeline import surface_metrics as sm
+from tetrapipe.pipeline.errors import ShapeError
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_sphere_against_its_analytic_radius():
     p_pts, _ = sm.sample_surface(pv, pf, 20_000, seed=0)
     d_pg, _ = sm.point_mesh_distance(p_pts, gv, gf)
     np.testing.assert_allclose(d_pg, r - np.linalg.norm(p_pts, axis=1), atol=5e-5)
-    from pipeline.sdf import _sq_distance_numpy
+    from tetrapipe.pipeline.sdf import _sq_distance_numpy
     g_pts, _ = sm.sample_surface(gv, gf, 2_000, seed=1)
     d_gp, _ = sm.point_mesh_distance(g_pts, pv, pf)
     np.testing.assert_allclose(d_gp, np.sqrt(_sq_distance_numpy(pv, pf, g_pts)[0]), atol=1e-12)
@@ -308,7 +308,7 @@ def test_image_metrics_take_torch_tensors():
 
 
 def test_largest_component_share_is_the_area_fraction_of_the_biggest_piece():
-    from pipeline.surface_metrics import largest_component_share, mesh_components
+    from tetrapipe.pipeline.surface_metrics import largest_component_share, mesh_components
 
     tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)       # area 0.5
     big = tri * np.sqrt(3.0) + [5, 0, 0]                             # area 1.5, disjoint

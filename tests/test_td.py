@@ -20,10 +20,10 @@ import torch
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
-from pipeline import dataset as ds
-from pipeline import grid as G
-from pipeline import manifest as mf
-from pipeline import store, td
+from tetrapipe.pipeline import dataset as ds
+from tetrapipe.pipeline import grid as G
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store, td
 
 GRIDS = Path(__file__).resolve().parent / "data" / "td_grids"     # TD's files, see NOTICE
 TD16, TD32 = GRIDS / "16_tets.npz", GRIDS / "32_tets.npz"
@@ -104,7 +104,7 @@ def test_load_td_grid_keeps_order_and_records_the_frame():
 
 
 def test_hierarchy_accepts_a_grid_file(tmp_path):
-    from diffusion.hierarchy import build_hierarchy
+    from tetrapipe.diffusion.hierarchy import build_hierarchy
 
     base = G.load_grid(TD32)
     h = build_hierarchy([32, 24, 16], cache_dir=tmp_path, base=base)
@@ -131,7 +131,7 @@ def test_colour_and_units_conversions():
 @pytest.fixture(scope="module")
 def td_build(procedural_tree, tmp_path_factory, prefect_harness):
     """One textured procedural toy shape fitted (smoke preset) on TD's 32_tets.npz."""
-    from flows.build import build_dataset
+    from tetrapipe.flows.build import build_dataset
 
     out = tmp_path_factory.mktemp("td_build") / "out"
     summary = build_dataset(source=str(procedural_tree), out=str(out), preset="smoke", limit=1,
@@ -336,7 +336,7 @@ def test_export_refuses_unsafe_names_from_the_manifest(tmp_path):
 
 
 def test_cli_grid_conflicts_exit_2(tmp_path, procedural_tree):
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
 
     runner = CliRunner()
     mesh = next(procedural_tree.rglob("model_normalized.obj"))
@@ -353,9 +353,9 @@ def test_cli_grid_conflicts_exit_2(tmp_path, procedural_tree):
 def test_train_and_sample_on_a_grid_file(td_build, tmp_path):
     """The model side runs on TD's grid: hierarchy level 0 is the file's grid (pruned with the
     toy preset's rings), the run keeps a copy of it, and sampling needs no dataset."""
-    from diffusion import sample as sm
-    from diffusion import train as tr
-    from diffusion.config import ModelConfig
+    from tetrapipe.diffusion import sample as sm
+    from tetrapipe.diffusion import train as tr
+    from tetrapipe.diffusion.config import ModelConfig
 
     ds.consolidate(td_build, include_low_quality=True)
     run = tmp_path / "run"

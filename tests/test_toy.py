@@ -9,9 +9,9 @@ import pytest
 import trimesh
 from PIL import Image
 
-from pipeline import toy
-from pipeline.errors import REASONS
-from pipeline.toy import (
+from tetrapipe.pipeline import toy
+from tetrapipe.pipeline.errors import REASONS
+from tetrapipe.pipeline.toy import (
     BAD_CASES,
     BAD_SYNSET,
     MIN_THICKNESS,

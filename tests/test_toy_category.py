@@ -1,4 +1,4 @@
-"""Procedural toy categories (`pipeline.toy.category_member` / `make_category`): determinism,
+"""Procedural toy categories (`tetrapipe.pipeline.toy.category_member` / `make_category`): determinism,
 real variation, valid members, the split CSV, the `tetrapipe toy --category` CLI, and the
 classic toy tree left byte-identical."""
 from __future__ import annotations
@@ -15,10 +15,10 @@ import trimesh
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
-from pipeline import toy
-from pipeline.ingest import load_shape
-from pipeline.shapenet import discover
-from pipeline.toy import (
+from tetrapipe.pipeline import toy
+from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.shapenet import discover
+from tetrapipe.pipeline.toy import (
     CATEGORY_SPLIT,
     COLOUR_RANGES,
     MIN_THICKNESS,
@@ -292,7 +292,7 @@ def test_plain_members_are_the_textured_ones_in_solid_colours(tmp_path, category
 
 
 def test_cli_plain(tmp_path):
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
     res = CliRunner().invoke(app, ["toy", str(tmp_path / "p"), "--category", "car", "--count",
                                    "2", "--plain"])
     assert res.exit_code == 0, res.output
@@ -356,7 +356,7 @@ def test_make_category_rejects():
 # ------------------------------------------------------------------------------ CLI
 
 def test_cli_category(tmp_path):
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
     runner = CliRunner()
     out = tmp_path / "cat"
     res = runner.invoke(app, ["toy", str(out), "--category", "chair", "--count", "4",
@@ -378,7 +378,7 @@ def test_cli_category(tmp_path):
     (["--count", "3"], "--count needs --category"),
 ])
 def test_cli_category_errors(tmp_path, args, msg):
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
     res = CliRunner().invoke(app, ["toy", str(tmp_path / "x"), *args])
     assert res.exit_code == 2
     assert msg in res.output
@@ -386,7 +386,7 @@ def test_cli_category_errors(tmp_path, args, msg):
 
 
 def test_cli_without_category_is_the_toy_tree(tmp_path):
-    from flows.cli import app
+    from tetrapipe.flows.cli import app
     res = CliRunner().invoke(app, ["toy", str(tmp_path / "cli"), "--no-samples", "--seed", "2"])
     assert res.exit_code == 0, res.output
     ref = make_toy_tree(tmp_path / "ref", samples=False, seed=2)

@@ -1,4 +1,4 @@
-"""diffusion.train: the training loop, checkpoints, exact resume, loss log and plot.
+"""tetrapipe.diffusion.train: the training loop, checkpoints, exact resume, loss log and plot.
 
 The loop is exercised with a tiny per-vertex network (fast); tests/test_memorisation.py
 runs the real TetUNet end to end.
@@ -16,15 +16,15 @@ import torch
 from PIL import Image
 from torch import nn
 
-from diffusion import sample as sm
-from diffusion import train as tr
-from diffusion.config import ModelConfig, TrainConfig
-from diffusion.process import Diffusion, DiffusionConfig
-from flows.presets import train_configs
-from pipeline import manifest as mf
-from pipeline import store
-from pipeline.dataset import TetDataset
-from pipeline.grid import make_grid
+from tetrapipe.diffusion import sample as sm
+from tetrapipe.diffusion import train as tr
+from tetrapipe.diffusion.config import ModelConfig, TrainConfig
+from tetrapipe.diffusion.process import Diffusion, DiffusionConfig
+from tetrapipe.flows.presets import train_configs
+from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.dataset import TetDataset
+from tetrapipe.pipeline.grid import make_grid
 
 R = 8
 
@@ -400,7 +400,7 @@ def test_cosine_schedule_reaches_its_floor_at_the_planned_step_and_the_log_recor
 def test_sdf_band_is_the_training_target(dataset, tmp_path):
     """TrainConfig.sdf_band reaches the batches: their sdf channel is the band of the
     dataset's signs (same signs, magnitudes 1/(w+1) .. 1), the other channels unchanged."""
-    from pipeline.dataset import dataset_grid, sdf_band
+    from tetrapipe.pipeline.dataset import dataset_grid, sdf_band
 
     plain_ds, folder = tr.load_training_set(dataset)
     band_ds, _ = tr.load_training_set(dataset, sdf_band=2)

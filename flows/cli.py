@@ -458,7 +458,7 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
 def export(out: Path = typer.Argument(..., help="dataset output folder"),
            dest: Path = typer.Argument(..., help="export folder"),
            fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion's layout (<synset>/<model_id>/mesh_data/sample.pth, all.csv, tetrahedra/<R>/<R>_tets.npz)"),
-           td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match)"),
+           td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match); without it such a dataset is written in Quartet's own order, which equals TD's files"),
            include_low_quality: bool = typer.Option(False, "--include-low-quality")):
     """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's)."""
     from tetrapipe.pipeline.dataset import export_td

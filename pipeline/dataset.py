@@ -59,6 +59,7 @@ from typing import Iterator
 
 import numpy as np
 import torch
+from tetrapipe.pipeline.quartet import quartet_cube
 
 from tetrapipe.pipeline import atomic, store, td
 from tetrapipe.pipeline import manifest as mf
@@ -566,9 +567,10 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
     linear RGB; DEST/all.csv (split from the build's split CSV, else train);
     DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `tetrapipe.pipeline.td`).
 
-    The dataset's grid must be a grid file (``build --grid FILE``), or with `td_grid` the
-    generated ``make_grid(R, "quartet")``, which is mapped onto that file's order by exact
-    coordinate match. Anything else (the default cube grid) raises td.TDError before a file
+    The dataset's grid must be a grid file (``build --grid FILE``) or the generated
+    ``make_grid(R, "quartet")``, which is mapped by exact coordinate match onto Quartet's own
+    order (`tetrapipe.pipeline.quartet.quartet_cube`, equal to TD's grid files), or with
+    `td_grid` onto that file's order. Anything else (the default cube grid) raises td.TDError before a file
     is written. Every file is written atomically; a rerun rewrites the same bytes. Returns
     the sample paths.
     """
@@ -589,8 +591,8 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
     (ghash, gdoc), = grids.items()
     info = (mf.read_build_info(out) or {}).get("grid") or {}
     r = int(gdoc.get("resolution") or 0)
-    perm = None
-    if td_grid is not None:
+    perm = grid_src = None
+    if td_grid is not None or gdoc.get("source") == "a15-quartet":
         if gdoc.get("source") != "a15-quartet":
             raise td.TDError(f"{out}: --td-grid maps a dataset fitted on make_grid(R, "
                              f"'quartet') onto a TD grid file; this one was fitted on "
@@ -598,13 +600,14 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
         ours = make_grid(r, boundary="quartet")
         if ours.hash != ghash:
             raise td.TDError(f"{out}: the records' quartet grid differs from this code's")
-        tv, tt = td.grid_arrays(td_grid)
+        # without --td-grid: Quartet's own order, re-enacted (equals TD's files; quartet.py)
+        tv, tt = td.grid_arrays(td_grid) if td_grid is not None else quartet_cube(r)
         perm = td.lattice_permutation(ours.vertices, r, tv)
         inv = np.empty_like(perm)
         inv[perm] = np.arange(len(perm))
         if not _same_tets(inv[ours.tets], tt):
-            raise td.TDError(f"{td_grid}: same vertices as the dataset grid but other tets")
-        grid_src = Path(td_grid)
+            raise td.TDError(f"{td_grid or 'quartet_cube'}: same vertices as the dataset grid "
+                             f"but other tets")
     elif info.get("hash") == ghash and info.get("file") and (out / info["file"]).is_file():
         grid_src = out / info["file"]          # built with --grid FILE: the file's own order
     else:
@@ -613,7 +616,8 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
             f"which is not TetraDiffusion's grid file and cannot be mapped onto it exactly; "
             f"rebuild with --grid tetrahedra/{r}/{r}_tets.npz (TD's own file) to export for "
             f"TetraDiffusion")
-    tv, tt = td.grid_arrays(grid_src)
+    if grid_src is not None:
+        tv, tt = td.grid_arrays(grid_src)
     paths, rows = [], []
     for s in chosen:
         rec = store.read_record(s.folder)

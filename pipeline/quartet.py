@@ -184,19 +184,44 @@ def _triangle_distance(x0: np.ndarray, x1: np.ndarray, x2: np.ndarray, x3: np.nd
     return np.where(inside, _dist(x0, proj), edge)
 
 
+def _two_sum(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Error-free a + b = x + y (doubles, Knuth)."""
+    x = a + b
+    z = x - a
+    return x, (a - (x - z)) + (b - z)
+
+
+def _two_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Error-free a * b = x + y (doubles, Dekker's split; numpy fuses no multiply-add)."""
+    x = a * b
+    ca, cb = 134217729.0 * a, 134217729.0 * b
+    a1 = ca - (ca - a)
+    b1 = cb - (cb - b)
+    a2, b2 = a - a1, b - b1
+    return x, a2 * b2 - (((x - a1 * b1) - a2 * b1) - a1 * b2)
+
+
 def _orientation(x1, y1, x2, y2) -> tuple[np.ndarray, np.ndarray]:
-    """Quartet's 2D orientation (doubles): sign and twice the signed area, exact when the
-    float result is within its rounding bound, then its tie-breaking rules."""
+    """Quartet's 2D orientation (doubles): sign and twice the signed area y1 x2 - x1 y2,
+    re-evaluated exactly (as a four-term expansion) where the float result is within its
+    rounding bound, then its tie-breaking rules for a zero area."""
     p, q = y1 * x2, x1 * y2
     area = p - q
     bound = 5 * np.finfo(np.float64).eps * (np.abs(p) + np.abs(q))
-    for i in np.flatnonzero(np.abs(area) < bound):       # rare: exact on a few entries
-        area[i] = float(Fraction(float(y1[i])) * Fraction(float(x2[i]))
-                        - Fraction(float(x1[i])) * Fraction(float(y2[i])))
+    close = np.abs(area) < bound
+    if close.any():
+        a, b = _two_product(y1[close], x2[close])
+        c, d = _two_product(-x1[close], y2[close])
+        e, h = _two_sum(c, b)
+        f, g = _two_sum(e, a)
+        m, n_ = _two_sum(d, h)
+        k, l_ = _two_sum(m, g)
+        i, j = _two_sum(k, f)
+        area = area.copy()
+        area[close] = i + (j + (l_ + n_))
     sign = np.sign(area).astype(np.int64)
-    tie = sign == 0
     alt = np.where(y2 > y1, 1, np.where(y2 < y1, -1, np.where(x1 > x2, 1, np.where(x1 < x2, -1, 0))))
-    return np.where(tie, alt, sign), area
+    return np.where(sign == 0, alt, sign), area
 
 
 def _crossings(dx: np.float32, n: int, jk: np.ndarray) -> np.ndarray:

@@ -299,9 +299,7 @@ def test_td_grid_maps_a_quartet_dataset_by_coordinates(tmp_path):
     store.write_record(mf.record_folder(out, "s", "m"), sdf=sdf, deform=deform, color=color, meta=meta)
     mf.Manifest(out).append({"synset": "s", "model_id": "m", "status": "done", "record_key": "k",
                              "split": "val"})
-    with pytest.raises(td.TDError, match="rebuild with --grid"):
-        ds.export_td(out, tmp_path / "refused")           # no --td-grid: nothing to map onto
-    assert not (tmp_path / "refused").exists()
+    # without --td-grid it exports in Quartet's own order (tests/test_quartet_order.py)
     with pytest.raises(td.TDError):
         ds.export_td(out, tmp_path / "refused", td_grid=TD32)     # another R
     assert not (tmp_path / "refused").exists()

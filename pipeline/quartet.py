@@ -29,8 +29,10 @@ arithmetic. With an inexact one (TD's 48 and 96: ``str(1/R)``; TD's 128: ``"%f" 
 `TD_SPACING`) phi at nodes on the cube's faces is a rounding residue whose sign decides which
 outside tets step 1 emits and so the order; that residue is reproduced by evaluating Quartet's
 float32 point-triangle distance and its double-precision ray-parity sign test the way it does
-(same operations, same order). Checked bit for bit against TD's files at R=16, 32, 48, 64, 96
-and against the vertex order of TD's 128_verts.npz (tests/test_quartet_order.py).
+(same operations, same order). Checked bit for bit (vertices and indices) against TD's files
+at R=16, 32, 48, 64, 96, against the float16 vertices of TD's tetrahedra/128/128_verts.npz, and
+against Quartet built from source (g++ -O3) at R=128 with both spacings; tests/test_quartet_order.py
+checks R=16 and 32 (the files this repository holds) and the invariants at R=24 and 40.
 
 Frames: TD's files are in [0, 1]^3 and in Quartet's axis convention, which is the one
 `make_grid(R, "quartet")` uses (its vertices ([-1, 1]^3) are 2 x - 1 of these, in another order).

@@ -139,7 +139,7 @@ def parse_float32(text: str) -> np.float32:
 def quartet_tile() -> np.ndarray:
     """(46, 4, 3) int64: Quartet's tile in its node frame (offsets from the tile's first node),
     tets in emission order, corners in Quartet's order."""
-    from tetrapipe.pipeline.grid import a15_tile        # deferred: qhull, once per process
+    from tetrapipe.pipeline.grid import a15_tile  # deferred: qhull, once per process
 
     tile = a15_tile()
     rows = QUARTET_TILE

@@ -35,6 +35,7 @@ from tetrapipe.diffusion.extract import extract_mesh
 from tetrapipe.diffusion.process import EMA, Diffusion, DiffusionConfig
 from tetrapipe.diffusion.train import (
     CHECKPOINT_NAME,
+    check_run_checkpoint,
     default_model_factory,
     load_checkpoint,
     make_pruning,
@@ -101,6 +102,7 @@ class LoadedRun:
         if not path.is_file():
             raise FileNotFoundError(f"{path} is missing: train first")
         ck = load_checkpoint(path)
+        check_run_checkpoint(ck, path)     # values checked before anything is built
         self.checkpoint = ck
         self.data = ck["data"]
         self.step = int(ck["step"])
@@ -109,6 +111,12 @@ class LoadedRun:
         if self.data.get("grid_file"):
             grid0 = grid_from_doc({"file": self.data["grid_file"], "hash": self.data["grid_hash"]},
                                   self.run_dir)
+        generated = None
+        if grid0 is None:        # the grid (and its hash) before the model
+            generated = make_grid(self.resolution)
+            if generated.hash != self.data["grid_hash"]:
+                raise ValueError(f"{path}: grid R={self.resolution} of this code differs from "
+                                 f"the run's (hash {str(self.data['grid_hash'])[:12]})")
         self.pruning = None
         pr = ck.get("pruning")
         if pr is not None:
@@ -131,7 +139,7 @@ class LoadedRun:
         model.to(self.device).eval()
         self.model = model
         self.diffusion = Diffusion(DiffusionConfig(**ck["diffusion_config"]))
-        self.grid = grid0 if grid0 is not None else make_grid(self.resolution)
+        self.grid = grid0 if grid0 is not None else generated
         if self.grid.hash != self.data["grid_hash"]:
             raise ValueError(f"grid R={self.resolution} of this code differs from the run's")
         self.num_vertices = int(self.data["num_vertices"])
@@ -211,6 +219,9 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     for k, (name, tag, z, g) in enumerate(jobs):
         t0 = time.perf_counter()
         raw = run.generate(z, g, steps, eta=eta)
+        if not np.isfinite(raw).all():       # nothing written for a diverged sample
+            raise ValueError(f"{run.run_dir}: sample {name} has non-finite values (a diverged "
+                             f"model or a bad checkpoint); nothing written for it")
         v, f, c = extract_mesh(raw, run.grid)
         seconds = time.perf_counter() - t0
         stem = out_dir / name

@@ -743,6 +743,10 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     task_timeout = cfg.timeout(overrides.get("resolution"))
     out_p = Path(out).absolute()
     source = str(Path(source).resolve())    # absolute paths in records survive a cwd change
+    try:        # a non-empty folder that no build made is not swept, nor built into
+        mf.check_out_folder(out_p)
+    except ValueError as exc:
+        raise BuildArgumentError(str(exc)) from None
     out_p.mkdir(parents=True, exist_ok=True)
     with BuildLock(out_p, command=f"{FLOW_NAME} {source} {out_p}") as lock, \
             mf.stat_cache(out_p, verify=verify) as scache:

@@ -262,6 +262,11 @@ def demo(out: Path = typer.Argument(Path("demo-out"), help="output folder"),
     """Main job on the bundled toy data: toy tree -> build-dataset -> status and report; a procedural category -> build-dataset (oracle, R=32) -> train the demo model for minutes -> sample meshes."""
     if train:
         _quiet_prefect()
+    for p in (out.absolute(), *out.absolute().parents):   # before the toy tree is written
+        if (p / "build.json").is_file():
+            _err(f"error: {out} lies in the build output {p} (it holds build.json): the demo "
+                 f"writes its own source and dataset folders; choose another folder")
+            raise typer.Exit(2)
     from tetrapipe.flows.demo import run_demo
 
     code = run_demo(out, preset=preset, workers=workers, train=train, train_minutes=train_minutes,
@@ -400,8 +405,13 @@ def _rescore_all(out: Path, force: bool) -> dict:
             gdoc = meta.get("grid") or {}
             if "resolution" not in gdoc:
                 raise RescoreError(f"{folder}: meta.json has no grid.resolution")
+            # the dataset's grid (build.json's), never one a record's meta.json names alone
+            ddoc = info.get("grid") or {}
+            if ddoc.get("hash") and gdoc.get("hash") != ddoc.get("hash"):
+                raise RescoreError(f"{folder}: meta.json's grid ({str(gdoc.get('hash'))[:12]}) "
+                                   f"is not the dataset's ({str(ddoc['hash'])[:12]}, build.json)")
             if gdoc.get("hash") not in grids:
-                grids[gdoc.get("hash")] = grid_from_doc(gdoc, out)
+                grids[gdoc.get("hash")] = grid_from_doc(ddoc if ddoc.get("hash") else gdoc, out)
             new = rescore_record(folder, grid=grids[gdoc.get("hash")], force=force)
         except Exception as exc:        # this record only: report it and go on
             msg = str(exc) if str(folder) in str(exc) else f"{folder}: {exc}"
@@ -483,6 +493,7 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
             fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion's layout"),
             grid_file: Path = typer.Option(..., "--grid", help="the grid file TD fitted on (e.g. tetrahedra/128/128_tets.npz)"),
             meshes: Optional[Path] = typer.Option(None, "--meshes", help="source mesh tree (e.g. ShapeNet) to score each record against"),
+            force: bool = typer.Option(False, "--force", help="import into an OUT that holds another build (preset or grid) or other files"),
             as_json: bool = typer.Option(False, "--json", help="print the import summary as JSON on stdout")):
     """Read a TD-fitted dataset into tetrapipe records (status / consolidate / train / sample / export work on OUT). Exit 0 all imported, 3 some failed, 2 bad arguments."""
     from tetrapipe.pipeline.td import TDError, import_td
@@ -496,17 +507,20 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
     if meshes is not None and not meshes.is_dir():
         _err(f"error: --meshes {meshes}: not a folder")
         raise typer.Exit(2)
+    from tetrapipe.pipeline.manifest import printable
+
     try:
-        summary = import_td(src, out, grid_file, meshes=meshes)
+        summary = import_td(src, out, grid_file, meshes=meshes, force=force)
     except TDError as exc:
-        _err(f"error: {exc}")
+        _err(f"error: {printable(str(exc))}")
         raise typer.Exit(2)
     doc = summary.to_dict()
     if as_json:
         typer.echo(json.dumps(doc, indent=2))
     for f in summary.failures:
-        _err(f"failed {f['synset']}/{f['model_id']}: {f['reason']}: {f['message']}")
-    _err(f"imported {summary.imported}, failed {summary.failed}, scored {summary.scored} -> {out}")
+        _err(printable(f"failed {f['synset']}/{f['model_id']}: {f['reason']}: {f['message']}"))
+    _err(f"imported {summary.imported}, failed {summary.failed}, scored {summary.scored} -> "
+         f"{printable(str(out))}")
     raise typer.Exit(0 if summary.failed == 0 else 3)
 
 
@@ -631,6 +645,13 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
                   threads: Optional[int] = typer.Option(None, help="torch threads (default: the preset's, 1; give the cores when nothing else runs)"),
                   as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
+    for name, value in (("--threads", threads), ("--steps", steps), ("--batch", batch)):
+        if value is not None and value < 1:
+            _err(f"error: {name} must be >= 1, got {value}")
+            raise typer.Exit(2)
+    if max_minutes is not None and not max_minutes > 0:
+        _err(f"error: --max-minutes must be > 0, got {max_minutes}")
+        raise typer.Exit(2)
     _quiet_prefect()
     from tetrapipe.flows.train import train as train_flow
 
@@ -663,6 +684,15 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    as_json: bool = typer.Option(False, "--json", help="print samples.json on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
     _quiet_prefect()
+    from tetrapipe.diffusion.train import CHECKPOINT_NAME, check_run_checkpoint, load_checkpoint
+
+    ckpt = run / CHECKPOINT_NAME
+    if ckpt.is_file():   # its values checked before a flow, a model or a grid is started
+        try:
+            check_run_checkpoint(load_checkpoint(ckpt), ckpt)
+        except ValueError as exc:
+            _err(f"error: {exc}")
+            raise typer.Exit(2)
     from tetrapipe.flows.sample import sample as sample_flow
 
     try:

@@ -31,7 +31,7 @@ def build_status(out: str | Path, source: str | Path | None = None) -> dict:
 
     Source files and records are checked through OUT's stat cache (tetrapipe.pipeline.statcache): only
     files whose stat changed are read."""
-    with mf.stat_cache(out):
+    with mf.stat_cache(out, save_under_lock=True):   # its one write: under OUT's lock
         return _build_status(Path(out), source)
 
 
@@ -102,7 +102,7 @@ def status_json(doc: dict) -> str:
 
 def format_status(doc: dict) -> str:
     """Human-readable status: counts, then one line per shape that is not plainly done."""
-    lines = [f"{doc['out']}: done {doc['done']} (low quality {doc['low_quality']}), failed "
+    lines = [f"{mf.printable(doc['out'])}: done {doc['done']} (low quality {doc['low_quality']}), failed "
              f"{doc['failed']}, stale {doc['stale']}, pending {doc['pending']}"
              + (f", skipped (no mesh) {doc['skipped_no_mesh']}" if doc.get("skipped_no_mesh") else "")]
     for s in doc["shapes"]:
@@ -111,6 +111,7 @@ def format_status(doc: dict) -> str:
         what = s["status"] + (" (low quality)" if s["low_quality"] else "")
         why = s.get("reason") or "; ".join(s.get("quality_issues") or [])
         msg = (s.get("message") or "").splitlines()[0][:100] if s.get("message") else ""
-        lines.append(f"  {s['synset']}/{s['model_id']}: {what}" + (f": {why}" if why else "")
-                     + (f" ({msg})" if msg and s["status"] != "done" else ""))
+        lines.append(mf.printable(f"  {s['synset']}/{s['model_id']}: {what}"
+                                  + (f": {why}" if why else "")
+                                  + (f" ({msg})" if msg and s["status"] != "done" else "")))
     return "\n".join(lines)

@@ -51,6 +51,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import os
 import re
 from dataclasses import dataclass
@@ -59,11 +60,14 @@ from typing import Iterator
 
 import numpy as np
 import torch
-from tetrapipe.pipeline.quartet import quartet_cube
 
 from tetrapipe.pipeline import atomic, store, td
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline.grid import GRID_FILE_NAME, copy_grid_file, grid_from_doc, make_grid
+from tetrapipe.pipeline.lock import BuildLock, BuildLocked
+from tetrapipe.pipeline.quartet import quartet_cube
+
+log = logging.getLogger(__name__)
 
 CHANNELS = ("sdf", "deform_x", "deform_y", "deform_z", "r", "g", "b")
 CONSOLIDATED_DIR = "consolidated"
@@ -113,7 +117,13 @@ def select_records(out: str | Path, include_low_quality: bool = False,
         e = entries[key]
         if e.get("status") != "done":
             continue
-        folder = mf.record_folder(out, e["synset"], e["model_id"])
+        try:         # names from a file: a record folder under OUT and a safe split, or left out
+            folder = mf.check_record_names(out, e.get("synset"), e.get("model_id"))
+            if e.get("split"):
+                mf.check_split(e["split"])
+        except ValueError as exc:
+            log.warning("%s: manifest entry left out: %s", out / mf.MANIFEST_NAME, exc)
+            continue
         if store.validate_record(folder, key=e.get("record_key"), cache=mf.active_stat_cache()):
             continue     # changed since the manifest was written: not a done record any more
         metrics = json.loads((folder / store.META_NAME).read_text()).get("metrics", {})
@@ -225,6 +235,18 @@ def consolidate(out: str | Path, include_low_quality: bool = False,
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
     shard_size = int(shard_size)
     out = Path(out)
+    try:        # a writer under OUT: not while a build (or import, rescore) runs there
+        lock = BuildLock(out, command=f"tetrapipe consolidate {out}").acquire()
+    except BuildLocked as exc:
+        raise ValueError(str(exc)) from None
+    try:
+        return _consolidate_locked(out, include_low_quality, gate, shard_size, dtype)
+    finally:
+        lock.release()
+
+
+def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: int,
+                        dtype: str) -> dict:
     with mf.stat_cache(out):     # records checked in full before and unchanged are trusted
         chosen, low = select_records(out, include_low_quality, gate)
     if not chosen:
@@ -575,6 +597,7 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
     the sample paths.
     """
     out, dest = Path(out), Path(dest)
+    _check_dest(out, dest)
     chosen, _ = select_records(out, include_low_quality, gate)
     if not chosen:
         raise td.TDError(f"{out}: no done records to export")
@@ -619,6 +642,9 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
     if grid_src is not None:
         tv, tt = td.grid_arrays(grid_src)
     paths, rows = [], []
+    for s in chosen:          # no symlinked folder on the way: nothing written outside DEST
+        _no_dir_links(dest, td.sample_path(dest, s.synset, s.model_id).parent)
+    _no_dir_links(dest, td.grid_path(dest, r).parent)
     for s in chosen:
         rec = store.read_record(s.folder)
         arrays = td.to_td(rec.sdf, rec.deform, rec.color, store.read_extra(s.folder, "color_linear"))
@@ -632,7 +658,56 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
         rows.append((s.synset or td.NO_SYNSET, s.model_id, s.split if s.split in td.SPLITS else "train"))
     atomic.save_npz(td.grid_path(dest, r), compressed=True, vertices=tv, indices=tt)
     td.write_splits_csv(dest / td.SPLITS_NAME, rows)
+    _remove_orphans(dest, set(paths) | {td.grid_path(dest, r)})
     return paths
+
+
+def _check_dest(out: Path, dest: Path) -> None:
+    """DEST must not lie inside OUT (or hold it: export would write into a build output
+    without its lock) and must be new, empty or an earlier export (it has all.csv and
+    nothing but TD's layout), else TDError (issue 27, items 5 and 11)."""
+    o, d = os.path.realpath(out), os.path.realpath(dest)
+    if os.path.commonpath([o, d]) in (o, d):
+        raise td.TDError(f"{dest}: the export folder must not lie inside {out} or contain it")
+    if os.path.islink(dest):
+        raise td.TDError(f"{dest}: is a symlink; export into a real folder")
+    if not dest.is_dir() or not any(dest.iterdir()):
+        return
+    if not (dest / td.SPLITS_NAME).is_file():
+        raise td.TDError(f"{dest} is not empty and holds no {td.SPLITS_NAME}: not an earlier "
+                         f"export; choose a new or empty folder")
+    for entry in os.scandir(dest):
+        if entry.is_file(follow_symlinks=False) and entry.name in (td.SPLITS_NAME,) or \
+                atomic.is_temp_name(entry.name):
+            continue
+        if not entry.is_dir(follow_symlinks=False):
+            raise td.TDError(f"{dest}: {mf.printable(entry.name)} is not part of an export "
+                             f"(a {'symlink' if entry.is_symlink() else 'file'}); choose a new "
+                             f"or empty folder")
+
+
+def _no_dir_links(dest: Path, folder: Path) -> None:
+    """TDError when a folder between DEST and `folder` exists as a symlink."""
+    p = dest
+    for part in folder.relative_to(dest).parts:
+        p = p / part
+        if p.is_symlink():
+            raise td.TDError(f"{p}: a symlink inside the export folder; refused (it could "
+                             f"lead outside {dest})")
+
+
+def _remove_orphans(dest: Path, written: set[Path]) -> None:
+    """Remove from an earlier export the sample.pth and grid files this export did not write
+    (a record removed since: all.csv no longer lists it, TD's loader would trip on it), and the
+    folders left empty; nothing else is touched."""
+    keep = {os.path.abspath(p) for p in written}
+    for pattern in (f"*/*/{td.MESH_DATA}/{td.SAMPLE_NAME}", "tetrahedra/*/*_tets.npz"):
+        for p in dest.glob(pattern):
+            if os.path.abspath(p) not in keep and p.is_file() and not p.is_symlink():
+                p.unlink()
+                for d in (p.parent, p.parent.parent, p.parent.parent.parent):
+                    if d != dest and d.is_dir() and not any(d.iterdir()):
+                        d.rmdir()
 
 
 def _same_tets(a: np.ndarray, b: np.ndarray) -> bool:

@@ -20,6 +20,8 @@ REASONS = (
     "no_faces",       # vertices but no (triangle-able) faces: lines or points only
     "non_finite",     # NaN / inf coordinates
     "degenerate",     # every face has zero area, or zero extent
+    "bad_name",       # a name read from a file (split, synset, model id) that is not a safe
+                      # path component, or is reserved (issue 27, items 8-10)
     "too_large",      # over IngestLimits' max_faces / max_vertices / max_bytes, counted from
                       # the file's headers / records before the mesh is allocated
     "diverged",       # the fit produced NaN / inf after its retries

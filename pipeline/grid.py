@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetrapipe.pipeline import atomic
 from tetrapipe.pipeline.atomic import save_npz, write_bytes
 from tetrapipe.pipeline.paths import cache_dir as _cache_root
 
@@ -76,6 +77,15 @@ LOCAL_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 A15_MEAN_EDGE = (6 * 2 + 24 * math.sqrt(5) + 24 * math.sqrt(6)) / 54
 
 BOUNDARIES = ("cube", "quartet")
+
+#: The largest resolution a grid file (or a document naming a generated grid) may have: the
+#: largest preset is R=192 (paper192); R=256 is ~2.2M vertices / 12M tets. A file whose
+#: vertex spacing implies more is refused before any search (issue 27, item 1).
+MAX_RESOLUTION = 256
+#: A grid file's array caps, checked from its .npy headers before anything is decompressed:
+#: twice Quartet's counts at MAX_RESOLUTION.
+MAX_GRID_VERTICES = 2 * (MAX_RESOLUTION ** 3 // 8 + 15 * MAX_RESOLUTION ** 2 // 16 + 3 * MAX_RESOLUTION)
+MAX_GRID_TETS = 2 * (23 * MAX_RESOLUTION ** 3 // 32 + 9 * MAX_RESOLUTION ** 2 // 8 + MAX_RESOLUTION)
 
 _EDGE_I = np.array([e[0] for e in LOCAL_EDGES])
 _EDGE_J = np.array([e[1] for e in LOCAL_EDGES])
@@ -466,6 +476,17 @@ def load_grid(path: str | Path) -> TetGrid:
         return ValueError(f"{path}: not a tet grid file ({why})")
 
     try:
+        heads = atomic.npz_headers(path)
+    except ValueError as exc:
+        raise bad(f"unreadable: {exc}") from None
+    for key, cap, width in (("vertices", MAX_GRID_VERTICES, 3), ("indices", MAX_GRID_TETS, 4),
+                            ("tets", MAX_GRID_TETS, 4)):
+        h = heads.get(key)
+        if h is not None and h.nbytes > cap * width * 8:
+            raise bad(f"'{key}' declares shape {h.shape} ({h.nbytes} bytes uncompressed); a grid "
+                      f"file holds at most {cap} rows (R <= {MAX_RESOLUTION}), nothing was "
+                      f"decompressed")
+    try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: np.asarray(z[k]) for k in z.files if k in ("vertices", "indices", "tets")}
             files = sorted(z.files)
@@ -485,9 +506,14 @@ def load_grid(path: str | Path) -> TetGrid:
     if t.min() < 0 or t.max() >= len(v):
         raise bad(f"indices out of range [0, {len(v)}): min {t.min()}, max {t.max()}")
     lo, hi = v.min(axis=0), v.max(axis=0)
-    if np.any(hi - lo <= 0):
+    with np.errstate(over="ignore", invalid="ignore"):
+        extent = hi - lo
+    if not np.all(np.isfinite(extent)):
+        raise bad(f"vertex coordinates overflow: the bounding box extent is not finite "
+                  f"(largest |coordinate| {np.abs(v).max():.3g})")
+    if np.any(extent <= 0):
         raise bad(f"zero extent along an axis (bbox {lo} .. {hi})")
-    v = np.clip((v - lo) / (hi - lo) * 2.0 - 1.0, -1.0, 1.0)
+    v = np.clip((v - lo) / extent * 2.0 - 1.0, -1.0, 1.0)
 
     det = tet_determinants(v, t)
     scale = np.median(np.abs(det))
@@ -497,12 +523,34 @@ def load_grid(path: str | Path) -> TetGrid:
     t, det = t[good], det[good]
     neg = det < 0
     t[neg, 2:] = t[neg, 2:][:, ::-1]
+    _check_cover(t, det, len(v), v, bad)
 
     edges, tet_edges = build_edges(t, len(v))
-    r = _infer_resolution(v, edges)
+    r = _infer_resolution(v, edges, bad)
     return TetGrid(vertices=v.astype(np.float32), tets=t, edges=edges, tet_edges=tet_edges,
                    spacing=2.0 / r, resolution=r, source=str(path),
                    frame={"lo": lo.tolist(), "hi": hi.tolist()})
+
+
+def _check_cover(t: np.ndarray, det: np.ndarray, n: int, v: np.ndarray, bad) -> None:
+    """A grid's tets must be distinct, use most of its vertices, span its bounding box and
+    fill it (total volume within [1/2, 1 + 1e-6] of the box [-1, 1]^3's): a few tets next to
+    unused corner vertices, or copies of one tet, are not a grid (issue 27, items 1 and 15)."""
+    key = np.sort(t, axis=1)
+    uniq = np.unique(key, axis=0)
+    if len(uniq) != len(t):
+        raise bad(f"{len(t) - len(uniq)} duplicate tet(s) (the same four corners twice)")
+    used = np.zeros(n, bool)
+    used[t.ravel()] = True
+    if used.sum() * 2 < n:
+        raise bad(f"its tets use {int(used.sum())} of its {n} vertices (a grid uses most)")
+    ulo, uhi = v[used].min(axis=0), v[used].max(axis=0)
+    if np.any(ulo > -0.99) or np.any(uhi < 0.99):
+        raise bad(f"its tets span only [{ulo.round(3).tolist()}, {uhi.round(3).tolist()}] of "
+                  f"the vertices' bounding box mapped to [-1, 1]^3")
+    volume = float(np.abs(det).sum()) / 6.0
+    if not 4.0 <= volume <= 8.0 * (1 + 1e-6):
+        raise bad(f"its tets fill {volume / 8:.3g} of the bounding box (a grid fills it once)")
 
 
 def file_sha256(path: str | Path) -> str:
@@ -563,12 +611,25 @@ def grid_from_doc(doc: dict, folder: str | Path | None = None) -> TetGrid:
         grid = load_grid(path)
     else:
         boundary = "quartet" if doc.get("source") == "a15-quartet" else "cube"
-        grid = make_grid(int(doc["resolution"]), boundary=boundary)
+        grid = make_grid(check_doc_resolution(doc.get("resolution")), boundary=boundary)
     want = doc.get("hash")
     if want and grid.hash != want:
         raise ValueError(f"grid R={grid.resolution} ({grid.source}) has hash {grid.hash[:12]}, "
                          f"the dataset's is {str(want)[:12]}")
     return grid
+
+
+def check_doc_resolution(value, what: str = "grid resolution") -> int:
+    """A resolution read from a document (meta.json, build.json, a checkpoint): a positive
+    multiple of 4 and at most MAX_RESOLUTION, else ValueError, before any grid is built (a
+    crafted 512 would otherwise cost minutes and tens of GB in make_grid)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{what} {value!r} is not an integer")
+    r = int(value)
+    if r > MAX_RESOLUTION:
+        raise ValueError(f"{what} {r} is above the cap of {MAX_RESOLUTION} "
+                         f"(tetrapipe.pipeline.grid.MAX_RESOLUTION); refused before building it")
+    return _check_resolution(r)
 
 
 def grid_meta(grid: TetGrid) -> dict:
@@ -582,18 +643,30 @@ def grid_meta(grid: TetGrid) -> dict:
     return doc
 
 
-def _infer_resolution(v: np.ndarray, edges: np.ndarray) -> int:
+def _infer_resolution(v: np.ndarray, edges: np.ndarray, bad=ValueError) -> int:
     """R of vertices (N, 3) float64 in [-1, 1]: the smallest R near the edge-length estimate
-    whose lattice {-1 + 2k/R} holds every coordinate; the rounded estimate otherwise."""
+    whose lattice {-1 + 2k/R} holds every coordinate; the rounded estimate otherwise.
+
+    Bounded: an estimate above MAX_RESOLUTION (x 1.25) raises `bad(...)` before any search,
+    and the search tries at most the integers in [0.7, 1.4] x the estimate up to
+    MAX_RESOLUTION (a few hundred cheap probes)."""
     mean_len = np.linalg.norm(v[edges[:, 1]] - v[edges[:, 0]], axis=1).mean()
-    estimate = 2.0 * A15_MEAN_EDGE / mean_len
+    estimate = 2.0 * A15_MEAN_EDGE / mean_len if mean_len > 0 else math.inf
+    if not estimate <= 1.25 * MAX_RESOLUTION:
+        raise bad(f"implausible resolution: its mean edge length {mean_len:.3g} implies "
+                  f"R ~ {estimate:.3g}, above the cap of {MAX_RESOLUTION} "
+                  f"(tetrapipe.pipeline.grid.MAX_RESOLUTION)")
     u = (v + 1.0) / 2.0
     probe = u[:: max(1, len(u) // 2048)]                     # cheap rejection first
 
     def on_lattice(a: np.ndarray, r: int) -> bool:
         return bool(np.abs(a * r - np.rint(a * r)).max() < 1e-3)
 
-    for r in range(max(1, int(estimate * 0.7)), int(estimate * 1.4) + 2):
+    top = min(int(estimate * 1.4) + 2, MAX_RESOLUTION + 1)
+    for r in range(max(1, int(estimate * 0.7)), top):
         if on_lattice(probe, r) and on_lattice(u, r):
             return r
-    return max(1, int(round(estimate)))
+    r = max(1, int(round(estimate)))
+    if r > MAX_RESOLUTION:
+        raise bad(f"implausible resolution R={r}, above the cap of {MAX_RESOLUTION}")
+    return r

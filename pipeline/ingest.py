@@ -795,6 +795,98 @@ def _count_records(buf, key: str) -> int:
     return n + (buf.startswith(k + sp) or buf.startswith(k + tab))
 
 
+_WS = np.zeros(256, bool)
+_WS[[9, 10, 11, 12, 13, 32]] = True
+_COUNT_CHUNK = 1 << 20
+
+
+def _record_tokens(buf, key: str | None, skip: int = 1) -> np.ndarray:
+    """Whitespace-separated tokens on each line of `buf` that starts with `key` and a blank
+    (as `_count_records` counts them), less `skip`, one int64 per such line in order.
+
+    Streams `buf` in 4 MiB chunks through numpy (a few tens of MB whatever the file; a
+    line may span chunks: its count carries over), so a 12 MB `f` line of 6M corners costs
+    what its bytes do, not the 128 B per corner the parser's arrays would."""
+    if isinstance(buf, str):
+        buf = buf.encode("utf-8", "surrogatepass")
+    if key is None:                       # every non-blank line
+        return _line_tokens(buf) - skip
+    k = key.encode()
+    data = np.frombuffer(buf, np.uint8)
+    out: list[np.ndarray] = []
+    carry_tok, carry_rec, prev_ws = 0, False, True
+    at_line_start = True
+    for lo in range(0, len(data), _COUNT_CHUNK):
+        a = data[lo:lo + _COUNT_CHUNK]
+        ws = _WS[a]
+        starts_tok = ~ws
+        starts_tok[1:] &= ws[:-1]
+        starts_tok[0] &= prev_ws
+        nl = np.flatnonzero(a == 10)
+        # line j of this chunk spans (nl[j-1], nl[j]]; line 0 continues the carried line
+        line_start = np.concatenate(([0], nl + 1))
+        is_rec = np.zeros(len(line_start), bool)
+        for_rec = line_start[1:]                       # complete line starts in this chunk
+        okpos = for_rec + len(k) < len(a)
+        cand = for_rec[okpos]
+        hit = np.ones(len(cand), bool)
+        for i, ch in enumerate(k):
+            hit &= a[cand + i] == ch
+        nxt = a[cand + len(k)]
+        hit &= (nxt == 32) | (nxt == 9)
+        is_rec[1:][okpos] = hit
+        # a line start this close to the chunk end: decided from the raw bytes
+        for j in np.flatnonzero(~okpos):
+            pos = lo + int(for_rec[j])
+            is_rec[1 + j] = bytes(buf[pos:pos + len(k) + 1]) in (k + b" ", k + b"\t")
+        if lo == 0:
+            is_rec[0] = bytes(buf[:len(k) + 1]) in (k + b" ", k + b"\t")
+        else:
+            is_rec[0] = carry_rec
+        cs = np.cumsum(starts_tok, dtype=np.int32)
+        ends = np.concatenate((cs[nl], cs[-1:]))         # tokens up to each line's end
+        per_line = np.diff(ends, prepend=0)
+        per_line[0] += carry_tok if not at_line_start or lo else 0
+        done = per_line[:-1][is_rec[:-1]]             # lines ended by a newline here
+        if len(nl):
+            out.append(done)
+            carry_tok, carry_rec = int(per_line[-1]), bool(is_rec[-1])
+        else:                                          # no newline: the line goes on
+            carry_tok, carry_rec = int(per_line[0]), bool(is_rec[0])
+        prev_ws = bool(ws[-1])
+        at_line_start = False
+    if carry_rec:
+        out.append(np.array([carry_tok], np.int64))
+    counts = np.concatenate(out) if out else np.zeros(0, np.int64)
+    return counts - skip
+
+
+def _line_tokens(buf: bytes) -> np.ndarray:
+    """Tokens per non-blank line of `buf`, chunked like `_record_tokens`."""
+    data = np.frombuffer(buf, np.uint8)
+    out, carry, prev_ws = [], 0, True
+    for lo in range(0, len(data), _COUNT_CHUNK):
+        a = data[lo:lo + _COUNT_CHUNK]
+        ws = _WS[a]
+        st = ~ws
+        st[1:] &= ws[:-1]
+        st[0] &= prev_ws
+        nl = np.flatnonzero(a == 10)
+        cs = np.cumsum(st, dtype=np.int32)
+        per_line = np.diff(np.concatenate((cs[nl], cs[-1:])), prepend=0)
+        per_line[0] += carry
+        out.append(per_line[:-1])
+        carry, prev_ws = int(per_line[-1]), bool(ws[-1])
+    out.append(np.array([carry], np.int64))
+    counts = np.concatenate(out)
+    return counts[counts > 0]
+
+
+def _polygon_triangles(corners: np.ndarray) -> int:
+    """Triangles a fan triangulation makes of polygons of `corners` corners: sum(k - 2)."""
+    return int(np.maximum(corners - 2, 0).sum())
+
+
 _WIDE_BOMS = (b"\xff\xfe", b"\xfe\xff", b"\x00\x00\xfe\xff")
 
 
@@ -873,24 +965,81 @@ def _gltf_counts(tree: dict) -> tuple[int | None, int | None]:
         return None, None
 
 
+_PLY_SIZES = {b"char": 1, b"uchar": 1, b"int8": 1, b"uint8": 1, b"short": 2, b"ushort": 2,
+              b"int16": 2, b"uint16": 2, b"int": 4, b"uint": 4, b"int32": 4, b"uint32": 4,
+              b"float": 4, b"float32": 4, b"double": 8, b"float64": 8}
+
+
 def _ply_counts(data: bytes) -> tuple[int | None, int | None]:
-    """(vertices, polygons) from a PLY header's `element` lines."""
+    """(vertices, triangles) from a PLY header's `element` lines; polygons count k - 2 each
+    where the file tells k without parsing (`_ply_triangles`), else one each."""
     if not data.startswith(b"ply"):
         return None, None
     end = data.find(b"end_header", 0, 1 << 16)
     nv = nf = None
+    elements: list[list] = []          # [name, count, [(kind, types)]]
+    fmt = b""
     for line in data[:end if end >= 0 else 1 << 16].splitlines():
         t = line.split()
+        if len(t) >= 2 and t[0] == b"format":
+            fmt = t[1]
         if len(t) >= 3 and t[0] == b"element":
             try:
                 n = int(t[2])
             except ValueError:
                 continue
+            elements.append([t[1], n, []])
             if t[1] == b"vertex":
                 nv = n
             elif t[1] == b"face":
                 nf = n
+        elif len(t) >= 3 and t[0] == b"property" and elements:
+            elements[-1][2].append((b"list", t[2:4]) if t[1] == b"list" else (b"scalar", t[1:2]))
+    if nf and end >= 0:
+        try:
+            tri = _ply_triangles(data, end, fmt, elements)
+        except (IndexError, ValueError, KeyError):
+            tri = None
+        if tri is not None:
+            nf = max(nf, tri)
     return nv, nf
+
+
+def _ply_triangles(data: bytes, end: int, fmt: bytes, elements: list) -> int | None:
+    """sum(k - 2) over a PLY's faces, from sizes alone: binary, the face element last with
+    one list property (its count and index types) and fixed-size scalars: the face
+    section's byte length gives the corner total exactly; ASCII: the tokens on the face
+    lines less the count and scalar columns (`_record_tokens`). None when the layout is
+    another (then each polygon counts as one face, as before)."""
+    body = data.find(b"\n", end) + 1
+    if body <= 0 or not elements or elements[-1][0] != b"face":
+        return None
+    name, nf, props = elements[-1]
+    lists = [p for p in props if p[0] == b"list"]
+    if len(lists) != 1 or nf <= 0:
+        return None
+    scalars = sum(_PLY_SIZES[p[1][0]] for p in props if p[0] == b"scalar")
+    if fmt.startswith(b"binary"):
+        cnt, idx = (_PLY_SIZES[x] for x in lists[0][1])
+        before = 0
+        for _n, count, ps in elements[:-1]:
+            if any(p[0] == b"list" for p in ps):
+                return None                   # variable-size rows before the faces
+            before += count * sum(_PLY_SIZES[p[1][0]] for p in ps)
+        section = len(data) - body - before
+        corners = (section - nf * (cnt + scalars)) // idx
+        return max(int(corners) - 2 * nf, 0)
+    if fmt == b"ascii":
+        skip = sum(c for _n, c, _p in elements[:-1])
+        pos = body
+        for _ in range(skip):                 # the lines before the faces (no allocation)
+            pos = data.find(b"\n", pos) + 1
+            if pos <= 0:
+                return None
+        n_scalar = sum(1 for p in props if p[0] == b"scalar")
+        tokens = _record_tokens(data[pos:], None, skip=1 + n_scalar)[:nf]
+        return _polygon_triangles(tokens)
+    return None
 
 
 def _off_counts(data: bytes) -> tuple[int | None, int | None]:
@@ -927,11 +1076,19 @@ def count_elements(path: Path, data: bytes, suffix: str,
     JSON when already parsed)."""
     if suffix == ".obj":
         buf = _text_for_counting(data)
-        return _count_records(buf, "v"), _count_records(buf, "f")
+        nf = _count_records(buf, "f")
+        if nf:       # a polygon of k corners is k - 2 triangles (issue 27, item 3)
+            nf = max(nf, _polygon_triangles(_record_tokens(buf, "f")))
+        return _count_records(buf, "v"), nf
     if suffix == ".ply":
         return _ply_counts(data)
     if suffix == ".off":
-        return _off_counts(data)
+        nv, nf = _off_counts(data)
+        if nf:      # polygons: a line of T > 12 tokens (more than any vertex line has) is a
+            # face of k >= T - 5 corners (at most 4 colour values follow), so >= T - 7 triangles
+            t = _record_tokens(_text_for_counting(data), None, skip=0)
+            nf = max(nf, int((t[t > 12] - 7).sum()))
+        return nv, nf
     if suffix == ".stl":
         return _stl_counts(data)
     if suffix in (".glb", ".gltf"):
@@ -1065,7 +1222,9 @@ def _build(path: Path, data: bytes, suffix: str, limits: IngestLimits,
 # ---------------------------------------------------------------------------- records
 _PROBLEM_DETAIL = {"outside_source": "its real path lies outside the source tree (a symlink); "
                                      "discover with follow_symlinks=True to allow it",
-                   "not_a_file": "not a regular file (FIFO, device, socket, ...); never opened"}
+                   "not_a_file": "not a regular file (FIFO, device, socket, ...); never opened",
+                   "bad_name": "its split in the split CSV is not a valid split name (one path "
+                               "component; not splits.json, grid.npz or *.npy)"}
 
 
 def load_record(record: ShapeRecord, *, limits: IngestLimits | None = None,

@@ -33,12 +33,13 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
 from tetrapipe.pipeline import atomic, store
-from tetrapipe.pipeline.lock import flock_open
+from tetrapipe.pipeline.lock import BuildLock, BuildLocked, flock_open
 from tetrapipe.pipeline.statcache import CACHE_NAME, StatCache
 
 STATUSES = ("done", "failed", "stale", "pending")
@@ -62,6 +63,86 @@ def work_folder(out: str | Path, synset: str, model_id: str) -> Path:
     return record_folder(Path(out) / WORK_DIR, synset, model_id)
 
 
+#: Names a record folder (synset or model id) may not take under OUT: consolidate's folder,
+#: the fits' work folder, the names of TetraDiffusion's layout (issue 27, item 10).
+RESERVED_NAMES = frozenset({"consolidated", WORK_DIR, "tetrahedra", "mesh_data"})
+#: Split names that would collide with what consolidate writes in OUT/consolidated/.
+RESERVED_SPLITS = frozenset({"splits.json", "grid.npz"})
+#: TetraDiffusion's split vocabulary (all.csv).
+TD_SPLITS = ("train", "val", "test")
+_SAFE_COMPONENT = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_split(name, td: bool = False) -> str:
+    """A split name read from a CSV or a manifest, else ValueError saying why: with `td`
+    one of train / val / test; otherwise one safe path component ([A-Za-z0-9._-], starting
+    with a letter or digit, at most 128 characters) that is none of the names consolidate
+    writes (splits.json, grid.npz, *.npy) and no `.lock` / `.tmp` file (issue 27, item 8)."""
+    if td:
+        if name not in TD_SPLITS:
+            raise ValueError(f"split '{printable(name)}' is not one of {', '.join(TD_SPLITS)}")
+        return name
+    if (not isinstance(name, str) or not _SAFE_COMPONENT.fullmatch(name)
+            or name in RESERVED_SPLITS or name.lower().endswith((".npy", ".tmp", ".lock"))):
+        raise ValueError(f"split '{printable(name)}' is not a valid split name (one path "
+                         f"component of letters, digits, '.', '_', '-'; not splits.json, "
+                         f"grid.npz or *.npy)")
+    return name
+
+
+def check_record_names(out: str | Path, synset, model_id) -> Path:
+    """The record folder of (synset, model_id) under OUT, after checking the names read from
+    a manifest or a folder: model_id one plain path component, synset plain components (a
+    plain folder tree's synset may be nested: 'sub/deeper'), neither reserved, and the folder's
+    real path inside OUT's. ValueError otherwise (issue 27, item 12)."""
+    if not isinstance(synset, str) or not isinstance(model_id, str):
+        raise ValueError(f"record names {printable(synset)}/{printable(model_id)} are not strings")
+    parts = [p for p in synset.split("/")] if synset else []
+    for name in [*parts, model_id]:
+        if (name in ("", ".", "..") or "\\" in name or "\0" in name or "/" in name
+                or name in RESERVED_NAMES or any(ord(c) < 32 or ord(c) == 127 for c in name)):
+            raise ValueError(f"unsafe record name {printable(shape_key(synset, model_id))}")
+    folder = record_folder(out, synset, model_id)
+    top = os.path.realpath(out)
+    real = os.path.realpath(folder)
+    if os.path.commonpath([top, real]) != top or real == top:
+        raise ValueError(f"record folder {printable(str(folder))} lies outside {out}")
+    return folder
+
+
+#: What OUT may hold before its first build.json: tetrapipe's own names only.
+_FRESH_OK = frozenset({".lock", CACHE_NAME, "grid.npz", WORK_DIR})
+
+
+def check_out_folder(out: str | Path, force: bool = False) -> None:
+    """Refuse (ValueError) an existing, non-empty OUT that holds no build.json and not only
+    tetrapipe's own files (.lock, .statcache.json, grid.npz, .work, temp files): a folder of
+    other files is no build output, and a build there would sweep temp-named files in it and
+    mix its records with them (issue 27, item 5). `force` accepts it."""
+    out = Path(out)
+    if force or not out.is_dir() or (out / BUILD_INFO_NAME).is_file():
+        return
+    other = sorted(e.name for e in os.scandir(out)
+                   if e.name not in _FRESH_OK and not atomic.is_temp_name(e.name))
+    if other:
+        shown = ", ".join(printable(n) for n in other[:3]) + (", ..." if len(other) > 3 else "")
+        raise ValueError(f"{out} is not empty and holds no {BUILD_INFO_NAME} (it has {shown}): "
+                         f"not a tetrapipe output folder; choose a new or empty folder "
+                         f"(or pass --force where the command has it)")
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
+
+
+def printable(value) -> str:
+    """A name (or any value) for a user-facing line: control characters (C0, DEL, C1: ANSI
+    and OSC escapes, newlines) and bidi overrides escaped as \\xNN / \\uNNNN, so a crafted
+    folder name cannot drive the terminal (issue 27, item 10)."""
+    text = value if isinstance(value, str) else repr(value)
+    return _CONTROL.sub(lambda m: (f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256
+                                   else f"\\u{ord(m.group()):04x}"), text)
+
+
 def shape_key(synset: str, model_id: str) -> str:
     return f"{synset}/{model_id}"
 
@@ -81,10 +162,14 @@ def active_stat_cache() -> StatCache | None:
 
 
 @contextlib.contextmanager
-def stat_cache(out: str | Path, verify: bool = False) -> Iterator[StatCache]:
+def stat_cache(out: str | Path, verify: bool = False, *,
+               save_under_lock: bool = False) -> Iterator[StatCache]:
     """Use OUT/.statcache.json (tetrapipe.pipeline.statcache) for every source hash and record check in
     this process while the block runs; saved at the end. verify: ignore it (re-hash and
-    re-validate everything) and write it anew."""
+    re-validate everything) and write it anew. save_under_lock: for a reader that does not
+    hold OUT's build lock (status): the cache is saved only while OUT's lock can be taken,
+    for the moment of the write (a running build owns the file, and would sweep the temp
+    file); otherwise the update is dropped (it only costs a re-hash)."""
     global _ACTIVE_CACHE
     prev = _ACTIVE_CACHE
     cache = StatCache(Path(out) / CACHE_NAME, verify=verify)
@@ -94,7 +179,18 @@ def stat_cache(out: str | Path, verify: bool = False) -> Iterator[StatCache]:
     finally:
         _ACTIVE_CACHE = prev
         try:
-            cache.save()
+            if not save_under_lock:
+                cache.save()
+            elif cache._dirty and Path(out).is_dir():
+                try:
+                    lock = BuildLock(out, command="tetrapipe status (stat cache)").acquire()
+                except BuildLocked:
+                    lock = None
+                if lock is not None:
+                    try:
+                        cache.save()
+                    finally:
+                        lock.release()
         except OSError:
             pass            # a cache that cannot be written only costs a re-hash next time
 

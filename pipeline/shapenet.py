@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import io
 import logging
 import os
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tetrapipe.pipeline.formats import is_mesh_name as _is_mesh
+from tetrapipe.pipeline.manifest import check_split
 from tetrapipe.pipeline.store import NotRegularFile, file_kind, read_regular
 
 log = logging.getLogger(__name__)
@@ -89,6 +91,54 @@ def safe_id(name: str) -> str:
     '-' (so never '.' or '..'), and never empty."""
     out = _UNSAFE.sub("_", name).strip("._-")
     return out if re.search(r"[A-Za-z0-9]", out) else "model"
+
+
+def name_hash(name: str) -> str:
+    """8 hex digits of sha256(name): the stable suffix of an id whose name had to change."""
+    return hashlib.sha256(name.encode("utf-8", "surrogateescape")).hexdigest()[:8]
+
+
+def _assign_ids(raw: list[tuple]) -> list[str]:
+    """Unique ids per synset for `raw` (discover's rows, sorted), stable when names are added:
+    a name safe as it is keeps it (names that did not change are settled first, so adding
+    `a:b` can never take `a_b`'s id); a same-stem twin of another extension gets
+    `<stem>-<ext>`, then `-2`, `-3` in sort order as before; a name that had to change gets
+    its safe form when nothing else claims it, else `<safe>-<sha256(name)[:8]>`, which
+    depends on that name alone, never on sort order (issue 27, item 13)."""
+    ids: list[str | None] = [None] * len(raw)
+    taken: set[tuple[str, str]] = set()
+    changed = [i for i, r in enumerate(raw) if safe_id(r[1]) != r[1]]
+    claims: dict[tuple[str, str], int] = {}
+    for i in changed:
+        k = (raw[i][0], safe_id(raw[i][1]))
+        claims[k] = claims.get(k, 0) + 1
+    unchanged_ids = {(r[0], r[1]) for r in raw if safe_id(r[1]) == r[1]}
+    changed_set = set(changed)
+    for i, (synset, stem, _, path, folder, bad) in enumerate(raw):
+        if i in changed_set:
+            continue
+        mid = stem
+        named = path if path is not None else (bad[2] if bad and folder is None else None)
+        suffix = os.path.splitext(os.fspath(named))[1] if named is not None else ""
+        if (synset, mid) in taken and suffix:
+            alt = safe_id(f"{stem}-{suffix.lstrip('.').lower()}")
+            mid = alt if (synset, alt) not in taken else mid
+        base, n = mid, 2
+        while (synset, mid) in taken:
+            mid, n = f"{base}-{n}", n + 1
+        taken.add((synset, mid))
+        ids[i] = mid
+    for i in changed:
+        synset, stem = raw[i][0], raw[i][1]
+        mid = safe_id(stem)
+        if claims[(synset, mid)] > 1 or (synset, mid) in unchanged_ids or (synset, mid) in taken:
+            mid = f"{mid}-{name_hash(stem)}"
+        base, n = mid, 2
+        while (synset, mid) in taken:       # a hash collision of two changed names
+            mid, n = f"{base}-{n}", n + 1
+        taken.add((synset, mid))
+        ids[i] = mid
+    return ids
 
 
 class _LazyPath:
@@ -439,19 +489,8 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
 
     # safe, unique ids within each synset; sorted first so the suffixes are deterministic
     raw.sort(key=lambda r: (r[0], r[2]))
-    taken: set[tuple[str, str]] = set()
     records: list[ShapeRecord] = []
-    for synset, stem, _, path, folder, bad in raw:
-        mid = safe_id(stem)
-        named = path if path is not None else (bad[2] if bad and folder is None else None)
-        suffix = os.path.splitext(os.fspath(named))[1] if named is not None else ""
-        if (synset, mid) in taken and suffix:
-            alt = safe_id(f"{stem}-{suffix.lstrip('.').lower()}")
-            mid = alt if (synset, alt) not in taken else mid
-        base, n = mid, 2
-        while (synset, mid) in taken:
-            mid, n = f"{base}-{n}", n + 1
-        taken.add((synset, mid))
+    for (synset, stem, _, path, folder, bad), mid in zip(raw, _assign_ids(raw)):
         name = SYNSETS.get(synset, synset.rsplit("/", 1)[-1])
         problem, ppath = (bad[0], bad[2]) if bad else (None, None)
         records.append(ShapeRecord(synset, name, mid, path, None, root, folder, problem, ppath,
@@ -462,7 +501,8 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
         by_model: dict[str, str | None] = {}
         for (_, m), s in table.items():  # model ids are unique across ShapeNet in practice
             by_model[m] = s if m not in by_model else (s if by_model[m] == s else None)
-        records = [_with_split(r, table.get((r.synset, r.model_id), by_model.get(r.model_id)))
+        records = [_with_split(r, table.get((r.synset, r.model_id), by_model.get(r.model_id)),
+                               split_csv)
                    for r in records]
         if split is not None:
             records = [r for r in records if r.split == split]
@@ -478,7 +518,20 @@ def discover(root: str | Path, synsets=None, split_csv: str | Path | None = None
     return records[:limit] if limit is not None else records
 
 
-def _with_split(r: ShapeRecord, split: str | None) -> ShapeRecord:
+def _with_split(r: ShapeRecord, split: str | None, split_csv=None) -> ShapeRecord:
+    """r with its split; a split that is not a valid name (`manifest.check_split`: '..',
+    'a/b', 'splits.json', HTML) makes that shape fail with reason `bad_name` (its row only:
+    the others go on; issue 27, item 8)."""
     new = copy.copy(r)                   # the lazy paths stay unmade
+    split = split or None                # an empty cell: no split
+    if split is not None:
+        try:
+            check_split(split)
+        except ValueError:
+            if new.problem is None:
+                object.__setattr__(new, "problem", "bad_name")
+                object.__setattr__(new, "problem_path",
+                                   Path(split_csv) if split_csv is not None else None)
+            split = None
     object.__setattr__(new, "split", split)
     return new

@@ -57,6 +57,24 @@ def stats_digest(stats: list) -> str:
     return hashlib.blake2b(repr(stats).encode(), digest_size=12).hexdigest()
 
 
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _good_entry(e) -> bool:
+    """A file entry: [size, mtime_ns, ctime_ns, inode, sha256 hex, hashed_at ns]."""
+    return (isinstance(e, list) and len(e) == 6 and all(_is_int(x) for x in e[:4])
+            and _is_int(e[5]) and isinstance(e[4], str) and len(e[4]) == 64)
+
+
+def _good_state(e) -> bool:
+    """A memo: [context str, [source paths], stats digest str, stored_at ns, state dict, n]."""
+    return (isinstance(e, list) and len(e) == 6 and isinstance(e[0], str)
+            and isinstance(e[1], list) and all(isinstance(p, str) for p in e[1])
+            and isinstance(e[2], str) and _is_int(e[3]) and isinstance(e[4], dict)
+            and _is_int(e[5]) and e[5] >= 0)
+
+
 class StatCache:
     """path -> sha256, trusted while the file's stat is unchanged (module docstring).
 
@@ -79,7 +97,7 @@ class StatCache:
             try:
                 head, _, tail = self.path.read_bytes().partition(b"\n")
                 doc = orjson.loads(head)   # 0.51 s for the 39 MB memo at 50,000; json: 0.77 s
-                if doc.get("version") == VERSION:
+                if isinstance(doc, dict) and doc.get("version") == VERSION:
                     if isinstance(doc.get("states"), dict):
                         self.states = doc["states"]
                     if isinstance(doc.get("files"), dict):   # the single-document layout
@@ -104,7 +122,13 @@ class StatCache:
 
     def _lookup(self, key: str, st: os.stat_result) -> str | None:
         e = self.entries.get(key)
-        if e is None or e[:4] != _stat(st) or st.st_mtime_ns >= e[5] - RACY_NS:
+        if e is None:
+            return None
+        if not _good_entry(e):          # malformed (a hand edit, another tool): that file only
+            del self.entries[key]       # is re-hashed; the rest of the cache stays
+            self._dirty = True
+            return None
+        if e[:4] != _stat(st) or st.st_mtime_ns >= e[5] - RACY_NS:
             return None
         return e[4]
 
@@ -167,11 +191,17 @@ class StatCache:
         have the same stat (absent ones still absent) and were not racily modified when it
         was stored; else None. A file that cannot be stat'ed is a miss."""
         e = self.states.get(key)
-        if e is None or e[0] != context or len(e) < 6:
+        if e is None:
+            return None
+        if not _good_state(e):          # malformed: this shape is classified again
+            del self.states[key]
+            self._dirty = True
+            return None
+        if e[0] != context:
             return None
         try:
             now = self.stats(own[:e[5]] + e[1])
-        except OSError:
+        except (OSError, ValueError, TypeError):
             return None
         if any(st is not None and st[1] >= e[3] - RACY_NS for st in now) or \
                 stats_digest(now) != e[2]:

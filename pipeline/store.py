@@ -196,9 +196,19 @@ def read_extra(folder: str | Path, name: str) -> np.ndarray | None:
         return z[name] if name in z.files else None
 
 
+#: Bytes per vertex a record's sample.npz may declare uncompressed (sdf, deform, color,
+#: color_linear in float64 at worst), and its fixed slack.
+_SAMPLE_BYTES_PER_VERTEX, _SAMPLE_SLACK = 10 * 8, 1 << 20
+
+
 def read_record(folder: str | Path) -> Record:
     folder = Path(folder)
     meta = json.loads((folder / META_NAME).read_text())
+    n = meta.get("num_vertices") if isinstance(meta, dict) else None
+    n = n if isinstance(n, int) and not isinstance(n, bool) and 0 < n <= 1 << 24 else 1 << 24
+    # sizes from the zip directory and .npy headers before anything is decompressed
+    atomic.check_npz(folder / SAMPLE_NAME, _SAMPLE_BYTES_PER_VERTEX * n + _SAMPLE_SLACK,
+                     f"arrays (meta.json: {n} vertices)")
     with np.load(folder / SAMPLE_NAME, allow_pickle=False) as z:
         return Record(folder, z["sdf"], z["deform"], z["color"], meta)
 

@@ -27,6 +27,8 @@ from __future__ import annotations
 import csv
 import io
 import logging
+import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,8 +39,9 @@ from tetrapipe.pipeline import atomic, store
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline.grid import TetGrid, copy_grid_file, grid_meta, load_grid
 from tetrapipe.pipeline.ingest import load_shape
+from tetrapipe.pipeline.lock import BuildLock, BuildLocked
 from tetrapipe.pipeline.marching import marching_tets
-from tetrapipe.pipeline.shapenet import discover
+from tetrapipe.pipeline.shapenet import discover, name_hash, safe_id
 from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, surface_metrics
 
 try:
@@ -129,6 +132,7 @@ def read_sample(path: str | Path, num_vertices: int | None = None
     would run code is refused). Raises TDError naming the file for anything else.
     """
     path = Path(path)
+    _check_sample_size(path, num_vertices)
     try:
         with torch.serialization.safe_globals(_numpy_globals()):
             obj = torch.load(path, map_location="cpu", weights_only=True)
@@ -141,9 +145,12 @@ def read_sample(path: str | Path, num_vertices: int | None = None
     arrays = []
     for name, a in zip(("sdf", "deform", "color"), obj[:3]):
         if isinstance(a, torch.Tensor):
-            a = a.detach().cpu().numpy()
+            if not a.is_floating_point():
+                raise TDError(f"{path}: {name} is a {a.dtype} tensor, not floating point")
+            a = a.detach().to("cpu", torch.float32).numpy()   # bfloat16 / float16 too
         if not isinstance(a, np.ndarray) or a.dtype.kind != "f":
-            raise TDError(f"{path}: {name} is not a float array")
+            what = a.dtype if isinstance(a, np.ndarray) else type(a).__name__
+            raise TDError(f"{path}: {name} is not a float array ({what})")
         arrays.append(np.ascontiguousarray(a, np.float32))
     sdf, deform, color = arrays
     sdf = sdf.reshape(-1)
@@ -157,13 +164,62 @@ def read_sample(path: str | Path, num_vertices: int | None = None
     for name, a in (("sdf", sdf), ("deform", deform), ("color", color)):
         if not np.isfinite(a).all():
             raise TDError(f"{path}: {name} has non-finite values")
+    big = float(np.abs(deform).max()) if len(deform) else 0.0
+    if big > MAX_TD_DEFORM:          # before from_td doubles it (3e38 * 2 overflows float32)
+        raise TDError(f"{path}: deform reaches {big:.3g}, beyond +-{MAX_TD_DEFORM:g} grid "
+                      f"steps (a TD deform is within a few)")
     return sdf, deform, color
+
+
+#: The largest |deform| (TD units) a sample may hold: far beyond any fit's bound (TD: 0.45-2).
+MAX_TD_DEFORM = 1e4
+#: What a sample.pth may hold beyond its arrays (pickle, zip records, byte-order file).
+SAMPLE_SLACK_BYTES = 1 << 20
+
+
+def sample_budget(num_vertices: int | None) -> int:
+    """The most bytes a sample.pth of N vertices needs uncompressed: sdf, a deform of up to 4
+    columns (TD's masked files add a weight) and colour, float64 at worst, plus slack. Without
+    N: the grid file cap's."""
+    from tetrapipe.pipeline.grid import MAX_GRID_VERTICES
+
+    n = MAX_GRID_VERTICES if num_vertices is None else int(num_vertices)
+    return 8 * 8 * n + SAMPLE_SLACK_BYTES
+
+
+def _check_sample_size(path: Path, num_vertices: int | None) -> None:
+    """Refuse (TDError) a sample.pth whose file or zip records declare more bytes than N
+    vertices need, read from the zip directory before torch decompresses anything (a 1 MB
+    deflated record can declare gigabytes: issue 27, item 2)."""
+    budget = sample_budget(num_vertices)
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise TDError(f"{path}: unreadable ({exc.strerror or exc})") from None
+    if size > budget:
+        raise TDError(f"{path}: {size} bytes, more than a sample of {num_vertices} vertices "
+                      f"needs ({budget})")
+    if not zipfile.is_zipfile(path):
+        return                          # torch's legacy format is stored as is: the size bounds it
+    try:
+        with zipfile.ZipFile(path) as zf:
+            declared = sum(i.file_size for i in zf.infolist())
+    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+        raise TDError(f"{path}: not a TetraDiffusion sample ({type(exc).__name__})") from None
+    if declared > budget:
+        raise TDError(f"{path}: its zip records declare {declared} bytes uncompressed, more than "
+                      f"a sample of {num_vertices} vertices needs ({budget}); refused before "
+                      f"decompressing")
 
 
 def grid_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """A grid file's (vertices (N, 3) float64 in [0, 1]^3, indices (T, 4) int64) in TD's
     convention: the file's own order and tets, its bounding box mapped onto the unit cube
     (the identity for TD's files)."""
+    from tetrapipe.pipeline.grid import MAX_GRID_TETS, MAX_GRID_VERTICES
+
+    atomic.check_npz(path, (MAX_GRID_VERTICES * 3 + MAX_GRID_TETS * 4) * 8 + (1 << 20),
+                     "grid arrays")
     with np.load(path, allow_pickle=False) as z:
         v = np.asarray(z["vertices"], np.float64)
         t = np.asarray(z["indices"] if "indices" in z.files else z["tets"], np.int64)
@@ -274,19 +330,60 @@ def _source_meshes(meshes: str | Path | None) -> dict[tuple[str, str], Path]:
             if r.path is not None}
 
 
+def import_name(name: str) -> str:
+    """A synset or model id read from a TD tree, as the build's ids are made
+    (`shapenet.safe_id`); a name that had to change gets the stable suffix
+    `-<sha256(name)[:8]>` (so `a b` and `a_b` never share a record). Raises TDError for a
+    reserved name (consolidated, .work, tetrahedra, mesh_data) or one no id can stand for."""
+    if not isinstance(name, str) or name in ("", ".", ".."):
+        raise TDError(f"unsafe name '{mf.printable(name)}'")
+    safe = safe_id(name)
+    if safe != name:
+        safe = f"{safe}-{name_hash(name)}"
+    if safe in mf.RESERVED_NAMES or name in mf.RESERVED_NAMES:
+        raise TDError(f"reserved name '{mf.printable(name)}' (tetrapipe uses "
+                      f"{', '.join(sorted(mf.RESERVED_NAMES))} itself)")
+    return safe
+
+
+def _check_import_out(out: Path, ghash: str, force: bool) -> None:
+    """Import writes build.json, grid.npz and the manifest of OUT: refuse (TDError) an OUT that
+    holds another build (not an import, or another grid), or other files and no build.json,
+    unless `force` (issue 27, item 6)."""
+    try:
+        mf.check_out_folder(out, force)
+    except ValueError as exc:
+        raise TDError(str(exc)) from None
+    info = mf.read_build_info(out)
+    if force or info is None:
+        return
+    if info.get("preset") != "import-td" or info.get("config_hash") != IMPORT_CONFIG_HASH:
+        raise TDError(f"{out} holds a build of preset {mf.printable(info.get('preset'))}, not an "
+                      f"import: importing would replace its build.json, grid.npz and manifest "
+                      f"(use another OUT, or --force)")
+    if info.get("grid_hash") != ghash:
+        raise TDError(f"{out} holds an import on another grid ({str(info.get('grid_hash'))[:12]}, "
+                      f"this grid file's is {ghash[:12]}): use another OUT, or --force")
+
+
 def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
-              meshes: str | Path | None = None, n_samples: int = 100_000) -> ImportSummary:
+              meshes: str | Path | None = None, n_samples: int = 100_000, *,
+              force: bool = False) -> ImportSummary:
     """Read a TD-fitted dataset (``SRC/<synset>/<model_id>/*/sample.pth``, optional
     ``SRC/all.csv``) into tetrapipe records in OUT, on the grid file TD fitted on.
 
     Each record: sample.npz (deform * 2, colour -> sRGB, plus the exact linear colour as
     ``color_linear`` so a re-export is bit-identical), mesh.ply (TD's extraction), meta.json
-    with ``imported`` (format, source file and sha256). With `meshes` (a source tree, e.g.
+    with ``imported`` (format, source file and sha256, and the TD names when they had to
+    change). With `meshes` (a source tree, e.g.
     ShapeNet) each record is scored against its source mesh normalised as tetrapipe's
     ingest does (surface metrics); otherwise its metrics say ``{"status": "imported"}`` and
-    the quality gate is off. One bad file never stops the others (failure.json, reason
-    ``unreadable``). Writes OUT/grid.npz, build.json and the manifest, so status,
-    consolidate, train and export work on OUT. Returns an ImportSummary.
+    the quality gate is off. One bad file or name never stops the others (failure.json,
+    reason ``unreadable``, ``bad_name``, ``outside_source``). Writes OUT/grid.npz, build.json
+    and the manifest, so status, consolidate, train and export work on OUT, holding OUT's
+    build lock (BuildLocked, a TDError here, while a build or another writer runs). OUT must
+    be new, empty, or an earlier import on the same grid (`force`: any). Names are made ids
+    as the build makes them (`import_name`). Returns an ImportSummary.
     """
     src, out = Path(src), Path(out)
     if not src.is_dir():
@@ -301,37 +398,82 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
         raise TDError(f"{src}: no <synset>/<model_id>/*/{SAMPLE_NAME} files")
     splits = read_splits_csv(src / SPLITS_NAME) if (src / SPLITS_NAME).is_file() else {}
     sources = _source_meshes(meshes)
+    ghash = grid.hash               # once: TetGrid.hash hashes the arrays on every access
+    _check_import_out(out, ghash, force)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = BuildLock(out, command=f"tetrapipe import {src} {out}").acquire()
+    except BuildLocked as exc:
+        raise TDError(str(exc)) from None
+    try:
+        _check_import_out(out, ghash, force)          # again, now that nobody else writes
+        return _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources,
+                              meshes, n_samples)
+    finally:
+        lock.release()
+
+
+def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, meshes,
+                   n_samples) -> ImportSummary:
     copy_grid_file(grid_file, out)
     gdoc = {**grid_meta(grid), "file": "grid.npz", "origin": str(grid_file.resolve())}
-    ghash = grid.hash               # once: TetGrid.hash hashes the arrays on every access
     summary = ImportSummary(out=str(out), grid_hash=ghash, num_vertices=grid.num_vertices)
     states = []
     gate = _gate(bool(sources))
-    for synset, model_id, path in samples:
-        check_name(synset, "synset")
-        check_name(model_id, "model id")
-        folder = mf.record_folder(out, synset, model_id)
-        split = splits.get(model_id, "train")
+    src_real = os.path.realpath(src)
+    seen: dict[tuple[str, str], str] = {}
+    for synset_td, model_td, path in samples:
         try:
+            synset, model_id = import_name(synset_td), import_name(model_td)
+        except TDError as exc:      # no folder to write a failure.json into: reported only
+            summary.failed += 1
+            summary.failures.append({"synset": mf.printable(synset_td),
+                                     "model_id": mf.printable(model_td), "reason": "bad_name",
+                                     "message": f"{path}: {exc}"})
+            continue
+        if (synset, model_id) in seen:      # <synset>/<model>/a/ and .../b/: the first wins
+            summary.failed += 1
+            summary.failures.append({"synset": synset, "model_id": model_id, "reason": "bad_name",
+                                     "message": f"{path}: names the record {synset}/{model_id} "
+                                                f"that {seen[(synset, model_id)]} made"})
+            continue
+        seen[(synset, model_id)] = str(path)
+        folder = mf.record_folder(out, synset, model_id)
+        split = splits.get(model_td, "train")
+        try:
+            real = os.path.realpath(path)
+            if os.path.commonpath([src_real, real]) != src_real:
+                err = TDError(f"{path}: a symlink to outside {src} (its real path is {real}); "
+                              f"not read")
+                err.reason = "outside_source"
+                raise err
+            try:
+                split = mf.check_split(split or "train", td=True)
+            except ValueError as exc:
+                err = TDError(f"{src / SPLITS_NAME}: {model_td}'s {exc}")
+                err.reason = "bad_name"
+                raise err from None
             sha = mf.hash_file(path)
             sdf_td, deform_td, color_td = read_sample(path, grid.num_vertices)
             sdf, deform, color = from_td(sdf_td, deform_td, color_td)
             mv, mfaces, mc = _mesh_of(grid, sdf, deform, color)
             metrics: dict = {"status": "imported"}
-            mesh_src = sources.get((synset, model_id))
+            mesh_src = sources.get((synset_td, model_td), sources.get((synset, model_id)))
             if mesh_src is not None:
                 shape = load_shape(mesh_src)
                 metrics = surface_metrics(mv, mfaces, shape.vertices, shape.faces, grid.spacing,
                                           n_samples=n_samples, path=mesh_src)
                 summary.scored += 1
             hashes = {str(path.resolve()): sha}
+            imported = {"format": "td", "source": str(path.resolve()), "sha256": sha,
+                        "scored_against": None if mesh_src is None else str(mesh_src)}
+            if (synset_td, model_td) != (synset, model_id):
+                imported["td_names"] = {"synset": synset_td, "model_id": model_td}
             meta = {"source": str(path.resolve()), "source_files": hashes, "grid": gdoc,
                     "config": {"preset": "import-td"}, "config_hash": IMPORT_CONFIG_HASH,
                     "key": store.record_key(hashes, IMPORT_CONFIG_HASH, ghash),
                     "metrics": metrics, "metrics_version": METRICS_VERSION,
-                    "imported": {"format": "td", "source": str(path.resolve()), "sha256": sha,
-                                 "scored_against": None if mesh_src is None else str(mesh_src)},
+                    "imported": imported,
                     "warnings": [], "timings": {},
                     "mesh": {"vertices": int(len(mv)), "faces": int(len(mfaces))}}
             store.write_record(folder, sdf=sdf, deform=deform, color=color, meta=meta,
@@ -347,6 +489,11 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
             summary.failed += 1
             summary.failures.append({"synset": synset, "model_id": model_id, "reason": reason,
                                      "message": msg})
+            split = "train" if reason == "bad_name" else split
+        try:
+            split = mf.check_split(split, td=True)
+        except ValueError:
+            split = "train"
         states.append(mf.classify(out, synset, model_id, str(path.resolve()),
                                   config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
                                   num_vertices=grid.num_vertices, gate=gate,
@@ -369,7 +516,7 @@ def _gate(scored: bool) -> mf.QualityGate:
     return mf.QualityGate() if scored else mf.QualityGate(minimum={}, maximum={})
 
 
-__all__ = ["IMPORT_CONFIG_HASH", "ImportSummary", "TDError", "check_name", "find_samples",
+__all__ = ["IMPORT_CONFIG_HASH", "import_name", "sample_budget", "ImportSummary", "TDError", "check_name", "find_samples",
            "from_td", "grid_arrays", "grid_path", "import_td", "lattice_permutation",
            "linear_to_srgb", "read_sample", "read_splits_csv", "sample_path", "srgb_to_linear",
            "to_td", "write_sample", "write_splits_csv"]

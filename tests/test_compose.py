@@ -1,6 +1,6 @@
 """compose.yaml and the Dockerfiles, checked without a Docker engine: every service's command
 parses against the CLI it names (tetrapipe / prefect / dask, as installed in this venv, the
-same console scripts the images get from scripts/setup.sh), every referenced path exists,
+same console scripts the images get from the tetrapipe wheel), every referenced path exists,
 the env example covers every variable compose needs, and the Dask worker command, run as
 written against a local scheduler, gives one-thread workers that answer their health check.
 """
@@ -199,23 +199,48 @@ def test_referenced_paths_exist(compose):
         copies = [a.split() for i, a in ins if i == "COPY"]
         assert copies
         for parts in copies:
-            srcs = [p for p in parts[:-1] if not p.startswith("--")]
-            for src in srcs:
+            if any(p.startswith("--from") for p in parts):
+                continue
+            for src in (p for p in parts[:-1] if not p.startswith("--")):
                 assert (ROOT / src).exists(), f"{df}: COPY source {src} missing"
-        assert any(i == "RUN" and "scripts/setup.sh" in a for i, a in ins), df
         user = [a for i, a in ins if i == "USER"]
         assert user and user[-1] not in ("root", "0"), f"{df} runs as root"
         assert dict(ins)["ENTRYPOINT"] == '["tetrapipe"]'
-        # the ignore file next to the Dockerfile lets every COPY source in
-        ignore = (ROOT / "docker" / f"{df}.dockerignore").read_text().split()
-        for parts in copies:
-            for src in parts[:-1]:
-                assert f"!{src}" in ignore, f"{df}.dockerignore drops {src}"
-    cpu = dict(_dockerfile(ROOT / "docker" / "Dockerfile"))
-    assert cpu["FROM"].startswith("python:3.11-slim")
+        # what reaches the build context, and what the wheel holds: tests/test_image.py
+    cpu = _dockerfile(ROOT / "docker" / "Dockerfile")
+    assert ("ARG", "BASE_IMAGE=python:3.11-slim-bookworm") in cpu
     gpu = _dockerfile(ROOT / "docker" / "Dockerfile.gpu")
-    assert dict(gpu)["FROM"].startswith("nvidia/cuda:")
+    assert any(i == "ARG" and a.startswith("BASE_IMAGE=nvidia/cuda:") for i, a in gpu)
     assert "TETRAPIPE_MI_VARIANT=cuda_ad_rgb" in " ".join(a for i, a in gpu if i == "ENV")
+    assert "TETRAPIPE_MI_VARIANT=llvm_ad_rgb" in " ".join(a for i, a in cpu if i == "ENV")
+
+
+def _setup_sh_packages() -> set[str]:
+    """The Debian packages scripts/setup.sh installs when their libraries are missing."""
+    text = (ROOT / "scripts" / "setup.sh").read_text()
+    pkgs = set(re.findall(r"apt-get install -y -qq (lib[\w.+-]+)", text))
+    pkgs |= set(re.findall(r"lib[\w.+-]*\.so[\w.]*:([\w.+-]+)", text))
+    return pkgs
+
+
+def test_images_install_what_setup_sh_installs():
+    """The images do scripts/setup.sh's system part themselves (setup.sh installs a checkout
+    editable with the dev tools; the images install the wheel): the same Debian packages,
+    torch before the project, and a check that pymeshlab imports."""
+    want = _setup_sh_packages()
+    assert {"libllvm19", "libgl1", "libopengl0"} <= want, want    # the parse found the lists
+    for df in ("Dockerfile", "Dockerfile.gpu"):
+        runs = [a for i, a in _dockerfile(ROOT / "docker" / df) if i == "RUN"]
+        apt = " ".join(a for a in runs if "apt-get install" in a)
+        missing = {p for p in want if not re.search(rf"(?<![\w.+-]){re.escape(p)}(?![\w.+-])", apt)}
+        assert not missing, f"{df} does not install {sorted(missing)} (scripts/setup.sh does)"
+        (step,) = [a for a in runs if "torch==" in a]
+        assert step.index("torch==") < step.index("tetrapipe-"), f"{df}: torch after the project"
+        assert "--index-url" in step and "TORCH_INDEX_URL" in step
+        assert 'import pymeshlab' in step, f"{df}: no pymeshlab import check"
+        for arg in ("TORCH_INDEX_URL", "TORCH_FIND_LINKS", "TORCH_VERSION", "EXTRA_CA_CERT"):
+            assert any(i == "ARG" and a.split("=")[0] == arg
+                       for i, a in _dockerfile(ROOT / "docker" / df)), f"{df}: no ARG {arg}"
 
 
 def test_env_example_covers_compose_and_holds_no_secret(compose):

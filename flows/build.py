@@ -39,11 +39,10 @@ import time
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 from prefect import Flow, get_run_logger, task
 from prefect.artifacts import (
-    create_link_artifact,
     create_markdown_artifact,
     create_progress_artifact,
     create_table_artifact,
@@ -57,9 +56,10 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 from prefect_dask import DaskTaskRunner
 
-from tetrapipe.flows.artifacts import safe_artifact
+from tetrapipe.flows.artifacts import artifact_key, dataset_label, report_link, safe_artifact
 from tetrapipe.flows.build_config import (  # noqa: F401  (re-exported: the names tests and callers use)
     DASK_ALLOW_ENV,
+    DEFAULT_MAX_FAILED,
     PRESETS,
     RUNNERS,
     TASK_TIMEOUTS,
@@ -70,14 +70,26 @@ from tetrapipe.flows.build_config import (  # noqa: F401  (re-exported: the name
     check_out_path,
     check_out_writable,
     check_shapes_per_task,
+    dask_address_canonical,
     dask_allow_list,
     default_task_timeout,
     grid_for,
     make_config,
 )
-from tetrapipe.flows.build_summary import METRICS_TABLE_ROWS, metrics_table, summary_markdown
+from tetrapipe.flows.build_summary import (
+    METRICS_TABLE_ROWS,
+    metrics_table,
+    report_markdown,
+    summary_markdown,
+)
 from tetrapipe.flows.report import write_report
-from tetrapipe.flows.shape_job import ShapeJob, needs_rescore_at, process_shape, skip_if_done
+from tetrapipe.flows.shape_job import (
+    LOG_KEY,
+    ShapeJob,
+    needs_rescore_at,
+    process_shape,
+    skip_if_done,
+)
 from tetrapipe.flows.worker_init import WORKER_INITIALIZERS
 from tetrapipe.pipeline import atomic
 from tetrapipe.pipeline import manifest as mf
@@ -159,6 +171,40 @@ class _SummaryFlow(Flow):
             if isinstance(value, dict) and "exit_code" in value:
                 return value
         return state.result()
+
+
+#: on every build-dataset run (with the preset and the dataset's label): the lost-run
+#: automation selects runs by it, CLI runs included (tetrapipe.flows.deploy.DEFAULT_TAG)
+RUN_TAG = "tetrapipe"
+
+
+def run_tags(preset: str, out) -> list[str]:
+    """The tags of a build's flow run: "tetrapipe", the preset, the dataset's label."""
+    return [RUN_TAG, str(preset), dataset_label(out)]
+
+
+def build_run_name() -> str:
+    """The flow run's name, "build <preset> <dataset label>" (e.g. "build toy demo-out/dataset"),
+    from the run's parameters: builds are told apart in the run list."""
+    p = flow_run.parameters or {}
+    return f"build {p.get('preset') or 'toy'} {dataset_label(p.get('out') or '.')}"
+
+
+def _tag_run(tags: list[str]) -> None:
+    """Add `tags` to this flow run where it lacks them (a deployment run has only its
+    deployment's; a CLI run has them from its start). Never fails the build."""
+    ctx = FlowRunContext.get()
+    run = getattr(ctx, "flow_run", None)
+    if run is None:
+        return
+    missing = [t for t in tags if t not in (run.tags or [])]
+    if not missing:
+        return
+    try:
+        with get_client(sync_client=True) as client:
+            client.update_flow_run(run.id, tags=[*(run.tags or []), *missing])
+    except Exception as exc:   # pragma: no cover - depends on the API server
+        get_run_logger().warning(f"run not tagged {missing}: {exc}")
 
 
 def _deployment_run() -> bool:
@@ -271,8 +317,19 @@ def _fit_one(job: ShapeJob, runner: str, pool_id: str | None, timeout: float | N
         pool = _POOLS.get(pool_id or "")
         if pool is None:
             raise RuntimeError(f"no worker pool {pool_id!r} in this process")
-        return pool.run(process_shape, job, timeout=timeout or None)
-    return process_shape(job)
+        return _show_log(pool.run(process_shape, job, timeout=timeout or None))
+    return _show_log(process_shape(job))
+
+
+def _show_log(outcome: dict) -> dict:
+    """Send the shape's log lines (the fit's progress, warnings, timings, metrics, quality
+    verdict or failure reason; bounded by the worker: shape_job.LOG_LINES) to the task run's
+    logger, where the UI shows them, and drop them from the outcome (results stay small)."""
+    lines = outcome.pop(LOG_KEY, None) or []
+    log = get_run_logger()
+    for level, text in lines:
+        log.log(int(level), f"{outcome.get('synset')}/{outcome.get('model_id')}: {text}")
+    return outcome
 
 
 #: the status of a fit-shapes outcome whose shape raised (a transient error, a dead or killed
@@ -307,25 +364,141 @@ def fit_shapes_task(jobs: list[ShapeJob], runner: str = "process", pool_id: str 
 
 
 # ------------------------------------------------------------------------- runners
+#: the preload of every Dask worker a build starts (tetrapipe.flows.dask_preload: one-thread
+#: torch / BLAS / Dr.Jit, as the process runner's workers); a module name, so it passes
+#: unquoted through a job script's command line
+DASK_PRELOAD = "tetrapipe.flows.dask_preload"
+
+
+def _is_jobqueue(cls: type) -> bool:
+    """cls is a dask-jobqueue cluster class (SLURMCluster, PBSCluster, ...), found without
+    importing dask_jobqueue."""
+    return any(c.__name__ == "JobQueueCluster" and c.__module__.startswith("dask_jobqueue")
+               for c in cls.__mro__)
+
+
+def dask_cluster_kwargs(cluster_class: type | None, kwargs: dict | None, workers: int,
+                        api_url: str, adapt: tuple[int, int] | None = None
+                        ) -> tuple[dict, str | None]:
+    """The keyword arguments a build starts its Dask cluster with (cluster_class None: the
+    default LocalCluster of `workers` one-thread processes), and a note when the workers'
+    set-up could not be passed. The user's kwargs, plus what every worker needs: the
+    flow's API (PREFECT_API_URL: without it each worker would start a Prefect server of its
+    own) and the preload DASK_PRELOAD, passed the way the class takes them:
+    - LocalCluster and subclasses: `env` and `preload` (appended to the user's);
+    - dask-jobqueue classes: `job_script_prologue` gets `export PREFECT_API_URL=...` and
+      `worker_extra_args` gets `--preload ...`, after the user's values or, when the
+      kwargs do not set them, the values of Dask's jobqueue configuration;
+    - another class whose constructor takes `env` (e.g. dask-kubernetes' KubeCluster):
+      PREFECT_API_URL and DASK_DISTRIBUTED__WORKER__PRELOAD in it;
+    - any other: nothing (the note says what its workers need).
+    Without adapt, n_workers defaults to `workers` where the class takes it."""
+    import inspect
+    import json
+    import shlex
+
+    from distributed import LocalCluster
+
+    kw = dict(kwargs or {})
+    if cluster_class is None:
+        kw = {"n_workers": workers, "threads_per_worker": 1, "processes": True,
+              "dashboard_address": None, **kw}
+    cls = cluster_class or LocalCluster
+    try:
+        params = inspect.signature(cls).parameters
+    except (TypeError, ValueError):
+        params = {}
+    if adapt is None and ("n_workers" in params or issubclass(cls, LocalCluster)):
+        kw.setdefault("n_workers", workers)
+    if issubclass(cls, LocalCluster):
+        kw["env"] = {"PREFECT_API_URL": api_url, **(kw.get("env") or {})}
+        pre = kw.get("preload") or []
+        kw["preload"] = [*([pre] if isinstance(pre, str) else pre), DASK_PRELOAD]
+        return kw, None
+    if _is_jobqueue(cls):
+        import dask
+
+        name = kw.get("config_name") or getattr(getattr(cls, "job_cls", None),
+                                                "config_name", None)
+
+        def current(key: str) -> list:
+            if kw.get(key) is not None:
+                v = kw[key]
+            else:
+                v = dask.config.get(f"jobqueue.{name}.{key.replace('_', '-')}",
+                                    default=None) if name else None
+            return [v] if isinstance(v, str) else list(v or [])
+
+        kw["job_script_prologue"] = [*current("job_script_prologue"),
+                                     f"export PREFECT_API_URL={shlex.quote(api_url)}"]
+        kw["worker_extra_args"] = [*current("worker_extra_args"), "--preload", DASK_PRELOAD]
+        return kw, None
+    if "env" in params:
+        kw["env"] = {"PREFECT_API_URL": api_url,
+                     "DASK_DISTRIBUTED__WORKER__PRELOAD": json.dumps([DASK_PRELOAD]),
+                     **(kw.get("env") or {})}
+        return kw, None
+    return kw, (f"{cls.__module__}.{cls.__qualname__} takes no env or preload: start its "
+                f"workers with --preload {DASK_PRELOAD} and PREFECT_API_URL={api_url}")
+
+
+@contextmanager
+def _sigterm_deferred(active: bool = True) -> Iterator[None]:
+    """SIGTERM held back until the block ends (main thread only): DaskTaskRunner.submit
+    serialises Prefect's context with pydantic, and Prefect's SIGTERM handler raising its
+    TerminationSignal in there surfaces as a PydanticSerializationError, a crash (exit 1
+    with a traceback) instead of a stopped build (measured: a SIGTERM just as a shape
+    finished). The signal is re-delivered to the previous handler right after."""
+    import signal
+
+    if not active or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    old = signal.signal(signal.SIGTERM, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+        if pending:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+
 @contextmanager
 def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: str,
-                 to_fit: int | None = None, memory_limit_mb: int | None = None):
+                 to_fit: int | None = None, memory_limit_mb: int | None = None, *,
+                 cluster_class: type | None = None, cluster_kwargs: dict | None = None,
+                 adapt: tuple[int, int] | None = None):
     """The task runner of a build (+ its worker pool for the process runner). to_fit: how
     many shapes are known to need a fit: the pool gets no more processes than that and
     starts them at once only when there is work (a rerun of a done dataset spawns none).
     memory_limit_mb: each worker's address-space limit (None: the default, 0: none). When
     the build is stopped (an exception, SIGTERM's included) the workers are killed, not
-    waited for: their shapes are simply not done (a rerun resumes them)."""
+    waited for: their shapes are simply not done (a rerun resumes them).
+    dask: the scheduler at dask_address (as checked: dask_address_canonical), else a
+    cluster of cluster_class (default LocalCluster; already allow-listed and imported by
+    BuildConfig.check_dask) with cluster_kwargs (dask_cluster_kwargs adds the workers'
+    API URL and preload), adaptive between adapt's (minimum, maximum) workers when given."""
     if runner == "dask":
         if dask_address:
-            tr = DaskTaskRunner(address=dask_address)
+            tr = DaskTaskRunner(address=dask_address_canonical(dask_address))
         else:
             # Workers must report to this flow's API; without PREFECT_API_URL (ephemeral
             # mode) each worker process would otherwise start a server of its own.
-            env = {"PREFECT_API_URL": str(get_client(sync_client=True).api_url).rstrip("/")}
-            tr = DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1,
-                                                "processes": True, "dashboard_address": None,
-                                                "env": env})
+            api_url = str(get_client(sync_client=True).api_url).rstrip("/")
+            kw, note = dask_cluster_kwargs(cluster_class, cluster_kwargs, workers, api_url,
+                                           adapt)
+            log = get_run_logger()
+            if note:
+                log.warning(note)
+            if cluster_class is not None and any(h in api_url for h in ("//127.", "//localhost",
+                                                                         "//[::1]")):
+                log.warning(f"the Prefect API {api_url} is on loopback: workers of "
+                            f"{cluster_class.__name__} on other hosts cannot reach it (set "
+                            "PREFECT_API_URL to a server they reach)")
+            tr = DaskTaskRunner(cluster_class=cluster_class, cluster_kwargs=kw,
+                                adapt_kwargs={"minimum": adapt[0], "maximum": adapt[1]}
+                                if adapt else None)
         with tr:
             yield tr
         return
@@ -468,7 +641,7 @@ class _Progress:
         self.counts = {"fitted": 0, "skipped": 0, "failed": 0, "rescored": 0}
         self.task_runs = 0
         self.artifact = safe_artifact(create_progress_artifact, progress=0.0,
-                                       key="build-progress",
+                                       key=artifact_key("progress", out),
                                        description=f"shapes finished of {total} in {out}")
         _emit({"event": "start", "total": total, "completed": 0, "counts": dict(self.counts)})
 
@@ -559,8 +732,11 @@ def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, ou
         # limit (its own --lifetime / memory limits apply)
         fit_task = fit_shape_task.with_options(timeout_seconds=timeout)
         chunk_task = fit_shapes_task.with_options(timeout_seconds=timeout * k)
+    # the cluster class again through its allow-list (imported once, at the flow's start)
+    cluster_class = cfg.check_dask(deployed=_deployment_run()) if runner == "dask" else None
     with _task_runner(runner, workers, cfg.dask_address, pool_id, to_fit,
-                      cfg.worker_memory_mb) as tr:
+                      cfg.worker_memory_mb, cluster_class=cluster_class,
+                      cluster_kwargs=cfg.dask_cluster_kwargs, adapt=cfg.dask_adapt) as tr:
         done_q: queue.Queue = queue.Queue()
         chunks = iter([todo[i:i + k] for i in range(0, len(todo), k)] if k > 1 else [])
         singles = iter(todo) if k == 1 else iter(())
@@ -569,10 +745,11 @@ def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, ou
         common = {"runner": runner, "pool_id": pool_id, "timeout": timeout}
 
         def submit(job=None, chunk=None) -> None:
-            if chunk is not None:
-                fut = tr.submit(chunk_task, {"jobs": chunk, **common})
-            else:
-                fut = tr.submit(fit_task, {"job": job, **common})
+            with _sigterm_deferred(runner == "dask"):
+                if chunk is not None:
+                    fut = tr.submit(chunk_task, {"jobs": chunk, **common})
+                else:
+                    fut = tr.submit(fit_task, {"job": job, **common})
             progress.task_runs += 1
             inflight[fut] = (job, chunk)
             fut.add_done_callback(done_q.put)
@@ -663,15 +840,21 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                    state_message=why + (f"; {no_mesh} skipped (no mesh)" if no_mesh else ""),
                    flow_run_id=str(flow_run.id) if flow_run.id else None)
     write_report(out, doc, info={**info, "summary": summary})
-    safe_artifact(create_table_artifact, table=metrics_table(states), key="build-metrics",
+    safe_artifact(create_table_artifact, table=metrics_table(states),
+                  key=artifact_key("metrics", out),
                   description=f"per-shape metrics of {out}" + (
                       f" ({METRICS_TABLE_ROWS} of {len(states)} shapes: failed, stale and "
                       f"low quality first; report.html has all)"
                       if len(states) > METRICS_TABLE_ROWS else ""))
     safe_artifact(create_markdown_artifact, summary_markdown(summary, states, out / REPORT_NAME),
-                  key="build-summary", description=f"build summary of {out}")
-    safe_artifact(create_link_artifact, link=(out / REPORT_NAME).resolve().as_uri(),
-                  link_text=REPORT_NAME, key="build-report", description=f"dataset report of {out}")
+                  key=artifact_key("summary", out), description=f"build summary of {out}")
+    # the report as markdown, readable in the UI from any host; the link only where a base
+    # URL serves OUT (a file:// link opens neither from the UI nor from another machine)
+    link = report_link(out, REPORT_NAME)
+    safe_artifact(create_markdown_artifact,
+                  report_markdown(summary, states, out / REPORT_NAME, link=link,
+                                  label=dataset_label(out)),
+                  key=artifact_key("report", out), description=f"dataset report of {out}")
     mf.write_build_info(out, {**info, "state": "finished", "finished_at": mf.now_iso(),
                               "summary": summary})
     _emit({"event": "end", "total": len(records), "completed": progress.completed,
@@ -679,17 +862,20 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
     return summary
 
 
-@partial(_SummaryFlow, name=FLOW_NAME, log_prints=True)
+@partial(_SummaryFlow, name=FLOW_NAME, log_prints=True, flow_run_name=build_run_name)
 def build_dataset(source: str, out: str, resolution: int | None = None, preset: str = "toy",
                   synsets: list[str] | None = None, split_csv: str | None = None,
                   split: str | None = None, limit: int | None = None, workers: int = 1,
                   runner: str = "process", dask_address: str | None = None,
+                  dask_cluster: str | None = None,
+                  dask_cluster_kwargs: dict[str, Any] | str | None = None,
+                  dask_adapt: list[int] | str | None = None,
                   fail_fast: bool = False, retry_failed: bool = False,
                   quality: list[str] | None = None, seed: int | None = None,
                   task_timeout: float | None = None,
                   worker_memory_mb: int | None = None, grid: str | None = None,
                   boundary: str = "cube", verify: bool = False,
-                  follow_symlinks: bool = False, max_failed: float = 1.0,
+                  follow_symlinks: bool = False, max_failed: float = DEFAULT_MAX_FAILED,
                   shapes_per_task: int = 1) -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
@@ -700,7 +886,13 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     preset, 0: none; past it the worker is killed, retried once, then reason "timeout");
     worker_memory_mb: each worker's address-space limit, MiB (None: 3/4 of physical
     memory, 0: none; an out-of-memory death is retried once, then reason "too_large");
-    dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; grid: fit on this grid
+    dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; dask_cluster: the
+    import path of the Dask cluster class to start (e.g. dask_jobqueue.SLURMCluster; on
+    TETRAPIPE_DASK_CLUSTER_ALLOW in a deployment run, which imports nothing else),
+    dask_cluster_kwargs its keyword arguments (a JSON object; a deployment run takes only
+    DEPLOYED_CLUSTER_KWARGS), dask_adapt [MIN, MAX] (or "MIN,MAX") adaptive workers (all
+    three: runner dask, no dask_address; see dask_cluster_kwargs for what the build adds);
+    grid: fit on this grid
     file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid, its R
     and vertex order kept (copied to OUT/grid.npz; its hash is part of every record key);
     boundary: the generated grid's, "cube" or "quartet" (tetrapipe.flows.build_config.BuildConfig); verify:
@@ -733,12 +925,15 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     cfg = BuildConfig(source=source, out=out, resolution=resolution, preset=preset,
                       synsets=synsets, split_csv=split_csv, split=split, limit=limit,
                       workers=workers, runner=runner, dask_address=dask_address,
+                      dask_cluster=dask_cluster, dask_cluster_kwargs=dask_cluster_kwargs,
+                      dask_adapt=dask_adapt,
                       fail_fast=fail_fast, retry_failed=retry_failed, quality=quality,
                       seed=seed, task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
                       grid=grid, boundary=boundary, verify=verify,
                       follow_symlinks=follow_symlinks, max_failed=max_failed,
                       shapes_per_task=shapes_per_task)
-    # a run of a deployment: dask_address allow-listed
+    _tag_run(run_tags(cfg.preset, out))
+    # a run of a deployment: dask_address and dask_cluster allow-listed
     overrides, gate = cfg.check(deployed=_deployment_run()), cfg.gate
     task_timeout = cfg.timeout(overrides.get("resolution"))
     out_p = Path(out).absolute()
@@ -783,7 +978,8 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                          path=str(r.path) if r.path is not None else None, split=r.split,
                          record=r.to_dict(), preset=preset, overrides=dict(overrides),
                          config_hash=config_hash, grid_hash=grid_hash, num_vertices=nv,
-                         grid_file=grid_file, boundary=boundary) for r in records]
+                         grid_file=grid_file, boundary=boundary, quality=gate.to_dict())
+                for r in records]
         log.info(f"{len(jobs)} shapes from {source}: preset {preset}, R={fit_cfg.resolution}, "
                  f"{workers} worker(s), runner {runner}")
         todo, known_failed, to_fit, already = _partition(jobs, retry_failed)

@@ -4,6 +4,7 @@ the summary and return the exit status. tetrapipe.flows.cli's `build` verb calls
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import sys
@@ -13,7 +14,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from prefect import tags
 from rich.console import Console
+from rich.default_styles import DEFAULT_STYLES
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -22,11 +25,19 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+from rich.theme import Theme
 
 import tetrapipe.flows.build as build_flow
-from tetrapipe.flows.build import EXIT_TERMINATED, BuildInterrupted, progress_listener
-from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
+from tetrapipe.flows.build import EXIT_TERMINATED, BuildInterrupted, progress_listener, run_tags
+from tetrapipe.flows.build_config import DEFAULT_MAX_FAILED, BuildArgumentError, BuildConfig
+from tetrapipe.flows.deploy import HEARTBEAT_ENV, HEARTBEAT_S
 from tetrapipe.pipeline.lock import BuildLock, BuildLocked
+
+#: printed when a command runs its flow on a temporary Prefect server (no PREFECT_API_URL)
+TEMPORARY_SERVER_NOTE = (
+    "note: no PREFECT_API_URL: starting a temporary Prefect server for this run (tens of "
+    "seconds; its runs vanish with it). A persistent one avoids both: `prefect server start`, "
+    "then PREFECT_API_URL=http://127.0.0.1:4200/api")
 
 
 def split_list(values: list[str] | None) -> list[str] | None:
@@ -36,13 +47,46 @@ def split_list(values: list[str] | None) -> list[str] | None:
     return [v for item in values for v in item.split(",") if v.strip()] or None
 
 
+def _prefect_console_handlers() -> list:
+    """Prefect's console log handlers, on whichever loggers its logging config put them."""
+    from prefect.logging.handlers import PrefectConsoleHandler
+
+    loggers = [logging.getLogger(), *(lg for lg in logging.Logger.manager.loggerDict.values()
+                                      if isinstance(lg, logging.Logger))]
+    found: list = []
+    for lg in loggers:
+        found += [h for h in lg.handlers if isinstance(h, PrefectConsoleHandler) and h not in found]
+    return found
+
+
 class ProgressBar:
-    """rich progress bar with ETA on stderr, fed by progress_listener events."""
+    """rich progress bar with ETA on stderr, fed by progress_listener events.
+
+    Prefect's log lines and the bar share one rich Console while the bar is live (the bar is
+    drawn on the console of Prefect's first console handler, and every other one is pointed at
+    it): rich then prints each log line above the bar. With two consoles on one terminal, log
+    lines were glued onto the bar's line."""
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
         self.progress = None
         self.task_id = None
+        self._swapped: list = []            # (handler, its own console) while the bar is live
+        self._themed: Console | None = None  # the console the bar's styles were pushed on
+
+    def _console(self) -> Console:
+        handlers = [h for h in _prefect_console_handlers() if hasattr(h, "console")]
+        if not handlers:
+            return Console(stderr=True)
+        console = handlers[0].console
+        # Prefect's console has its own theme without rich's defaults: add the bar's styles
+        console.push_theme(Theme({k: v for k, v in DEFAULT_STYLES.items()
+                                  if k.startswith(("bar.", "progress."))}))
+        self._themed = console
+        for h in handlers[1:]:
+            self._swapped.append((h, h.console))
+            h.console = console
+        return console
 
     def __call__(self, ev: dict) -> None:
         if not self.enabled:
@@ -51,7 +95,7 @@ class ProgressBar:
             self.progress = Progress(TextColumn("[bold]build"), BarColumn(), MofNCompleteColumn(),
                                      TextColumn("{task.fields[counts]}"), TimeElapsedColumn(),
                                      TextColumn("ETA"), TimeRemainingColumn(),
-                                     console=Console(stderr=True), transient=False)
+                                     console=self._console(), transient=False)
             self.progress.start()
             self.task_id = self.progress.add_task("build", total=ev["total"], counts="")
         elif self.progress is not None:
@@ -66,6 +110,12 @@ class ProgressBar:
         if self.progress is not None:
             self.progress.stop()
             self.progress = None
+        for h, console in self._swapped:
+            h.console = console
+        self._swapped = []
+        if self._themed is not None:
+            self._themed.pop_theme()
+            self._themed = None
 
 
 @contextmanager
@@ -101,10 +151,11 @@ def stop_on_sigterm(grace_s: float = 25.0) -> Iterator[None]:
 
 def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, split_csv=None,
                   split=None, limit=None, workers=1, runner="process", dask_address=None,
+                  dask_cluster=None, dask_cluster_kwargs=None, dask_adapt=None,
                   fail_fast=False, retry_failed=False, quality=None, seed=None,
                   progress=True, as_json=False, echo=print, err=None, task_timeout=None,
                   worker_memory_mb=None, grid=None, boundary="cube", verify=False,
-                  follow_symlinks=False, max_failed=1.0, shapes_per_task=1) -> int:
+                  follow_symlinks=False, max_failed=DEFAULT_MAX_FAILED, shapes_per_task=1) -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
 
     Returns the exit status, agreeing with the flow run's final state (build_verdict):
@@ -115,14 +166,13 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
     (shapes in flight are not done; a rerun resumes them).
     """
     err = err or (lambda m: print(m, file=sys.stderr))
-    if not os.environ.get("PREFECT_API_URL"):
-        # the temporary local server would otherwise log a failed telemetry call offline
-        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     try:
         cfg = BuildConfig(source=source, out=out, resolution=resolution, preset=preset,
                           synsets=split_list(synsets), split_csv=split_csv, split=split,
                           limit=limit, workers=workers, runner=runner,
-                          dask_address=dask_address, fail_fast=fail_fast,
+                          dask_address=dask_address, dask_cluster=dask_cluster,
+                          dask_cluster_kwargs=dask_cluster_kwargs, dask_adapt=dask_adapt,
+                          fail_fast=fail_fast,
                           retry_failed=retry_failed, quality=quality or None, seed=seed,
                           task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
                           grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
@@ -134,9 +184,17 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
     except (BuildArgumentError, BuildLocked) as exc:
         err(f"error: {exc}")
         return 2
+    from prefect.settings import PREFECT_API_URL
+
+    if PREFECT_API_URL.value():
+        # heartbeats: the lost-run automation (tetrapipe deploy) then covers CLI runs too,
+        # which carry its tag (run_tags)
+        os.environ.setdefault(HEARTBEAT_ENV, str(HEARTBEAT_S))
+    else:
+        err(TEMPORARY_SERVER_NOTE)
     bar = ProgressBar(progress)
     try:
-        with stop_on_sigterm(), progress_listener(bar):
+        with stop_on_sigterm(), progress_listener(bar), tags(*run_tags(cfg.preset, out)):
             # by module attribute: a test replaces the flow to see that it never starts
             summary = build_flow.build_dataset(**cfg.to_params())
     except (BuildArgumentError, BuildLocked) as exc:

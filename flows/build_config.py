@@ -13,18 +13,23 @@ Three levels of checks:
 - `check_paths()`: against this machine's files: SOURCE a folder, OUT creatable and
   writable, neither inside the other nor around another build, the split CSV there, the
   grid file readable (its R becomes the resolution: `fit_overrides`);
-- `check_dask(deployed)`: the scheduler address against the allow-list.
+- `check_dask(deployed)`: the scheduler address against the allow-list, the cluster class
+  against its allow-list and only then imported, a deployment run's cluster keyword
+  arguments against the safe keys (DEPLOYED_CLUSTER_KWARGS).
 A deployment's defaults get the value checks, the path checks that need no file of this
-machine, and the allow-list (`check_deployment_defaults`).
+machine, and the allow-lists (`check_deployment_defaults`).
 """
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
+import json
+import math
 import os
+import re
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 from tetrapipe.flows.presets import FIT_PRESETS, fit_config
 from tetrapipe.pipeline import manifest as mf
@@ -32,10 +37,31 @@ from tetrapipe.pipeline.grid import BOUNDARIES, load_grid, make_grid, resolve_gr
 from tetrapipe.pipeline.lock import LOCK_NAME, read_lock
 
 RUNNERS = ("thread", "process", "dask")
+#: the largest fraction of failed shapes (of those with a mesh) that still ends Partial by
+#: default: a build where more than 5% fail is Failed (exit 4) and alerts
+DEFAULT_MAX_FAILED = 0.05
 PRESETS = tuple(FIT_PRESETS)
 #: comma-separated host:port list of the Dask schedulers a build may use (the deployment's
 #: environment sets it); a deployment run refuses any other `dask_address`
 DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"
+#: comma-separated import paths of the Dask cluster classes a deployment run may start
+#: (`dask_cluster`); unset: none. Importing a class path runs its module's code, so a
+#: deployment run imports nothing that is not on this list
+DASK_CLUSTER_ALLOW_ENV = "TETRAPIPE_DASK_CLUSTER_ALLOW"
+#: the scheduler port of an address or allow-list entry without one (Dask's own default)
+DASK_DEFAULT_PORT = 8786
+#: the schemes a scheduler address may have (Dask's network transports)
+DASK_SCHEMES = ("tcp", "tls", "ws", "wss")
+#: the only dask_cluster_kwargs a deployment run takes, each a number, a bool or a short
+#: plain string (DEPLOYED_KWARG_VALUE): resources, never code. Other keyword arguments of a
+#: cluster class run code or shell lines (LocalCluster's preload / plugins, dask-jobqueue's
+#: job_script_prologue / worker_extra_args / python / job_extra_directives: a newline in a
+#: value becomes a line of the job script); a deployment sets them in its workers' Dask
+#: configuration (e.g. ~/.config/dask/jobqueue.yaml), which the classes read
+DEPLOYED_CLUSTER_KWARGS = ("n_workers", "threads_per_worker", "processes", "cores", "memory",
+                           "memory_limit", "walltime", "queue", "account", "job_cpu",
+                           "job_mem")
+DEPLOYED_KWARG_VALUE = re.compile(r"[A-Za-z0-9_.:+-]{1,64}\Z")
 #: default wall-clock limit of one shape task per preset, s (generous: about 10x the measured
 #: time per shape on one CPU core: smoke seconds, toy about a minute, fast 81-360 s, paper
 #: 6.8 h), scaled by (R / the preset's R)^3 for a larger --resolution
@@ -98,22 +124,61 @@ def grid_for(resolution: int, grid_file: str | Path | None = None, boundary: str
     return g
 
 
+_HOST_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9._-]{0,252}[A-Za-z0-9])?\Z")
+
+
 def _dask_key(addr: str) -> tuple[str, str, int] | None:
-    """(scheme, host, port) of a scheduler address: tcp://h:p, tls://h:p or h:p (port
-    8786 by default), None when unparseable."""
-    addr = addr.strip()
-    if not addr:
+    """(scheme, host, port) of a scheduler address as Dask itself reads it
+    (distributed.comm.parse_address + parse_host_port: the scheme defaults to Dask's
+    configured one, tcp, the port to 8786), or None when Dask would read it differently
+    from what it looks like, or not at all: whitespace or control characters anywhere
+    (Dask keeps a tab in the host), userinfo (`evil@host`: Dask's host is `evil@host`),
+    a path, query or fragment, a second `://` (Dask splits at the last one), a scheme other
+    than tcp / tls / ws / wss, a port that is not 1..65535 written in plain digits (Dask's
+    int() takes `+1`, `1_0`, ` 1`, full-width digits; port 0 is not 8786), a host that is
+    neither a plain DNS name / IPv4 address nor a bracketed IPv6 address. The address
+    must be canonical: Dask's unparse of the parsed parts gives it back (the port may be
+    left out). Host names are compared case-insensitively and not resolved (a DNS answer
+    can change between the check and the connection)."""
+    if not isinstance(addr, str) or not addr or not addr.isascii() \
+            or any(c.isspace() or not c.isprintable() for c in addr):
         return None
-    if "://" not in addr:
-        addr = "tcp://" + addr
+    if addr.count("://") > 1:
+        return None
+    from distributed.comm.addressing import parse_address, parse_host_port, unparse_host_port
+
     try:
-        u = urlsplit(addr)
-        port = u.port or 8786
-    except ValueError:
+        scheme, loc = parse_address(addr)
+        if scheme not in DASK_SCHEMES or any(c in loc for c in "@/?#\\%"):
+            return None
+        host, port = parse_host_port(loc, default_port=DASK_DEFAULT_PORT)
+    except (TypeError, ValueError):
         return None
-    if not u.hostname or u.path not in ("", "/"):
+    if loc not in (unparse_host_port(host), unparse_host_port(host, port)) \
+            or not 1 <= port <= 65535:
         return None
-    return u.scheme.lower(), u.hostname.lower(), port
+    if loc.startswith("["):
+        try:
+            if ipaddress.IPv6Address(host).scope_id:
+                return None
+        except ValueError:
+            return None
+    elif not _HOST_NAME.match(host):
+        return None
+    return scheme, host.lower(), int(port)
+
+
+def dask_address_canonical(addr: str) -> str:
+    """The scheduler address a build connects to: scheme://host:port as _dask_key read it
+    (the port filled in), so the address checked against the allow-list and the address
+    connected to are the same string. BuildArgumentError when unparseable."""
+    key = _dask_key(addr)
+    if key is None:
+        raise BuildArgumentError(f"dask_address {addr!r} is not a scheduler address "
+                                 "(tcp://HOST:PORT)")
+    from distributed.comm.addressing import unparse_host_port
+
+    return f"{key[0]}://{unparse_host_port(key[1], key[2])}"
 
 
 def dask_allow_list(value: str | None = None) -> list[str]:
@@ -128,23 +193,169 @@ def check_dask_address(address: str | None, deployed: bool = False,
     (`allow`, else env TETRAPIPE_DASK_ALLOW): a Dask scheduler runs whatever pickled code it
     is sent, so a parameter must not point a build at an arbitrary one. Without an
     allow-list, a deployment run (deployed=True) takes no address at all (a local cluster
-    only); a build started from the command line takes the address its user gives."""
+    only); a build started from the command line takes the address its user gives.
+    The address and the entries are read as Dask reads them (_dask_key); an entry that
+    does not parse is an error of the list."""
     if not address:
         return
     allowed = dask_allow_list(allow)
     key = _dask_key(address)
     if key is None:
         raise BuildArgumentError(f"dask_address {address!r} is not a scheduler address "
-                                 "(tcp://HOST:PORT)")
+                                 "(tcp://HOST:PORT; no userinfo, whitespace, path or port 0)")
     if not allowed:
         if deployed:
             raise BuildArgumentError(
                 f"dask_address {address!r} refused: the deployment allows no Dask scheduler "
                 f"(set {DASK_ALLOW_ENV}=host:port on its workers)")
         return
-    if key not in {_dask_key(a) for a in allowed}:
+    keys = set()
+    for entry in allowed:
+        k = _dask_key(entry)
+        if k is None:
+            raise BuildArgumentError(f"{DASK_ALLOW_ENV} entry {entry!r} is not a scheduler "
+                                     "address (HOST:PORT or tcp://HOST:PORT)")
+        keys.add(k)
+    if key not in keys:
         raise BuildArgumentError(f"dask_address {address!r} is not on the allow-list "
                                  f"{DASK_ALLOW_ENV}={','.join(allowed)}")
+
+
+# ------------------------------------------------------------------------- dask clusters
+_CLASS_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)+\Z")
+
+
+def check_cluster_path(path) -> str:
+    """dask_cluster as an import path `package.module.Class` (syntax only: nothing is
+    imported here)."""
+    if not isinstance(path, str) or not _CLASS_PATH.match(path.strip()):
+        raise BuildArgumentError(f"dask_cluster (--dask-cluster) must be an import path "
+                                 f"such as dask_jobqueue.SLURMCluster, got {path!r}")
+    return path.strip()
+
+
+def check_cluster_kwargs(kwargs) -> dict | None:
+    """dask_cluster_kwargs as a dict with string keys: a JSON object (a str, as the CLI
+    passes it) or a dict (a flow parameter); JSON-able, so a deployment can hold it."""
+    if kwargs is None:
+        return None
+    what = "dask_cluster_kwargs (--dask-cluster-kwargs)"
+    if isinstance(kwargs, str):
+        try:
+            kwargs = json.loads(kwargs)
+        except ValueError as exc:
+            raise BuildArgumentError(f"{what} is not valid JSON: {exc}") from None
+    if not isinstance(kwargs, dict):
+        raise BuildArgumentError(f"{what} must be a JSON object of keyword arguments, "
+                                 f"got {type(kwargs).__name__}: {kwargs!r}")
+    try:
+        kwargs = json.loads(json.dumps(kwargs, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise BuildArgumentError(f"{what} must hold JSON values only: {exc}") from None
+    bad = [k for k in kwargs if not k.isidentifier()]
+    if bad:
+        raise BuildArgumentError(f"{what}: {bad[0]!r} is not a keyword argument name")
+    if "asynchronous" in kwargs:
+        raise BuildArgumentError(f"{what} cannot set asynchronous (the task runner does)")
+    return kwargs
+
+
+def check_adapt(adapt) -> tuple[int, int] | None:
+    """dask_adapt as (minimum, maximum) workers: "MIN,MAX" (the CLI) or a pair (a flow
+    parameter), 0 <= MIN <= MAX, MAX >= 1."""
+    if adapt is None:
+        return None
+    what = "dask_adapt (--dask-adapt)"
+    parts = adapt.split(",") if isinstance(adapt, str) else adapt
+    try:
+        if isinstance(parts, (dict, bytes)) or len(parts) != 2:
+            raise ValueError
+        lo, hi = (int(p.strip()) if isinstance(p, str) and re.fullmatch(r"-?[0-9]+", p.strip())
+                  else p if isinstance(p, int) and not isinstance(p, bool) else None
+                  for p in parts)
+        if lo is None or hi is None:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise BuildArgumentError(f"{what} must be MIN,MAX (two integers >= 0), "
+                                 f"got {adapt!r}") from None
+    if lo < 0 or hi < 0:
+        raise BuildArgumentError(f"{what}: worker counts must be >= 0, got {lo},{hi}")
+    if lo > hi:
+        raise BuildArgumentError(f"{what}: MIN {lo} is greater than MAX {hi}")
+    if hi < 1:
+        raise BuildArgumentError(f"{what}: MAX must be >= 1 (a cluster of no worker "
+                                 "fits nothing)")
+    return lo, hi
+
+
+def cluster_allow_list(value: str | None = None) -> list[str]:
+    """The allowed cluster class paths: value, else env TETRAPIPE_DASK_CLUSTER_ALLOW."""
+    value = os.environ.get(DASK_CLUSTER_ALLOW_ENV, "") if value is None else value
+    return [a.strip() for a in value.split(",") if a.strip()]
+
+
+def check_cluster_allowed(path: str | None, deployed: bool = False,
+                          allow: str | None = None) -> None:
+    """Refuse (BuildArgumentError) a cluster class path that is not on the allow-list
+    (`allow`, else env TETRAPIPE_DASK_CLUSTER_ALLOW), before anything is imported: without
+    a list a deployment run takes no dask_cluster; from the command line the list applies
+    when set. Exact string match of the paths."""
+    if not path:
+        return
+    allowed = cluster_allow_list(allow)
+    if not allowed:
+        if deployed:
+            raise BuildArgumentError(
+                f"dask_cluster {path!r} refused: the deployment allows no Dask cluster class "
+                f"(set {DASK_CLUSTER_ALLOW_ENV}={path} on its workers, or deploy "
+                "--dask-cluster-allow)")
+        return
+    if path not in allowed:
+        raise BuildArgumentError(f"dask_cluster {path!r} is not on the allow-list "
+                                 f"{DASK_CLUSTER_ALLOW_ENV}={','.join(allowed)}")
+
+
+def import_cluster_class(path: str) -> type:
+    """Import the cluster class at `path` (call check_cluster_allowed first): a subclass of
+    distributed.deploy.Cluster (BuildArgumentError otherwise, naming the option)."""
+    import importlib
+
+    from distributed.deploy import Cluster
+
+    module, _, name = path.rpartition(".")
+    try:
+        obj = getattr(importlib.import_module(module), name)
+    except ImportError as exc:
+        raise BuildArgumentError(f"dask_cluster (--dask-cluster) {path!r} does not import: "
+                                 f"{type(exc).__name__}: {exc}") from None
+    except AttributeError:
+        raise BuildArgumentError(f"dask_cluster (--dask-cluster) {path!r}: module {module} "
+                                 f"has no attribute {name!r}") from None
+    if not isinstance(obj, type):
+        raise BuildArgumentError(f"dask_cluster (--dask-cluster) {path!r} is not a class "
+                                 f"({type(obj).__name__})")
+    if not issubclass(obj, Cluster):
+        raise BuildArgumentError(f"dask_cluster (--dask-cluster) {path!r} is not a Dask "
+                                 "cluster class (a distributed.deploy.Cluster subclass)")
+    return obj
+
+
+def check_deployed_cluster_kwargs(kwargs: dict | None) -> None:
+    """A deployment run's dask_cluster_kwargs: keys of DEPLOYED_CLUSTER_KWARGS only, each a
+    number, a bool, null or a short plain string (DEPLOYED_KWARG_VALUE)."""
+    for k, v in (kwargs or {}).items():
+        if k not in DEPLOYED_CLUSTER_KWARGS:
+            raise BuildArgumentError(
+                f"dask_cluster_kwargs key {k!r} refused in a deployment run: it takes only "
+                f"{', '.join(DEPLOYED_CLUSTER_KWARGS)} (set other options in the workers' "
+                "Dask configuration)")
+        ok = v is None or isinstance(v, bool) or (isinstance(v, int)) or \
+            (isinstance(v, float) and math.isfinite(v)) or \
+            (isinstance(v, str) and DEPLOYED_KWARG_VALUE.match(v))
+        if not ok:
+            raise BuildArgumentError(
+                f"dask_cluster_kwargs {k}={v!r} refused in a deployment run: a number, a "
+                "bool or a plain string of letters, digits and ._:+- (at most 64)")
 
 
 def _is_within(path: Path, root: Path) -> bool:
@@ -223,6 +434,9 @@ class BuildConfig:
     workers: int = 1
     runner: str = "process"
     dask_address: str | None = None
+    dask_cluster: str | None = None
+    dask_cluster_kwargs: dict | None = None
+    dask_adapt: tuple[int, int] | None = None
     fail_fast: bool = False
     retry_failed: bool = False
     quality: tuple[str, ...] | None = None
@@ -233,7 +447,7 @@ class BuildConfig:
     boundary: str = "cube"
     verify: bool = False
     follow_symlinks: bool = False
-    max_failed: float = 1.0
+    max_failed: float = DEFAULT_MAX_FAILED
     shapes_per_task: int = 1
 
     def __post_init__(self) -> None:
@@ -241,7 +455,11 @@ class BuildConfig:
                 for k in PATH_FIELDS}
         norm.update(synsets=_tuple(self.synsets), quality=_tuple(self.quality),
                     max_failed=check_max_failed(self.max_failed),
-                    shapes_per_task=check_shapes_per_task(self.shapes_per_task))
+                    shapes_per_task=check_shapes_per_task(self.shapes_per_task),
+                    dask_cluster=None if self.dask_cluster is None
+                    else check_cluster_path(self.dask_cluster),
+                    dask_cluster_kwargs=check_cluster_kwargs(self.dask_cluster_kwargs),
+                    dask_adapt=check_adapt(self.dask_adapt))
         for k, v in norm.items():
             object.__setattr__(self, k, v)     # frozen: normalised once, here
         if self.preset not in PRESETS:
@@ -258,6 +476,15 @@ class BuildConfig:
         if self.dask_address and self.runner != "dask":
             raise BuildArgumentError("dask_address (--dask-address) needs runner dask "
                                      "(--runner dask)")
+        for name, opt in (("dask_cluster", "--dask-cluster"),
+                          ("dask_cluster_kwargs", "--dask-cluster-kwargs"),
+                          ("dask_adapt", "--dask-adapt")):
+            if getattr(self, name) is not None and self.runner != "dask":
+                raise BuildArgumentError(f"{name} ({opt}) needs runner dask (--runner dask)")
+            if getattr(self, name) is not None and self.dask_address:
+                raise BuildArgumentError(
+                    f"{name} ({opt}) configures a cluster the build starts: not with "
+                    "dask_address (--dask-address), an existing scheduler")
         if self.task_timeout is not None and not self.task_timeout >= 0:
             raise BuildArgumentError(f"task_timeout (--task-timeout) must be >= 0 s "
                                      f"(0: no limit), got {self.task_timeout}")
@@ -306,9 +533,11 @@ class BuildConfig:
     def to_params(self) -> dict[str, Any]:
         """The flow's keyword parameters (lists for the tuples: JSON-able)."""
         out = {f.name: getattr(self, f.name) for f in fields(self)}
-        for k in ("synsets", "quality"):
+        for k in ("synsets", "quality", "dask_adapt"):
             if out[k] is not None:
                 out[k] = list(out[k])
+        if out["dask_cluster_kwargs"] is not None:
+            out["dask_cluster_kwargs"] = dict(out["dask_cluster_kwargs"])
         return out
 
     def absolute(self) -> "BuildConfig":
@@ -332,9 +561,20 @@ class BuildConfig:
         if self.split_csv is not None and not Path(self.split_csv).is_file():
             raise BuildArgumentError(f"split CSV {self.split_csv} not found")
 
-    def check_dask(self, deployed: bool = False, allow: str | None = None) -> None:
-        """The Dask address against the allow-list (check_dask_address)."""
+    def check_dask(self, deployed: bool = False, allow: str | None = None,
+                   cluster_allow: str | None = None) -> type | None:
+        """The Dask address against its allow-list (check_dask_address); the cluster class
+        against its allow-list (check_cluster_allowed: `cluster_allow`, else env
+        TETRAPIPE_DASK_CLUSTER_ALLOW), then, and only then, imported (import_cluster_class);
+        a deployment run's cluster kwargs against DEPLOYED_CLUSTER_KWARGS. Returns the
+        cluster class (None without dask_cluster)."""
         check_dask_address(self.dask_address, deployed=deployed, allow=allow)
+        if deployed:
+            check_deployed_cluster_kwargs(self.dask_cluster_kwargs)
+        if self.dask_cluster is None:
+            return None
+        check_cluster_allowed(self.dask_cluster, deployed=deployed, allow=cluster_allow)
+        return import_cluster_class(self.dask_cluster)
 
     def check(self, deployed: bool = False) -> dict:
         """Every check of a build about to run here (deployed: a deployment's run); returns
@@ -343,15 +583,18 @@ class BuildConfig:
         self.check_dask(deployed)
         return self.fit_overrides()
 
-    def check_deployment_defaults(self, dask_allow: str | None = None) -> None:
+    def check_deployment_defaults(self, dask_allow: str | None = None,
+                                  dask_cluster_allow: str | None = None) -> None:
         """The checks of a deployment's defaults on the deploying machine, which need not
         see the paths: OUT apart from SOURCE (real paths, no filesystem walk), the grid
-        file when it is visible here, the Dask address on the deployment's allow-list."""
+        file when it is visible here, the Dask address and cluster class on the deployment's
+        allow-lists (the class imported only when on its list), the cluster kwargs a
+        deployment run takes."""
         if self.source is not None and self.out is not None:
             check_out_path(self.source, self.out, nested_builds=False)
         if self.grid is not None and Path(self.grid).is_file():
             self.fit_overrides()
-        self.check_dask(deployed=True, allow=dask_allow)
+        self.check_dask(deployed=True, allow=dask_allow, cluster_allow=dask_cluster_allow)
 
 
 #: the build-dataset parameter names (= BuildConfig's fields, = the flow's parameters)

@@ -62,3 +62,49 @@ def summary_markdown(summary: dict, states: list[mf.ShapeState], report: Path) -
             lines += ["", f"... and {len(failed) - MARKDOWN_FAILED_ROWS} more failed shapes "
                           f"(report.html groups them all by reason)"]
     return "\n".join(lines) + "\n"
+
+
+#: shapes listed in the report artifact's "worst shapes" table
+REPORT_WORST_ROWS = 10
+_QUALITY_COLUMNS = ("fscore_h", "chamfer_l1", "color_psnr")
+
+
+def _worst_first(st: mf.ShapeState) -> tuple:
+    f = st.metrics.get("fscore_h")
+    return (st.status == "done", not st.low_quality,
+            f if isinstance(f, (int, float)) else 2.0, st.key)
+
+
+def report_markdown(summary: dict, states: list[mf.ShapeState], report: Path,
+                    link: str | None = None, label: str | None = None) -> str:
+    """The report artifact: what report.html says first, readable in Prefect's UI without the
+    file: counts and final state, the quality of the done shapes (median and worst of
+    _QUALITY_COLUMNS), the REPORT_WORST_ROWS worst shapes (failed, then low quality, then by
+    fscore_h), and a link to report.html where `link` is known (else its path)."""
+    done = [st for st in states if st.status == "done"]
+    where = (f"[report.html]({link})" if link else
+             f"report.html at {md_code(report)} (set TETRAPIPE_REPORT_URL to link it here)")
+    lines = [f"# Dataset report: {md_escape(label or summary['out'])}", "", f"- {where}",
+             f"- shapes {summary['shapes']}: done {summary['done']} (low quality "
+             f"{summary['low_quality']}), failed {summary['failed']}, stale {summary['stale']}, "
+             f"pending {summary['pending']}; final state **{summary.get('state', '?')}**",
+             f"- preset {md_code(summary['preset'])}, R={summary['resolution']}", ""]
+    if done:
+        lines += ["| metric (done shapes) | median | worst |", "|---|---|---|"]
+        for c in _QUALITY_COLUMNS:
+            vals = sorted(v for st in done if isinstance(v := st.metrics.get(c), (int, float)))
+            if vals:
+                worst = vals[-1] if c == "chamfer_l1" else vals[0]
+                lines.append(f"| {c} | {vals[len(vals) // 2]:.4g} | {worst:.4g} |")
+        lines.append("")
+    worst = sorted(states, key=_worst_first)[:REPORT_WORST_ROWS]
+    if worst:
+        lines += ["## Worst shapes", "", "| shape | status | " + " | ".join(_QUALITY_COLUMNS)
+                  + " | reason |", "|---" * (3 + len(_QUALITY_COLUMNS)) + "|"]
+        for st in worst:
+            vals = [st.metrics.get(c) for c in _QUALITY_COLUMNS]
+            cells = [f"{v:.4g}" if isinstance(v, (int, float)) else "-" for v in vals]
+            status = "low quality" if st.status == "done" and st.low_quality else st.status
+            lines.append(f"| {md_escape(st.key)} | {status} | " + " | ".join(cells)
+                         + f" | {md_escape(st.reason or '')} |")
+    return "\n".join(lines) + "\n"

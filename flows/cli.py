@@ -3,7 +3,9 @@
 Each verb imports what it runs inside its own function, on purpose: `tetrapipe status` of a
 50,000-shape output has a 5 s budget, and importing Prefect alone costs over 1 s (torch,
 Mitsuba and trimesh several more), so a verb must not pay for another verb's libraries.
-Only typer and the standard library load at the top.
+Only typer, the standard library and the registries whose names the options offer load at
+the top (the presets, runners, grid boundaries and dataset formats: plain tuples and
+dataclasses, ~0.2 s), so a bad choice exits 2 at once.
 """
 from __future__ import annotations
 
@@ -11,9 +13,28 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
-import typer
+# Prefect's telemetry: off for the temporary local server that a command starts when no
+# PREFECT_API_URL is set (set before anything imports Prefect; an explicit setting wins)
+if not os.environ.get("PREFECT_API_URL"):
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+import typer  # noqa: E402
+
+from tetrapipe.flows.build_config import DEFAULT_MAX_FAILED, RUNNERS  # noqa: E402
+from tetrapipe.flows.presets import FIT_PRESETS, TRAIN_PRESETS  # noqa: E402
+from tetrapipe.pipeline.formats import DATASET_FORMATS  # noqa: E402
+from tetrapipe.pipeline.grid import BOUNDARIES  # noqa: E402
+
+# the choices of --preset, --runner, --boundary, --format: straight from the registries, so
+# --help lists every one (oracle included) and a bad value exits 2 before any import
+FitPreset = Literal[tuple(FIT_PRESETS)]
+TrainPreset = Literal[tuple(TRAIN_PRESETS)]
+Runner = Literal[RUNNERS]
+Boundary = Literal[BOUNDARIES]
+DatasetFormat = Literal[DATASET_FORMATS]
+CollisionStrategy = Literal["enqueue", "cancel-new"]     # tetrapipe.flows.deploy.COLLISION_STRATEGIES
 
 # The temporary Prefect server a command starts when no PREFECT_API_URL is set must come up
 # on a loaded machine too: Prefect's default 20 s startup timeout was measured to run out
@@ -21,32 +42,15 @@ import typer
 # reads its settings; an explicit setting wins)
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
+def _flag(*args, **kw):
+    """An on/off option: shown in --help without a value type (typer would print `<bool>`
+    after it, as though the flag took a value)."""
+    return typer.Option(*args, metavar="", **kw)
+
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   context_settings={"help_option_names": ["-h", "--help"]},
                   help="tetrapipe: meshes -> A15 tetrahedral-grid datasets (TetraDiffusion).")
-
-
-def _hide_flag_types() -> None:
-    """Show an on/off flag without a value type: typer >= 0.2x puts its type after every
-    option in the rich help, so a flag read `--json <bool>` as though it took a value (and
-    `--help <bool>`). Flags (and only flags: a counter keeps its type) get no type column,
-    for every command of this CLI."""
-    from typer.core import TyperOption
-
-    if getattr(TyperOption.display_type_rich, "_tetrapipe_flags", False):
-        return
-    shown = TyperOption.display_type_rich
-
-    def display_type_rich(self, ctx):
-        if self.is_flag and not self.count:
-            return None
-        return shown(self, ctx)
-
-    display_type_rich._tetrapipe_flags = True
-    TyperOption.display_type_rich = display_type_rich
-
-
-_hide_flag_types()
 
 
 def package_version() -> str:
@@ -66,7 +70,7 @@ def _print_version(value: bool) -> None:
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+def _root(version: bool = _flag(False, "--version", is_eager=True, callback=_print_version,
                                        help="print the version and exit")) -> None:
     pass
 
@@ -84,14 +88,14 @@ def _fail(exc) -> None:
 
 @app.command()
 def toy(out: Path = typer.Argument(..., help="folder to write the toy ShapeNet-v2 tree into"),
-        samples: bool = typer.Option(True, help="also copy pymeshlab's sample meshes"),
-        bad: bool = typer.Option(False, help="add malformed entries (for failure handling)"),
+        samples: bool = _flag(True, help="also copy pymeshlab's sample meshes"),
+        bad: bool = _flag(False, help="add malformed entries (for failure handling)"),
         seed: int = typer.Option(0, help="generator seed"),
         category: Optional[str] = typer.Option(None, help="write COUNT varied members of this "
                                                "category (airplane | car | chair | motorbike) "
                                                "and OUT/split.csv instead of the toy tree"),
         count: Optional[int] = typer.Option(None, help="members to write with --category"),
-        textured: bool = typer.Option(True, "--textured/--plain", help="with --category: patterned atlas textures (default) or solid part colours")):
+        textured: bool = _flag(True, "--textured/--plain", help="with --category: patterned atlas textures (default) or solid part colours")):
     """Write the bundled toy dataset (procedural ShapeNet-like shapes + pymeshlab samples).
 
     With --category C --count N: N members of procedural category C, each with its own
@@ -132,8 +136,8 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
              split_csv: Optional[Path] = typer.Option(None, help="ShapeNet split CSV"),
              split: Optional[str] = typer.Option(None, help="train / val / test"),
              limit: Optional[int] = typer.Option(None, help="at most N shapes"),
-             follow_symlinks: bool = typer.Option(False, "--follow-symlinks", help="read through symlinks that lead outside ROOT (default: such shapes fail with outside_source)"),
-             as_json: bool = typer.Option(False, "--json", help="JSON lines on stdout")):
+             follow_symlinks: bool = _flag(False, "--follow-symlinks", help="read through symlinks that lead outside ROOT (default: such shapes fail with outside_source)"),
+             as_json: bool = _flag(False, "--json", help="JSON lines on stdout")):
     """List the shapes a build would process."""
     import csv
 
@@ -166,7 +170,7 @@ def discover(root: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folde
 
 @app.command()
 def inspect(mesh: Path = typer.Argument(..., help="mesh file (OBJ/GLB/GLTF/PLY/OFF/STL)"),
-            as_json: bool = typer.Option(False, "--json")):
+            as_json: bool = _flag(False, "--json")):
     """Load one mesh as the pipeline does and print what was found."""
     from tetrapipe.pipeline.errors import ShapeError
     from tetrapipe.pipeline.ingest import load_shape
@@ -203,13 +207,13 @@ def grid(resolution: int = typer.Argument(32, help="grid resolution R (divisible
 def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
         outdir: Path = typer.Argument(..., help="record folder (sample.npz, meta.json, mesh.ply, preview.png)"),
         resolution: Optional[int] = typer.Option(None, help="grid resolution (default: the preset's)"),
-        preset: str = typer.Option("toy", help="fast | paper | toy | smoke"),
+        preset: FitPreset = typer.Option("toy", help="fit preset"),
         seed: int = typer.Option(0, help="random seed"),
         workdir: Optional[Path] = typer.Option(None, help="checkpoints + target views (default OUTDIR/.work)"),
         device: str = typer.Option("cpu", help="torch device of the fit: cpu | cuda | auto (Mitsuba's variant follows it)"),
         grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz: vertices + indices) instead of the generated A15 grid; R is the file's"),
-        boundary: str = typer.Option("cube", help="generated grid's boundary: cube | quartet"),
-        as_json: bool = typer.Option(False, "--json", help="print meta.json on stdout")):
+        boundary: Boundary = typer.Option("cube", help="generated grid's boundary"),
+        as_json: bool = _flag(False, "--json", help="print meta.json on stdout")):
     """Fit one mesh onto the A15 grid (or --grid FILE; two-stage, Mitsuba renderer) and write its record."""
     from tetrapipe.fitting.fit import fit_shape
     from tetrapipe.fitting.record import write_fit_record
@@ -249,9 +253,9 @@ def fit(mesh: Path = typer.Argument(..., help="mesh file to fit"),
 
 @app.command()
 def demo(out: Path = typer.Argument(Path("demo-out"), help="output folder"),
-         preset: str = typer.Option("toy", help="fit preset: toy | smoke | fast | paper"),
+         preset: FitPreset = typer.Option("toy", help="fit preset of the toy build"),
          workers: int = typer.Option(2, help="worker processes"),
-         train: bool = typer.Option(True, "--train/--no-train", help="train the demo model and sample after the build"),
+         train: bool = _flag(True, "--train/--no-train", help="train the demo model and sample after the build"),
          train_minutes: float = typer.Option(4.5, "--train-minutes", help="training time limit (minutes); a rerun on the same OUT trains on"),
          train_steps: Optional[int] = typer.Option(None, "--train-steps", help="planned training steps (default: the demo preset's 1300)"),
          samples: int = typer.Option(8, help="meshes to sample"),
@@ -260,8 +264,6 @@ def demo(out: Path = typer.Argument(Path("demo-out"), help="output folder"),
                                       "(car | chair | airplane | motorbike), or 'none': the toy tree's dataset"),
          category_count: int = typer.Option(64, "--category-count", help="members of the category (70% train)")):
     """Main job on the bundled toy data: toy tree -> build-dataset -> status and report; a procedural category -> build-dataset (oracle, R=32) -> train the demo model for minutes -> sample meshes."""
-    if train:
-        _quiet_prefect()
     for p in (out.absolute(), *out.absolute().parents):   # before the toy tree is written
         if (p / "build.json").is_file():
             _err(f"error: {out} lies in the build output {p} (it holds build.json): the demo "
@@ -290,28 +292,31 @@ def oracle(source: Path = typer.Argument(..., help="ShapeNet tree or folder of m
 def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder of meshes"),
           out: Path = typer.Argument(..., help="dataset output folder (resumable)"),
           resolution: Optional[int] = typer.Option(None, help="grid resolution R (default: the preset's)"),
-          preset: str = typer.Option("toy", help="fast | paper | toy | smoke"),
+          preset: FitPreset = typer.Option("toy", help="fit preset"),
           synsets: Optional[list[str]] = typer.Option(None, "--synsets", help="ids or names (repeat or comma-separate)"),
           split_csv: Optional[Path] = typer.Option(None, "--split-csv", help="ShapeNet split CSV"),
           split: Optional[str] = typer.Option(None, help="train / val / test (needs --split-csv)"),
           limit: Optional[int] = typer.Option(None, help="at most N shapes"),
           workers: int = typer.Option(1, help="worker processes (one core each)"),
-          runner: str = typer.Option("process", help="process | thread | dask"),
+          runner: Runner = typer.Option("process", help="where the fits run"),
           dask_address: Optional[str] = typer.Option(None, "--dask-address", help="existing Dask scheduler (tcp://...)"),
-          fail_fast: bool = typer.Option(False, "--fail-fast", help="stop at the first failed shape"),
-          retry_failed: bool = typer.Option(False, "--retry-failed", help="retry shapes that failed before with the same inputs"),
+          dask_cluster: Optional[str] = typer.Option(None, "--dask-cluster", metavar="CLASS", help="start a Dask cluster of this class (import path, e.g. dask_jobqueue.SLURMCluster; needs --runner dask)"),
+          dask_cluster_kwargs: Optional[str] = typer.Option(None, "--dask-cluster-kwargs", metavar="JSON", help="the cluster class's keyword arguments, a JSON object, e.g. '{\"cores\": 1, \"memory\": \"4GB\"}' (default class: the local cluster's)"),
+          dask_adapt: Optional[str] = typer.Option(None, "--dask-adapt", metavar="MIN,MAX", help="adaptive cluster of MIN to MAX workers (default: --workers, fixed)"),
+          fail_fast: bool = _flag(False, "--fail-fast", help="stop at the first failed shape"),
+          retry_failed: bool = _flag(False, "--retry-failed", help="retry shapes that failed before with the same inputs"),
           quality: Optional[list[str]] = typer.Option(None, "--quality", help="low_quality thresholds, e.g. 'fscore_h>=0.9' (repeatable)"),
           seed: Optional[int] = typer.Option(None, help="fit seed (default: the preset's)"),
           task_timeout: Optional[float] = typer.Option(None, "--task-timeout", help="wall-clock limit of one shape, s (default: by preset, smoke 900 ... paper 259200; 0: none); past it the worker is killed, retried once, then reason timeout"),
           worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="address-space limit of each worker process, MiB (default: 3/4 of physical memory; 0: none); out of memory twice: reason too_large"),
           grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid; R and vertex order are the file's (needed to export for TetraDiffusion)"),
-          boundary: str = typer.Option("cube", help="generated grid's boundary: cube (covers [-1,1]^3) | quartet (Quartet's cube: TetraDiffusion's vertex set, see export --td-grid)"),
-          verify: bool = typer.Option(False, "--verify", help="re-hash every source file and re-validate every record (ignore the stat cache)"),
-          follow_symlinks: bool = typer.Option(False, "--follow-symlinks", help="read through symlinks that lead outside SOURCE (default: such shapes fail with outside_source)"),
-          progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
-          max_failed: float = typer.Option(1.0, "--max-failed", min=0.0, max=1.0, metavar="FRACTION", help="above this fraction of failed shapes (of those with a mesh) the run is Failed and the exit status 4 (default 1.0: only a build with no shape done is Failed)"),
+          boundary: Boundary = typer.Option("cube", help="generated grid's boundary: cube (covers [-1,1]^3), quartet (Quartet's cube: TetraDiffusion's vertex set, see export --td-grid)"),
+          verify: bool = _flag(False, "--verify", help="re-hash every source file and re-validate every record (ignore the stat cache)"),
+          follow_symlinks: bool = _flag(False, "--follow-symlinks", help="read through symlinks that lead outside SOURCE (default: such shapes fail with outside_source)"),
+          progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr"),
+          max_failed: float = typer.Option(DEFAULT_MAX_FAILED, "--max-failed", min=0.0, max=1.0, metavar="FRACTION", help="above this fraction of failed shapes (of those with a mesh) the run is Failed and the exit status 4 (1.0: only a build with no shape done is Failed)"),
           shapes_per_task: int = typer.Option(1, "--shapes-per-task", min=1, metavar="K", help="shapes per Prefect task run (K > 1: K times fewer task runs; for the seconds-per-shape oracle preset at scale)"),
-          as_json: bool = typer.Option(False, "--json", help="print the build summary as JSON on stdout")):
+          as_json: bool = _flag(False, "--json", help="print the build summary as JSON on stdout")):
     """Build (or resume) a dataset: the Prefect flow build-dataset.
 
     Exit status (the flow run's final state agrees): 0 all shapes done, low quality included
@@ -324,7 +329,9 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
 
     code = run_build_cli(source=source, out=out, resolution=resolution, preset=preset, synsets=synsets,
                          split_csv=split_csv, split=split, limit=limit, workers=workers, runner=runner,
-                         dask_address=dask_address, fail_fast=fail_fast, retry_failed=retry_failed,
+                         dask_address=dask_address, dask_cluster=dask_cluster,
+                         dask_cluster_kwargs=dask_cluster_kwargs, dask_adapt=dask_adapt,
+                         fail_fast=fail_fast, retry_failed=retry_failed,
                          quality=quality, seed=seed, progress=progress, as_json=as_json,
                          echo=typer.echo, err=_err, task_timeout=task_timeout,
                          worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary,
@@ -336,7 +343,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
 @app.command()
 def status(out: Path = typer.Argument(..., help="dataset output folder"),
            source: Optional[Path] = typer.Option(None, help="source tree (default: the last build's)"),
-           as_json: bool = typer.Option(False, "--json", help="the stable JSON document on stdout")):
+           as_json: bool = _flag(False, "--json", help="the stable JSON document on stdout")):
     """Counts of done / failed / stale / pending shapes and per-shape details (fits nothing)."""
     from tetrapipe.flows.status import StatusError, build_status, format_status, status_json
 
@@ -350,8 +357,8 @@ def status(out: Path = typer.Argument(..., help="dataset output folder"),
 
 @app.command()
 def rescore(out: Path = typer.Argument(..., help="dataset output folder"),
-            force: bool = typer.Option(False, "--force", help="re-score every record, current ones too"),
-            as_json: bool = typer.Option(False, "--json", help="the outcome as JSON on stdout")):
+            force: bool = _flag(False, "--force", help="re-score every record, current ones too"),
+            as_json: bool = _flag(False, "--json", help="the outcome as JSON on stdout")):
     """Re-score records whose metrics are older than the metric code's, from their mesh.ply (no refit). Exit 0 all fine, 1 some failed, 2 bad arguments or OUT being built."""
     from tetrapipe.pipeline.lock import BuildLock, BuildLocked
 
@@ -439,7 +446,7 @@ def _num(v) -> str:
 
 @app.command()
 def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
-                include_low_quality: bool = typer.Option(False, "--include-low-quality",
+                include_low_quality: bool = _flag(False, "--include-low-quality",
                                                          help="keep records flagged low_quality"),
                 dtype: str = typer.Option("float32", "--dtype",
                                           help="float32 (exact) or float16 (half the size, "
@@ -467,15 +474,12 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
 @app.command()
 def export(out: Path = typer.Argument(..., help="dataset output folder"),
            dest: Path = typer.Argument(..., help="export folder"),
-           fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion's layout (<synset>/<model_id>/mesh_data/sample.pth, all.csv, tetrahedra/<R>/<R>_tets.npz)"),
+           fmt: DatasetFormat = typer.Option("td", "--format", help="td: TetraDiffusion's layout (<synset>/<model_id>/mesh_data/sample.pth, all.csv, tetrahedra/<R>/<R>_tets.npz)"),
            td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match); without it such a dataset is written in Quartet's own order, which equals TD's files"),
-           include_low_quality: bool = typer.Option(False, "--include-low-quality")):
+           include_low_quality: bool = _flag(False, "--include-low-quality")):
     """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's)."""
     from tetrapipe.pipeline.dataset import export_td
 
-    if fmt != "td":
-        _err(f"error: unknown format {fmt!r} (td)")
-        raise typer.Exit(2)
     if td_grid is not None and not td_grid.is_file():
         _err(f"error: --td-grid {td_grid}: no such file")
         raise typer.Exit(2)
@@ -490,17 +494,14 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
 @app.command(name="import")
 def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<synset>/<model_id>/*/sample.pth, optional all.csv)"),
             out: Path = typer.Argument(..., help="dataset output folder to write tetrapipe records into"),
-            fmt: str = typer.Option("td", "--format", help="td: TetraDiffusion's layout"),
+            fmt: DatasetFormat = typer.Option("td", "--format", help="td: TetraDiffusion's layout"),
             grid_file: Path = typer.Option(..., "--grid", help="the grid file TD fitted on (e.g. tetrahedra/128/128_tets.npz)"),
             meshes: Optional[Path] = typer.Option(None, "--meshes", help="source mesh tree (e.g. ShapeNet) to score each record against"),
-            force: bool = typer.Option(False, "--force", help="import into an OUT that holds another build (preset or grid) or other files"),
-            as_json: bool = typer.Option(False, "--json", help="print the import summary as JSON on stdout")):
+            force: bool = _flag(False, "--force", help="import into an OUT that holds another build (preset or grid) or other files"),
+            as_json: bool = _flag(False, "--json", help="print the import summary as JSON on stdout")):
     """Read a TD-fitted dataset into tetrapipe records (status / consolidate / train / sample / export work on OUT). Exit 0 all imported, 3 some failed, 2 bad arguments."""
     from tetrapipe.pipeline.td import TDError, import_td
 
-    if fmt != "td":
-        _err(f"error: unknown format {fmt!r} (td)")
-        raise typer.Exit(2)
     if not grid_file.is_file():
         _err(f"error: --grid {grid_file}: no such file")
         raise typer.Exit(2)
@@ -528,31 +529,49 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
 def serve(source: Path = typer.Argument(..., help="source tree"),
           out: Path = typer.Argument(..., help="dataset output folder"),
           cron: Optional[str] = typer.Option(None, help="schedule, e.g. '0 2 * * *' (nightly rebuild)"),
-          name: str = typer.Option("build-dataset", help="deployment name"),
+          name: str = typer.Option("tetrapipe", help="deployment name: build-dataset/<name>, as `deploy` names it"),
           resolution: Optional[int] = typer.Option(None),
-          preset: str = typer.Option("toy"),
+          preset: FitPreset = typer.Option("toy", help="fit preset"),
           synsets: Optional[list[str]] = typer.Option(None, "--synsets"),
           split_csv: Optional[Path] = typer.Option(None, "--split-csv"),
           split: Optional[str] = typer.Option(None),
           limit: Optional[int] = typer.Option(None),
           workers: int = typer.Option(1),
-          runner: str = typer.Option("process"),
-          dask_address: Optional[str] = typer.Option(None, "--dask-address")):
-    """Serve build-dataset as a Prefect deployment (optional cron): each run picks up new shapes only."""
+          runner: Runner = typer.Option("process", help="where the fits run"),
+          dask_address: Optional[str] = typer.Option(None, "--dask-address"),
+          dask_cluster: Optional[str] = typer.Option(None, "--dask-cluster", metavar="CLASS", help="Dask cluster class of the runs (on TETRAPIPE_DASK_CLUSTER_ALLOW of this environment)"),
+          dask_cluster_kwargs: Optional[str] = typer.Option(None, "--dask-cluster-kwargs", metavar="JSON", help="its keyword arguments, a JSON object (a run takes resource keys only)"),
+          dask_adapt: Optional[str] = typer.Option(None, "--dask-adapt", metavar="MIN,MAX", help="adaptive cluster of MIN to MAX workers"),
+          concurrency_limit: int = typer.Option(1, "--concurrency-limit", min=0, help="runs of the deployment at once (0: no limit)"),
+          collision_strategy: CollisionStrategy = typer.Option("enqueue", "--collision-strategy", help="a run beyond the limit waits (enqueue) or is cancelled (cancel-new)"),
+          heartbeat: int = typer.Option(30, help="flow-run heartbeat interval, s (>= 30): the lost-run automation of `deploy` covers served runs")):
+    """Serve build-dataset from this process as the deployment build-dataset/<name> on PREFECT_API_URL's server (optional cron): each run picks up new shapes only. Stops cleanly on SIGTERM or Ctrl-C."""
     from tetrapipe.flows.build import build_dataset
     from tetrapipe.flows.build_cli import split_list
     from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
+    from tetrapipe.flows.deploy import DeployError, serve_build
 
     params = dict(source=str(source.resolve()), out=str(out.resolve()), resolution=resolution,
                   preset=preset, synsets=split_list(synsets),
                   split_csv=str(split_csv.resolve()) if split_csv else None, split=split,
-                  limit=limit, workers=workers, runner=runner, dask_address=dask_address)
+                  limit=limit, workers=workers, runner=runner, dask_address=dask_address,
+                  dask_cluster=dask_cluster, dask_cluster_kwargs=dask_cluster_kwargs,
+                  dask_adapt=dask_adapt)
     try:
-        BuildConfig(**params).check(deployed=True)
+        cfg = BuildConfig(**params)
+        cfg.check(deployed=True)
     except BuildArgumentError as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
-    build_dataset.serve(name=name, cron=cron, parameters={k: v for k, v in params.items() if v is not None})
+    params.update({k: cfg.to_params()[k] for k in ("dask_cluster_kwargs", "dask_adapt")})
+    try:
+        serve_build(build_dataset, name=name, cron=cron, heartbeat_s=heartbeat,
+                    parameters={k: v for k, v in params.items() if v is not None},
+                    concurrency_limit=concurrency_limit, collision_strategy=collision_strategy,
+                    note=_err)
+    except DeployError as exc:
+        _err(f"error: {exc}")
+        raise typer.Exit(2)
 
 
 def _flow_params(items: Optional[list[str]]) -> dict[str, dict]:
@@ -577,24 +596,30 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
            cron: Optional[str] = typer.Option(None, help="build-dataset schedule, e.g. '0 2 * * *' (needs --source and --out)"),
            source: Optional[Path] = typer.Option(None, help="build-dataset default source (a path the workers see)"),
            out: Optional[Path] = typer.Option(None, help="build-dataset default output folder (a path the workers see)"),
-           preset: Optional[str] = typer.Option(None, help="build-dataset default preset: fast | paper | toy | smoke"),
+           preset: Optional[FitPreset] = typer.Option(None, help="build-dataset default preset"),
            resolution: Optional[int] = typer.Option(None),
            synsets: Optional[list[str]] = typer.Option(None, "--synsets"),
            split_csv: Optional[Path] = typer.Option(None, "--split-csv"),
            split: Optional[str] = typer.Option(None),
            limit: Optional[int] = typer.Option(None),
            workers: Optional[int] = typer.Option(None, help="build-dataset default worker processes"),
-           runner: Optional[str] = typer.Option(None, help="build-dataset default runner: process | thread | dask"),
+           runner: Optional[Runner] = typer.Option(None, help="build-dataset default runner"),
            dask_address: Optional[str] = typer.Option(None, "--dask-address"),
+           dask_cluster: Optional[str] = typer.Option(None, "--dask-cluster", metavar="CLASS", help="build-dataset default Dask cluster class (import path; must be on --dask-cluster-allow)"),
+           dask_cluster_kwargs: Optional[str] = typer.Option(None, "--dask-cluster-kwargs", metavar="JSON", help="build-dataset default cluster keyword arguments, a JSON object (resource keys only: n_workers, cores, memory, walltime, queue, ...)"),
+           dask_adapt: Optional[str] = typer.Option(None, "--dask-adapt", metavar="MIN,MAX", help="build-dataset default adaptive workers"),
+           dask_cluster_allow: Optional[str] = typer.Option(None, "--dask-cluster-allow", metavar="CLASSES", help="Dask cluster classes build-dataset runs may start, comma-separated import paths (set as TETRAPIPE_DASK_CLUSTER_ALLOW on the runs; default: the workers' environment; unset there, every dask_cluster is refused)"),
            grid_file: Optional[Path] = typer.Option(None, "--grid", help="build-dataset default grid file (a path the workers see); its R is the resolution"),
            dask_allow: Optional[str] = typer.Option(None, "--dask-allow", help="Dask schedulers build-dataset runs may use, comma-separated host:port (set as TETRAPIPE_DASK_ALLOW on the runs; default: the workers' environment; unset there, every dask_address is refused)"),
            task_timeout: Optional[float] = typer.Option(None, "--task-timeout", help="build-dataset default wall-clock limit of one shape, s (0: none)"),
            worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="build-dataset default worker address-space limit, MiB (0: none)"),
            param: Optional[list[str]] = typer.Option(None, "--param", help="other flows' defaults: FLOW.KEY=VALUE (repeatable), e.g. train.preset=toy"),
            heartbeat: int = typer.Option(30, help="flow-run heartbeat interval, s (>= 30)"),
+           concurrency_limit: int = typer.Option(1, "--concurrency-limit", min=0, help="runs of each deployment at once (0: no limit); a nightly build that runs past a day makes the next one wait"),
+           collision_strategy: CollisionStrategy = typer.Option("enqueue", "--collision-strategy", help="a run beyond the limit waits (enqueue) or is cancelled (cancel-new)"),
            crash_after: int = typer.Option(90, "--crash-after", help="mark a run Crashed after this long without a heartbeat, s"),
-           crash_automation: bool = typer.Option(True, "--crash-automation/--no-crash-automation", help="the lost-run automation"),
-           as_json: bool = typer.Option(False, "--json", help="print what was registered as JSON on stdout")):
+           crash_automation: bool = _flag(True, "--crash-automation/--no-crash-automation", help="the lost-run automation"),
+           as_json: bool = _flag(False, "--json", help="print what was registered as JSON on stdout")):
     """Register build-dataset, train, sample, evaluate as deployments on PREFECT_API_URL's server."""
     import httpx
 
@@ -603,11 +628,16 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
 
     build = dict(source=source, out=out, preset=preset, resolution=resolution,
                  synsets=split_list(synsets), split_csv=split_csv, split=split, limit=limit,
-                 workers=workers, runner=runner, dask_address=dask_address, grid=grid_file,
+                 workers=workers, runner=runner, dask_address=dask_address,
+                 dask_cluster=dask_cluster, dask_cluster_kwargs=dask_cluster_kwargs,
+                 dask_adapt=dask_adapt, grid=grid_file,
                  task_timeout=task_timeout, worker_memory_mb=worker_memory)
     try:
         res = register_deployments(pool, cron, build_parameters=build, parameters=_flow_params(param),
                                    name=name, heartbeat_s=heartbeat, dask_allow=dask_allow,
+                                   dask_cluster_allow=dask_cluster_allow,
+                                   concurrency_limit=concurrency_limit,
+                                   collision_strategy=collision_strategy,
                                    crash_after_s=crash_after if crash_automation else None, note=_err)
     except (DeployError, ValueError) as exc:
         _err(f"error: {exc}")
@@ -626,16 +656,10 @@ def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (crea
     _err(f"work pool {pool!r} on {res.api_url}: start a worker with `prefect worker start --pool {pool}`")
 
 
-def _quiet_prefect() -> None:
-    """A temporary local Prefect server (no PREFECT_API_URL): no telemetry calls offline."""
-    if not os.environ.get("PREFECT_API_URL"):
-        os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-
-
 @app.command("train")
 def train_command(dataset: Path = typer.Argument(..., help="build output (consolidated first if needed) or consolidated folder"),
                   run: Path = typer.Argument(..., help="run folder (checkpoint.pt, loss.csv, loss.png); resumes if it holds a checkpoint"),
-                  preset: str = typer.Option("toy", help="toy | category | demo | paper (training and model preset)"),
+                  preset: TrainPreset = typer.Option("toy", help="training and model preset"),
                   steps: Optional[int] = typer.Option(None, help="total steps (default: the preset's)"),
                   batch: Optional[int] = typer.Option(None, help="batch size (default: the preset's)"),
                   max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop (with a checkpoint) after this much training"),
@@ -643,7 +667,7 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
                   device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default: the preset's, cpu)"),
                   amp: Optional[str] = typer.Option(None, help="bf16: bfloat16 autocast (1.2-1.4x faster on CPUs with AVX-512 BF16 / AMX; default float32)"),
                   threads: Optional[int] = typer.Option(None, help="torch threads (default: the preset's, 1; give the cores when nothing else runs)"),
-                  as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout")):
+                  as_json: bool = _flag(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
     for name, value in (("--threads", threads), ("--steps", steps), ("--batch", batch)):
         if value is not None and value < 1:
@@ -652,7 +676,6 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
     if max_minutes is not None and not max_minutes > 0:
         _err(f"error: --max-minutes must be > 0, got {max_minutes}")
         raise typer.Exit(2)
-    _quiet_prefect()
     from tetrapipe.flows.train import train as train_flow
 
     try:
@@ -681,9 +704,8 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    frames: int = typer.Option(8, help="interpolation frames"),
                    device: str = typer.Option("cpu", help="cpu | cuda | auto"),
                    eta: float = typer.Option(1.0, help="sampler noise: 1 ancestral (DDPM posterior), 0 deterministic DDIM"),
-                   as_json: bool = typer.Option(False, "--json", help="print samples.json on stdout")):
+                   as_json: bool = _flag(False, "--json", help="print samples.json on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
-    _quiet_prefect()
     from tetrapipe.diffusion.train import CHECKPOINT_NAME, check_run_checkpoint, load_checkpoint
 
     ckpt = run / CHECKPOINT_NAME
@@ -715,9 +737,8 @@ def evaluate_command(samples: Path = typer.Argument(..., help="folder of sampled
                      points: int = typer.Option(2048, help="points per cloud"),
                      emd_max_pairs: Optional[int] = typer.Option(None, help="exact EMD up to this many pairs, subset EMD beyond"),
                      seed: int = typer.Option(0, help="point sampling seed"),
-                     as_json: bool = typer.Option(False, "--json", help="the metrics as JSON on stdout")):
+                     as_json: bool = _flag(False, "--json", help="the metrics as JSON on stdout")):
     """1-NNA, MMD and COV with CD and EMD of samples against references: the Prefect flow evaluate."""
-    _quiet_prefect()
     from tetrapipe.flows.evaluate import evaluate as evaluate_flow
     from tetrapipe.flows.evaluate import format_metrics
     from tetrapipe.pipeline.errors import ShapeError

@@ -28,6 +28,7 @@ import datetime as _dt
 import importlib
 import inspect
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 from uuid import UUID
@@ -35,7 +36,11 @@ from uuid import UUID
 from prefect import Flow
 from prefect.client.orchestration import get_client
 from prefect.client.schemas.actions import WorkPoolCreate
-from prefect.client.schemas.objects import StateType
+from prefect.client.schemas.objects import (
+    ConcurrencyLimitConfig,
+    ConcurrencyLimitStrategy,
+    StateType,
+)
 from prefect.client.schemas.schedules import CronSchedule
 from prefect.deployments.runner import EntrypointType
 from prefect.events.actions import ChangeFlowRunState
@@ -47,6 +52,7 @@ from prefect.workers.process import ProcessWorker
 from tetrapipe.flows.build_config import (
     BUILD_PARAMETERS,
     DASK_ALLOW_ENV,
+    DASK_CLUSTER_ALLOW_ENV,
     BuildArgumentError,
     BuildConfig,
 )
@@ -60,11 +66,15 @@ CRASH_AFTER_S = 90                  # three missed heartbeats
 HEARTBEAT_ENV = "PREFECT_FLOWS_HEARTBEAT_FREQUENCY"
 AUTOMATION_NAME = "tetrapipe: mark lost runs crashed"
 LOST_RUN_MESSAGE = "no heartbeat for {s} s: the worker or its flow-run process is gone"
+#: runs of one deployment at a time by default: a nightly build that runs past a day makes
+#: the next scheduled run wait (ENQUEUE) instead of failing on the build lock
+CONCURRENCY_LIMIT = 1
+COLLISION_STRATEGIES = ("enqueue", "cancel-new")
 
 __all__ = ["FlowSpec", "FLOWS", "DeployResult", "DeployError", "register_deployments",
            "ensure_work_pool", "ensure_crash_automation", "remove_crash_automation",
            "build_defaults", "flow_defaults",
-           "require_api_url", "DEFAULT_NAME"]
+           "require_api_url", "concurrency", "serve_build", "DEFAULT_NAME", "DEFAULT_TAG"]
 
 
 class DeployError(BuildArgumentError):
@@ -112,7 +122,8 @@ class DeployResult:
 
 
 # ----------------------------------------------------------------------------- parameters
-def build_defaults(cron: str | None = None, dask_allow: str | None = None, **params: Any) -> dict:
+def build_defaults(cron: str | None = None, dask_allow: str | None = None,
+                   dask_cluster_allow: str | None = None, **params: Any) -> dict:
     """Validated build-dataset parameter defaults (None values dropped), checked by the
     build's own BuildConfig (tetrapipe.flows.build_config).
 
@@ -120,7 +131,9 @@ def build_defaults(cron: str | None = None, dask_allow: str | None = None, **par
     path would mean nothing there) but need not exist here: the workers must see them, the
     deploying machine need not. A cron schedule needs source and out (nobody passes them to
     a scheduled run). out must not lie inside source nor contain it (real paths). A
-    dask_address must be on the allow-list (dask_allow, else env TETRAPIPE_DASK_ALLOW).
+    dask_address must be on the allow-list (dask_allow, else env TETRAPIPE_DASK_ALLOW), a
+    dask_cluster on its own (dask_cluster_allow, else env TETRAPIPE_DASK_CLUSTER_ALLOW;
+    imported only then), dask_cluster_kwargs of the keys a deployment run takes.
     Raises DeployError naming the bad parameter.
     """
     unknown = set(params) - set(BUILD_PARAMETERS)
@@ -129,7 +142,7 @@ def build_defaults(cron: str | None = None, dask_allow: str | None = None, **par
     p = {k: v for k, v in params.items() if v is not None}
     try:
         cfg = BuildConfig(**{"source": None, "out": None, **p}).absolute()
-        cfg.check_deployment_defaults(dask_allow)
+        cfg.check_deployment_defaults(dask_allow, dask_cluster_allow)
     except BuildArgumentError as exc:
         raise DeployError(str(exc)) from None
     if cron is not None:
@@ -154,6 +167,21 @@ def flow_defaults(fl, params: dict) -> dict:
         raise DeployError(f"unknown {fl.name} parameter(s): {', '.join(sorted(unknown))} "
                           f"({', '.join(sorted(names))})")
     return {k: v for k, v in params.items() if v is not None}
+
+
+def concurrency(limit: int | None = CONCURRENCY_LIMIT,
+                strategy: str = "enqueue") -> ConcurrencyLimitConfig | None:
+    """A deployment's concurrency limit: at most `limit` runs at once (None or 0: no limit),
+    a run beyond it waiting (strategy "enqueue") or cancelled ("cancel-new")."""
+    if strategy not in COLLISION_STRATEGIES:
+        raise DeployError(f"collision strategy must be one of {', '.join(COLLISION_STRATEGIES)}, "
+                          f"got {strategy!r}")
+    if limit is None or limit == 0:
+        return None
+    if not isinstance(limit, int) or isinstance(limit, bool) or limit < 0:
+        raise DeployError(f"concurrency limit must be an integer >= 0, got {limit!r}")
+    return ConcurrencyLimitConfig(limit=limit, collision_strategy=ConcurrencyLimitStrategy(
+        strategy.upper().replace("-", "_")))
 
 
 def require_api_url() -> str:
@@ -253,7 +281,10 @@ def register_deployments(pool: str, cron: str | None = None, *,
                          heartbeat_s: int = HEARTBEAT_S, crash_after_s: int | None = CRASH_AFTER_S,
                          flows: Sequence[FlowSpec] = FLOWS,
                          note: Callable[[str], None] | None = None,
-                         dask_allow: str | None = None) -> DeployResult:
+                         dask_allow: str | None = None,
+                         dask_cluster_allow: str | None = None,
+                         concurrency_limit: int | None = CONCURRENCY_LIMIT,
+                         collision_strategy: str = "enqueue") -> DeployResult:
     """Register the tetrapipe deployments on the server in PREFECT_API_URL (idempotent: a
     second call updates them in place, schedules and defaults included).
 
@@ -265,17 +296,22 @@ def register_deployments(pool: str, cron: str | None = None, *,
     deploy (default FLOWS); note: called with each human-readable note (default: logged);
     dask_allow: comma-separated host:port of the Dask schedulers build-dataset runs may use
     (set as TETRAPIPE_DASK_ALLOW in the deployments' environment; None: the workers' own
-    environment decides, where an unset list refuses every dask_address).
+    environment decides, where an unset list refuses every dask_address); dask_cluster_allow:
+    likewise, the comma-separated import paths of the Dask cluster classes build-dataset
+    runs may start (TETRAPIPE_DASK_CLUSTER_ALLOW); concurrency_limit / collision_strategy:
+    each deployment's (`concurrency`; default one run at a time, the next one waits).
     Returns a DeployResult. Raises DeployError for bad options.
     """
     note = note or log.info
+    limit = concurrency(concurrency_limit, collision_strategy)
     if heartbeat_s < HEARTBEAT_S:
         raise DeployError(f"heartbeat_s must be >= {HEARTBEAT_S} (Prefect's minimum)")
     if crash_after_s is not None and crash_after_s <= heartbeat_s:
         raise DeployError(f"crash_after_s ({crash_after_s}) must exceed heartbeat_s ({heartbeat_s})")
     if crash_after_s is not None and not tags:
         raise DeployError("the lost-run automation selects runs by tag: give a tag")
-    build = build_defaults(cron, dask_allow=dask_allow, **(build_parameters or {}))
+    build = build_defaults(cron, dask_allow=dask_allow, dask_cluster_allow=dask_cluster_allow,
+                           **(build_parameters or {}))
     extra = dict(parameters or {})
     if "build-dataset" in extra:
         raise DeployError("build-dataset defaults go in build_parameters")
@@ -301,15 +337,59 @@ def register_deployments(pool: str, cron: str | None = None, *,
         is_build = spec.flow_name == "build-dataset"
         dep = fl.to_deployment(
             name=name, entrypoint_type=EntrypointType.MODULE_PATH,
-            cron=cron if is_build else None,
+            cron=cron if is_build else None, concurrency_limit=limit,
             parameters=build if is_build else dict(extra.get(spec.flow_name, {})),
             tags=list(tags), description=(fl.description or "").strip().splitlines()[0]
             if fl.description else None,
             job_variables={"env": {HEARTBEAT_ENV: str(int(heartbeat_s)),
-                                   **({DASK_ALLOW_ENV: dask_allow} if dask_allow else {})}})
+                                   **({DASK_ALLOW_ENV: dask_allow} if dask_allow else {}),
+                                   **({DASK_CLUSTER_ALLOW_ENV: dask_cluster_allow}
+                                      if dask_cluster_allow else {})}})
         result.deployments[f"{spec.flow_name}/{name}"] = dep.apply(work_pool_name=pool)
     if crash_after_s is not None and result.deployments:
         result.automation_id = ensure_crash_automation(tags[0], crash_after_s, heartbeat_s)
     elif crash_after_s is None and tags and remove_crash_automation(tags[0]):
         note("removed the lost-run automation")
     return result
+
+
+# ----------------------------------------------------------------------------- serve
+def serve_build(build_flow: Flow, *, parameters: dict, name: str = DEFAULT_NAME,
+                cron: str | None = None, heartbeat_s: int = HEARTBEAT_S,
+                concurrency_limit: int | None = CONCURRENCY_LIMIT,
+                collision_strategy: str = "enqueue",
+                note: Callable[[str], None] | None = None) -> None:
+    """`tetrapipe serve`: serve the build-dataset flow from this process as the deployment
+    `build-dataset/<name>` on PREFECT_API_URL's server, as `register_deployments` would
+    register it (same name, tag, module entrypoint, concurrency limit and heartbeat, so the
+    lost-run automation covers its runs), until SIGTERM or Ctrl-C stops it cleanly.
+
+    Refuses (DeployError) without PREFECT_API_URL: Prefect would serve on a temporary server
+    that vanishes with the process, taking the deployment and its runs with it. Use `serve`
+    for one machine that both schedules and runs builds; `deploy` plus `prefect worker start`
+    where workers run elsewhere or several flows are deployed."""
+    import signal
+
+    note = note or log.info
+    if heartbeat_s < HEARTBEAT_S:
+        raise DeployError(f"heartbeat must be >= {HEARTBEAT_S} s (Prefect's minimum)")
+    limit = concurrency(concurrency_limit, collision_strategy)
+    api_url = require_api_url()
+    # the served runs are subprocesses of this one: they inherit the heartbeat setting
+    os.environ[HEARTBEAT_ENV] = str(int(heartbeat_s))
+
+    def stop(signum, frame):            # Prefect's runner shuts down on KeyboardInterrupt
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, stop)
+    note(f"serving {build_flow.name}/{name} on {api_url}: start a run with "
+         f"`prefect deployment run '{build_flow.name}/{name}'`; SIGTERM or Ctrl-C stops")
+    try:
+        build_flow.serve(name=name, cron=cron, parameters=parameters, tags=[DEFAULT_TAG],
+                         global_limit=limit, entrypoint_type=EntrypointType.MODULE_PATH,
+                         print_starting_message=False)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    note(f"stopped serving {build_flow.name}/{name}")

@@ -25,10 +25,12 @@ trimesh; measured). Worker processes preload them (tetrapipe.flows.build.WORKER_
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import time
 import traceback
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +41,13 @@ from tetrapipe.pipeline.shapenet import ShapeRecord
 from tetrapipe.pipeline.workers import worker_info
 
 FIT_LOG = "fit.log"
+#: the outcome key of a shape's log lines for its task run ([[levelno, text], ...]); the task
+#: replays and removes them (tetrapipe.flows.build), so they reach neither results nor manifest
+LOG_KEY = "log"
+#: at most this many log lines per shape reach its task run: the first LOG_HEAD and the last
+#: ones, with a line saying how many were left out between (fit.log in the work folder has
+#: them all while the shape is not done); each line at most LOG_LINE_CHARS
+LOG_LINES, LOG_HEAD, LOG_LINE_CHARS = 200, 20, 500
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,7 @@ class ShapeJob:
     num_vertices: int
     grid_file: str | None = None     # the dataset's copy of a --grid file
     boundary: str = "cube"           # the generated grid's boundary
+    quality: dict | None = None      # the build's QualityGate (to_dict): the log's verdict
 
     @property
     def key(self) -> str:
@@ -79,6 +89,67 @@ class ShapeJob:
         """The record key when the shape's record is done for these inputs, else None."""
         return mf.is_done(self.folder, self.path, self.config_hash, self.grid_hash,
                           self.num_vertices)
+
+
+class FitLog:
+    """A shape's log: each line is appended to its work folder's fit.log (flushed: a killed
+    worker loses nothing written) and kept, bounded (LOG_LINES), for the task run that a user
+    opens in Prefect's UI. Callable as the fit's `log` function."""
+
+    def __init__(self, path: Path | None = None):
+        self.path = path
+        self._file = None
+        self.head: list[list] = []
+        self.tail: deque = deque(maxlen=LOG_LINES - LOG_HEAD)
+        self.dropped = 0
+
+    def __call__(self, msg: str, level: int = logging.INFO) -> None:
+        if self.path is not None:
+            if self._file is None:
+                self._file = open(self.path, "a")
+            self._file.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
+            self._file.flush()
+        line = [int(level), str(msg)[:LOG_LINE_CHARS]]
+        if len(self.head) < LOG_HEAD:
+            self.head.append(line)
+            return
+        if len(self.tail) == self.tail.maxlen:
+            self.dropped += 1
+        self.tail.append(line)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def lines(self) -> list[list]:
+        """[[levelno, text], ...]: the kept lines in order, a marker where lines were dropped."""
+        gap = ([[logging.INFO, f"... {self.dropped} log lines left out (fit.log has them "
+                               f"while the shape is not done)"]] if self.dropped else [])
+        return [*self.head, *gap, *self.tail]
+
+    def summary(self, meta: dict, quality: dict | None) -> None:
+        """The record's warnings, timings, metrics against the oracle's and the quality
+        verdict under the build's gate, as log lines."""
+        for w in meta.get("warnings") or []:
+            self(f"warning: {w}", logging.WARNING)
+        t = meta.get("timings") or {}
+        if t:
+            self("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()
+                                         if isinstance(v, (int, float))))
+        m = dict(meta.get("metrics") or {})
+        oracle = m.pop("oracle", None) or {}
+        shown = [f"{k} {m[k]:.4g}" + (f" (oracle {oracle[k]:.4g})"
+                                      if isinstance(oracle.get(k), (int, float)) else "")
+                 for k in ("chamfer_l1", "fscore_h", "fscore_half_h", "color_psnr")
+                 if isinstance(m.get(k), (int, float))]
+        if shown:
+            self("metrics: " + ", ".join(shown))
+        issues = mf.QualityGate.from_dict(quality).issues(m)
+        if issues:
+            self(f"quality: low ({'; '.join(issues)})", logging.WARNING)
+        else:
+            self("quality: ok")
 
 
 def _outcome(job: ShapeJob, status: str, **kw) -> dict:
@@ -173,6 +244,9 @@ def process_shape(job: ShapeJob) -> dict:
     if grid.hash != job.grid_hash:
         raise RuntimeError(f"grid hash {grid.hash} differs from the build's {job.grid_hash}")
 
+    work.mkdir(parents=True, exist_ok=True)
+    flog = FitLog(work / FIT_LOG)
+
     def fail(reason: str, message: str) -> dict:
         mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
                          message=message, source=job.path, config_hash=job.config_hash,
@@ -180,23 +254,20 @@ def process_shape(job: ShapeJob) -> dict:
         entry = _outcome(job, "failed", reason=reason, message=message,
                          task_seconds=time.perf_counter() - t0)
         mf.Manifest(out).append({**entry, "status": "failed"})
-        return entry
+        flog(f"failed: {reason}: {message}", logging.ERROR)
+        return {**entry, LOG_KEY: flog.lines()}
 
-    work.mkdir(parents=True, exist_ok=True)
     try:
         from tetrapipe.fitting.fit import fit_shape  # see the module docstring
         from tetrapipe.fitting.record import write_fit_record
 
         shape = _load(job)
-        with open(work / FIT_LOG, "a") as log:
-            def echo(msg: str) -> None:
-                log.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
-                log.flush()
-
-            echo(f"fit {synset}/{model_id} pid {os.getpid()}")
-            t_fit = time.perf_counter()
-            result = fit_shape(shape, grid, cfg, workdir=work, log=echo)
-            fit_seconds = time.perf_counter() - t_fit
+        for w in shape.warnings:
+            flog(f"ingest: {w}", logging.WARNING)
+        flog(f"fit {synset}/{model_id} pid {os.getpid()}")
+        t_fit = time.perf_counter()
+        result = fit_shape(shape, grid, cfg, workdir=work, log=flog)
+        fit_seconds = time.perf_counter() - t_fit
         meta = write_fit_record(folder, shape, grid, cfg, result)
     except ShapeError as exc:
         return fail(exc.reason, str(exc))
@@ -206,10 +277,16 @@ def process_shape(job: ShapeJob) -> dict:
         raise
     except Exception as exc:      # a library bug on one shape must not stop the batch
         return fail("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
+    finally:
+        flog.close()
     mf.clear_failure(folder)
     shutil.rmtree(work, ignore_errors=True)
+    flog.path = None                   # the work folder is gone: the rest is for the task run
+    flog(f"fitted in {fit_seconds:.1f} s" + (f" (resumed from iteration {meta['resumed_from']})"
+                                             if meta.get("resumed_from") is not None else ""))
+    flog.summary(meta, job.quality)
     entry = _outcome(job, "fitted", record_key=meta["key"], sample_sha256=meta["sample_sha256"],
                      fit_seconds=fit_seconds, task_seconds=time.perf_counter() - t0,
                      resumed_from=meta.get("resumed_from"), computed_at=meta.get("computed_at"))
     mf.Manifest(out).append({**entry, "status": "done", "split": job.split})
-    return entry
+    return {**entry, LOG_KEY: flog.lines()}

@@ -2,6 +2,7 @@
 (integration, real smoke fits on toy meshes under the Prefect test harness)."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -15,6 +16,7 @@ from pathlib import Path
 import pytest
 from helpers import wait_for as _wait_for
 
+from tetrapipe.flows.artifacts import artifact_key
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline import store
 from tetrapipe.pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
@@ -296,14 +298,57 @@ def test_build_publishes_prefect_artifacts(full_build):
     with get_client(sync_client=True) as client:
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(
             flow_run_id=ArtifactFilterFlowRunId(any_=[summary["flow_run_id"]])))
-    by_key = {a.key: a for a in arts}     # the report link is a "markdown"-type artifact too
-    assert {"build-progress", "build-metrics", "build-summary", "build-report"} <= set(by_key)
-    assert float(by_key["build-progress"].data) == pytest.approx(100.0)
-    assert "fitted 3" in by_key["build-summary"].data
-    assert "report.html" in by_key["build-report"].data
-    table = by_key["build-metrics"].data
+    # one key history per dataset: build-<kind>-<dataset slug>-<hash of OUT's real path>
+    keys = {kind: artifact_key(kind, out) for kind in ("progress", "metrics", "summary", "report")}
+    assert all(k.startswith(f"build-{kind}-") and k.endswith(
+        hashlib.sha256(os.path.realpath(out).encode()).hexdigest()[:8]) for kind, k in keys.items())
+    by_key = {a.key: a for a in arts}
+    assert set(keys.values()) <= set(by_key)
+    assert float(by_key[keys["progress"]].data) == pytest.approx(100.0)
+    assert "fitted 3" in by_key[keys["summary"]].data
+    report = by_key[keys["report"]].data          # markdown: the summary inline, no file:// link
+    assert "report.html" in report and "file://" not in report and "## Worst shapes" in report
+    assert f"done {N_SHAPES}" in report
+    table = by_key[keys["metrics"]].data
     table = json.loads(table) if isinstance(table, str) else table
     assert len(table) == N_SHAPES and {"shape", "fscore_h", "chamfer_l1"} <= set(table[0])
+
+
+@pytest.mark.slow
+def test_build_run_is_named_tagged_and_its_tasks_hold_the_fit_log(full_build):
+    """Prefect's conventions (issue 23), read back from the API: the run is named after the
+    preset and the dataset and tagged with both, and each fit-shape task run holds its fit's
+    log (progress, timings, metrics, the quality verdict)."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        FlowRunFilter,
+        FlowRunFilterId,
+        LogFilter,
+        LogFilterTaskRunId,
+        TaskRunFilter,
+    )
+
+    out, summary = full_build
+    label = "/".join(Path(out).absolute().parts[-2:])
+    with get_client(sync_client=True) as client:
+        run = client.read_flow_run(summary["flow_run_id"])
+        tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(
+            id=FlowRunFilterId(any_=[run.id])), task_run_filter=TaskRunFilter())
+        fits = [t for t in tasks if t.name.startswith("fit ")]
+        logs = client.read_logs(log_filter=LogFilter(task_run_id=LogFilterTaskRunId(
+            any_=[t.id for t in fits])))
+    assert run.name == f"build smoke {label}"
+    assert {"tetrapipe", "smoke", label} <= set(run.tags)
+    assert len(fits) == N_SHAPES
+    by_task: dict = {}
+    for rec in logs:
+        by_task.setdefault(rec.task_run_id, []).append(rec.message)
+    assert set(by_task) == {t.id for t in fits}           # every shape's task run has its log
+    for msgs in by_task.values():
+        text = "\n".join(msgs)
+        assert "fitted in" in text and "timings:" in text and "metrics: chamfer_l1" in text
+        assert "quality: " in text
+        assert len(msgs) <= 200 + 1                        # bounded (shape_job.LOG_LINES)
 
 
 @pytest.mark.slow

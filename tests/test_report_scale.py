@@ -13,10 +13,12 @@ import re
 import statistics
 from collections import Counter
 from pathlib import Path
+from unittest import mock
 from urllib.parse import unquote
 
 import pytest
 
+from tetrapipe.flows.artifacts import REPORT_URL_ENV, artifact_key
 from tetrapipe.flows.report import (
     EXAMPLES,
     HIST_BINS,
@@ -353,8 +355,8 @@ def test_page_renders_in_headless_chromium(page, tmp_path):
 
 @pytest.mark.slow
 def test_build_finish_publishes_report_link_and_synset_table(tmp_path, prefect_harness):
-    """tetrapipe.flows.build._finish (against a real Prefect API): the link artifact `build-report`
-    points at OUT/report.html, and the markdown summary carries the per-synset table."""
+    """tetrapipe.flows.build._finish (against a real Prefect API): the report artifact links
+    OUT/report.html under TETRAPIPE_REPORT_URL, and the markdown summary carries the per-synset table."""
     from prefect import flow
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
@@ -375,15 +377,17 @@ def test_build_finish_publishes_report_link_and_synset_table(tmp_path, prefect_h
         progress = build._Progress(len(records), out)
         return build._finish(out, records, info, mf.QualityGate(), progress, False, 1.0)
 
-    summary = finish_only()
+    with mock.patch.dict(os.environ, {REPORT_URL_ENV: "https://data.example/sets/"}):
+        summary = finish_only()
     with get_client(sync_client=True) as client:
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(
             flow_run_id=ArtifactFilterFlowRunId(any_=[summary["flow_run_id"]])))
     by_key = {a.key: a for a in arts}
-    link = by_key["build-report"]
-    assert link.data == f"[report.html]({(out / 'report.html').resolve().as_uri()})"
+    report = by_key[artifact_key("report", out)].data
+    assert f"[report.html](https://data.example/sets/{out.name}/report.html)" in report
+    assert "| s\\|x/c | pending |" in report        # the worst-shapes table, names escaped
     assert (out / "report.html").is_file()
-    md = by_key["build-summary"].data
+    md = by_key[artifact_key("summary", out)].data
     table = md.split("## Per synset", 1)[1].strip().splitlines()
     assert table[0].startswith("| synset | shapes | done |")
     assert table[2].startswith("| 03001627 | 2 | 0 | 0 | 0 | 0 | 2 |")

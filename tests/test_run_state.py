@@ -98,7 +98,7 @@ def car_tree(toy_tree_bad, tmp_path):
 
 
 def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect_harness):
-    """One malformed shape: Partial (COMPLETED type, event prefect.flow-run.Partial), exit 3;
+    """One malformed shape, --max-failed 1.0: Partial (COMPLETED type, event prefect.flow-run.Partial), exit 3;
     the same with --max-failed 0.0: Failed, exit 4; without the malformed one: Completed,
     exit 0; the mesh-less folder is skipped throughout, never failed."""
     from prefect.client.schemas.objects import StateType
@@ -106,7 +106,7 @@ def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect
     from tetrapipe.pipeline.toy import BAD_SYNSET
 
     out = tmp_path / "out"
-    res, s = _cli_build(car_tree, out)
+    res, s = _cli_build(car_tree, out, "--max-failed", "1.0")
     assert res.exit_code == 3, res.output
     assert (s["done"], s["failed"], s["skipped_no_mesh"], s["state"]) == (1, 1, 1, "Partial")
     assert s["exit_code"] == 3 and s["failed_fraction"] == 0.5
@@ -138,6 +138,7 @@ def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect
     res, s = _cli_build(car_tree, out)
     assert res.exit_code == 0, res.output
     assert (s["state"], s["done"], s["failed"], s["skipped_no_mesh"]) == ("Completed", 1, 0, 1)
+    assert s["max_failed"] == 0.05                  # the default, as README's deployment has it
     st = _server_state(s["flow_run_id"])
     assert (st.type, st.name) == (StateType.COMPLETED, "Completed")
     assert json.loads((out / "build.json").read_text())["summary"]["state"] == "Completed"
@@ -235,10 +236,12 @@ def test_flags_are_shown_without_a_value_type():
     def row(opt):         # the option's own row of the options panel
         return next(line for line in lines if re.match(rf"\W*{re.escape(opt)}\b", line))
 
-    for flag in ("--json", "--fail-fast", "--verify", "--help", "--progress"):
+    for flag in ("--json", "--fail-fast", "--verify", "--progress"):
         assert "<bool>" not in row(flag), row(flag)
     assert "<int>" in row("--workers") and "FRACTION" in row("--max-failed")
+    assert "<toy|smoke|paper" in row("--preset") and "oracle>" in res.output  # the registry's
+    # our flags all go through _flag (metavar ""); only typer's own --help row keeps its type
     for name in _commands():
         out = runner.invoke(app, [name, "--help"]).output
-        assert "<bool>" not in out, name
-    assert "<bool>" not in runner.invoke(app, ["--help"]).output
+        typed = [ln for ln in out.splitlines() if "<bool>" in ln and "--help" not in ln]
+        assert not typed, (name, typed)

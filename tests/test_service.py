@@ -252,6 +252,13 @@ def trigger(env: dict, deployment: str, **params) -> str:
     return m.group(1)
 
 
+def _limit(dep) -> tuple:
+    """(limit, collision strategy) of a deployment's concurrency limit."""
+    lim = dep.global_concurrency_limit.limit if dep.global_concurrency_limit else dep.concurrency_limit
+    strategy = dep.concurrency_options.collision_strategy if dep.concurrency_options else None
+    return lim, getattr(strategy, "value", strategy)
+
+
 # ----------------------------------------------------------------------------- checks
 def check_dataset(out: Path, expected: set[str]) -> dict:
     """The dataset is complete and consistent: every expected record validates against the
@@ -304,6 +311,8 @@ def deploy_build_and_check(api: str, env: dict, tmp: Path, tree: Path, pool: str
                                   "source": str(tree), "out": str(out)}
         assert [s.schedule.cron for s in dep.schedules] == ["0 3 * * *"]
         assert dep.job_variables["env"]["PREFECT_FLOWS_HEARTBEAT_FREQUENCY"] == "30"
+        # one run at a time: a second scheduled run waits instead of failing on the lock
+        assert _limit(dep) == (1, "ENQUEUE")
         assert c.read_deployment_by_name("train/tetrapipe").parameters == {"preset": "toy"}
         assert c.read_deployment_by_name("sample/tetrapipe").parameters == {"count": 2}
         (auto,) = c.read_automations_by_name(AUTOMATION_NAME)
@@ -339,6 +348,10 @@ def deploy_build_and_check(api: str, env: dict, tmp: Path, tree: Path, pool: str
                 assert arts, "the evaluate run published no artifact"
     info = check_dataset(out, first_keys(tree, 3))
     assert info["summary"]["fitted"] == 3 and info["summary"]["flow_run_id"] == run_id
+    with api_client(api) as c:     # a deployment run is named and tagged like a CLI run
+        run = c.read_flow_run(run_id)
+    label = "/".join(out.absolute().parts[-2:])
+    assert run.name == f"build smoke {label}" and {"tetrapipe", "smoke", label} <= set(run.tags)
     assert (out / "report.html").is_file()
 
 
@@ -346,7 +359,8 @@ def deploy_build_and_check(api: str, env: dict, tmp: Path, tree: Path, pool: str
 def test_deploy_refuses_bad_options_before_contacting_a_server(tmp_path):
     env = _clean_env(tmp_path / "home", PREFECT_API_URL="http://127.0.0.1:9/api")
     py = [sys.executable, "-m", "tetrapipe.flows.cli", "deploy", "--pool", "p"]
-    for args, msg in ((["--preset", "huge"], "unknown preset 'huge'"),
+    for args, msg in ((["--preset", "huge"], "'huge' is not one of"),
+                      (["--collision-strategy", "later"], "'later' is not one of"),
                       (["--cron", "0 2 * * *"], "cron schedule needs default source and out"),
                       (["--cron", "not a cron", "--source", "/a", "--out", "/b"], "bad cron"),
                       (["--param", "train.bogus=1"], "unknown train parameter(s): bogus"),
@@ -442,3 +456,52 @@ def test_worker_killed_mid_run_is_crashed_then_retried_to_a_complete_dataset(pro
     assert s["skipped"] >= len(kept) and s["fitted"] + s["skipped"] == n
     # the records finished before the kill were not rewritten
     assert {k: (out / k / "meta.json").stat().st_mtime_ns for k in kept} == kept
+
+
+def test_serve_refuses_without_a_server(tmp_path):
+    """serve on a temporary server would lose the deployment and its runs with the process."""
+    (tmp_path / "src").mkdir()
+    r = cli(_clean_env(tmp_path / "home"), sys.executable, "-m", "tetrapipe", "serve",
+            tmp_path / "src", tmp_path / "out", timeout=120)
+    assert r.returncode == 2 and "PREFECT_API_URL is not set" in r.stderr, r.stderr
+
+
+@pytest.mark.slow
+def test_serve_agrees_with_deploy_and_stops_cleanly_on_sigterm(procedural_tree, tmp_path):
+    """`tetrapipe serve`: the deployment deploy would register (build-dataset/tetrapipe, tag,
+    one run at a time), a run of it completes, named and tagged, and SIGTERM stops the
+    process with exit 0 and no traceback."""
+    out = tmp_path / "dataset"
+    with prefect_server(tmp_path) as (api, env):
+        log = tmp_path / "serve.log"
+        with open(log, "w") as fh:
+            proc = subprocess.Popen([sys.executable, "-m", "tetrapipe", "serve", procedural_tree,
+                                     out, "--preset", "smoke", "--resolution", "16", "--limit",
+                                     "2"], env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+        try:
+            def deployed():
+                with api_client(api) as c:
+                    try:
+                        return c.read_deployment_by_name("build-dataset/tetrapipe")
+                    except Exception:
+                        return None
+            dep = _wait_for(deployed, 120, "the served deployment", [(proc, log)])
+            assert "tetrapipe" in dep.tags and _limit(dep) == (1, "ENQUEUE")
+            assert dep.entrypoint == "tetrapipe.flows.build.build_dataset"
+            run_id = trigger(env, "build-dataset/tetrapipe")
+            state = wait_state(api, run_id, FINAL, 300, [(proc, log)])
+            assert state == "COMPLETED", log.read_text()[-3000:]
+            with api_client(api) as c:
+                run = c.read_flow_run(run_id)
+            label = "/".join(out.absolute().parts[-2:])
+            assert run.name == f"build smoke {label}" and {"tetrapipe", "smoke", label} <= set(run.tags)
+            check_dataset(out, first_keys(procedural_tree, 2))
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=60)
+        text = log.read_text()
+        assert rc == 0, text[-3000:]
+        assert "Traceback" not in text, text[-3000:]
+        assert "prefect deployment run 'build-dataset/tetrapipe'" in text
+        assert "stopped serving build-dataset/tetrapipe" in text

@@ -444,11 +444,13 @@ def dask_cluster_kwargs(cluster_class: type | None, kwargs: dict | None, workers
 
 @contextmanager
 def _sigterm_deferred(active: bool = True) -> Iterator[None]:
-    """SIGTERM held back until the block ends (main thread only): DaskTaskRunner.submit
-    serialises Prefect's context with pydantic, and Prefect's SIGTERM handler raising its
-    TerminationSignal in there surfaces as a PydanticSerializationError, a crash (exit 1
-    with a traceback) instead of a stopped build (measured: a SIGTERM just as a shape
-    finished). The signal is re-delivered to the previous handler right after."""
+    """SIGTERM held back until the block ends (main thread only). Prefect's SIGTERM handler
+    raises its TerminationSignal wherever the main thread is: inside DaskTaskRunner.submit,
+    which serialises Prefect's context with pydantic, it surfaces as a
+    PydanticSerializationError, a crash (exit 1 with a traceback); inside a Dask future's
+    result() it reads as that shape's failure and the build goes on (both seen on SLURM
+    with a SIGTERM just as a shape finished). The signal is re-delivered to the previous
+    handler right after the block."""
     import signal
 
     if not active or threading.current_thread() is not threading.main_thread():
@@ -782,7 +784,10 @@ def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, ou
             fut = done_q.get()
             job, chunk = inflight.pop(fut)
             try:
-                res = fut.result()
+                # dask: a SIGTERM of this process waits until the result is in, so that an
+                # exception out of result() is the shape's, never the signal's
+                with _sigterm_deferred(runner == "dask"):
+                    res = fut.result()
                 forget_task_run(tr, fut, res)
             except BaseException as exc:       # retries exhausted, or not retryable
                 forget_task_run(tr, fut, None)
@@ -838,7 +843,9 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                    failed_fraction=summary["failed"] / counted if counted else 0.0,
                    state=state, exit_code=exit_code,
                    state_message=why + (f"; {no_mesh} skipped (no mesh)" if no_mesh else ""),
-                   flow_run_id=str(flow_run.id) if flow_run.id else None)
+                   flow_run_id=str(flow_run.id) if flow_run.id else None,
+                   artifacts={kind: artifact_key(kind, out)
+                              for kind in ("progress", "metrics", "summary", "report")})
     write_report(out, doc, info={**info, "summary": summary})
     safe_artifact(create_table_artifact, table=metrics_table(states),
                   key=artifact_key("metrics", out),

@@ -303,7 +303,7 @@ def test_build_publishes_prefect_artifacts(full_build):
     assert all(k.startswith(f"build-{kind}-") and k.endswith(
         hashlib.sha256(os.path.realpath(out).encode()).hexdigest()[:8]) for kind, k in keys.items())
     by_key = {a.key: a for a in arts}
-    assert set(keys.values()) <= set(by_key)
+    assert set(keys.values()) <= set(by_key) and summary["artifacts"] == keys
     assert float(by_key[keys["progress"]].data) == pytest.approx(100.0)
     assert "fitted 3" in by_key[keys["summary"]].data
     report = by_key[keys["report"]].data          # markdown: the summary inline, no file:// link

@@ -505,3 +505,40 @@ def test_serve_agrees_with_deploy_and_stops_cleanly_on_sigterm(procedural_tree, 
         assert "Traceback" not in text, text[-3000:]
         assert "prefect deployment run 'build-dataset/tetrapipe'" in text
         assert "stopped serving build-dataset/tetrapipe" in text
+
+
+@pytest.mark.slow
+def test_lost_cli_build_is_crashed_by_the_automation(procedural_tree, tmp_path):
+    """A `tetrapipe build` against a server carries the tetrapipe tag and sends heartbeats:
+    killed with -9, its run is marked Crashed by the automation `deploy` installed, as a
+    deployment run would be."""
+    n, out = 4, tmp_path / "dataset"
+    keys = first_keys(procedural_tree, n)
+    with prefect_server(tmp_path) as (api, env):
+        deploy(env, "tetrapipe-cli", "--heartbeat", "30", "--crash-after", "35")
+        log = tmp_path / "build.log"
+        with open(log, "w") as fh:
+            proc = subprocess.Popen([sys.executable, "-m", "tetrapipe", "build", procedural_tree,
+                                     out, "--preset", "smoke", "--resolution", "16", "--limit",
+                                     str(n), "--no-progress", "--json"], env=env, stdout=fh,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
+        done = lambda: [k for k in keys if (out / k / "meta.json").exists()]
+        _wait_for(done, 300, "the first record", [(proc, log)])
+        info = mf.read_build_info(out)
+        victims = _tree(proc.pid)
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+        proc.wait()
+        run_id = None
+        with api_client(api) as c:
+            from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterTags
+
+            runs = c.read_flow_runs(flow_run_filter=FlowRunFilter(
+                tags=FlowRunFilterTags(all_=["tetrapipe", "smoke"])))
+            (run,) = [r for r in runs if r.name.startswith("build smoke ")]
+            run_id = str(run.id)
+        assert info is not None and len(done()) < n, "the build finished before the kill"
+        assert "no PREFECT_API_URL" not in log.read_text()     # no temporary server note
+        assert wait_state(api, run_id, FINAL, 180) == "CRASHED"
+        with api_client(api) as c:
+            assert "no heartbeat" in (c.read_flow_run(run_id).state.message or "")

@@ -297,7 +297,8 @@ class Diffusion:
     @torch.no_grad()
     def sample(self, model, shape, steps: int, generator: torch.Generator | None = None,
                noise: torch.Tensor | None = None, *, device=None,
-               dtype: torch.dtype = torch.float32, eta: float = 1.0) -> torch.Tensor:
+               dtype: torch.dtype = torch.float32, eta: float = 1.0,
+               guide=None) -> torch.Tensor:
         """Ancestral sampling from z_1 = noise to x_0. -> x0 (B, N, C).
 
         shape (B, N, C); steps >= 1 uniform time steps t_i = i / steps; noise: the initial
@@ -311,6 +312,10 @@ class Diffusion:
         step above (the same mean and variance), eta = 0 the deterministic DDIM sampler,
         which draws no noise after z_1.
         device: where to run (default: noise's device, else the model's, else CPU).
+        guide: None, or test-time guidance (tetrapipe.diffusion.guidance.GuideRun):
+        `guide(i, t_i, z_t, x_hat) -> x_hat'` is called with each step's mean prediction
+        (process space, after the clamp) and its return value replaces it in that step
+        (grad is enabled inside it if it needs any); None runs the unguided loop unchanged.
         """
         steps = int(steps)
         if steps < 1:
@@ -334,6 +339,8 @@ class Diffusion:
         for i in range(steps):
             l_t, l_s = logsnr[i], logsnr[i + 1]
             x_hat = self.predict_x(model, z, l_t.to(device).expand(b))
+            if guide is not None:
+                x_hat = guide(i, 1.0 - i / steps, z, x_hat)
             if i == steps - 1:
                 return self.unstandardize(x_hat)
             alpha_t, sigma_t = (a.item() for a in alpha_sigma(l_t))

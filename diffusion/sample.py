@@ -19,6 +19,15 @@ Interpolation (`interpolate=(A, B)`, the paper's): F frames whose initial noises
 spherical interpolation slerp(z_A, z_B, t), t = 0 .. 1, all sharing seed A's per-step noise
 stream, so the frames change smoothly and frame 0 is the plain sample of seed A.
 
+Guidance (`guide=Guidance(...)`, tetrapipe.diffusion.guidance): test-time guidance of each
+reverse step's mean prediction towards a volume, extent, mean colour or picture (the last
+through a renderer the caller injects, as for previews). Each sample's entry then has
+"guidance": {"applied", "skipped" (steps with no surface, never an error), "first_loss",
+"last_loss", "trace" (per step: t, weight, loss and each term's loss and value)}, and the
+document "guide" (the spec) and "guide_skipped" (the total). A guidance that cannot move
+anything (weight 0) installs no guide: the samples are bit-identical to unguided ones.
+Every entry has "measures" (volume, extent, area, mean colour of its written mesh).
+
 Mesh extraction, mesh files and the memorisation metrics live in tetrapipe.diffusion.extract,
 tetrapipe.pipeline.meshio and diffusion.memorise.
 """
@@ -32,6 +41,7 @@ import numpy as np
 import torch
 
 from tetrapipe.diffusion.extract import extract_mesh
+from tetrapipe.diffusion.guidance import Guidance, GuideContext, GuideRun, mesh_measures
 from tetrapipe.diffusion.process import EMA, Diffusion, DiffusionConfig
 from tetrapipe.diffusion.train import (
     CHECKPOINT_NAME,
@@ -149,14 +159,30 @@ class LoadedRun:
 
     @torch.no_grad()
     def generate(self, noise: torch.Tensor, generator: torch.Generator, steps: int,
-                 eta: float = 1.0) -> np.ndarray:
+                 eta: float = 1.0, guide: GuideRun | None = None) -> np.ndarray:
         """Raw channels (N, 7) float32 of one sample (on the full grid) from its initial
-        noise (model_vertices, 7); eta: `Diffusion.sample`'s (1 ancestral, 0 DDIM)."""
+        noise (model_vertices, 7); eta: `Diffusion.sample`'s (1 ancestral, 0 DDIM); guide:
+        its test-time guidance (`guide_run`) or None."""
         x = self.diffusion.sample(self.model, (1, *noise.shape), steps, generator=generator,
-                                  noise=noise[None].to(self.device), eta=eta)[0].cpu()
+                                  noise=noise[None].to(self.device), eta=eta,
+                                  guide=guide)[0].cpu()
         if self.pruning is not None:
             x = self.pruning.unprune(x)       # dropped vertices: sdf sign of their region
         return denormalize(x.numpy(), self.deform_bound)
+
+    def guide_context(self) -> GuideContext:
+        """The map from this run's sampler space to meshes, for guidance (built once)."""
+        if getattr(self, "_guide_ctx", None) is None:
+            self._guide_ctx = GuideContext(self.diffusion, self.grid, self.deform_bound,
+                                           self.pruning, clip=self.diffusion.config.clip_x,
+                                           device=self.device)
+        return self._guide_ctx
+
+    def guide_run(self, guidance: Guidance | None, log: Callable[[dict], None] | None = None):
+        """A fresh per-sample guide, or None when guidance is None or cannot move anything."""
+        if guidance is None or not guidance.active:
+            return None
+        return GuideRun(guidance, self.guide_context(), log=log)
 
 
 def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int = 32,
@@ -164,10 +190,12 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
            ema: bool = True, preview: PreviewFn | None = None, preview_tile: int = 128,
            model_factory: Callable | None = None,
            progress: Callable[[dict], None] | None = None, device: str = "cpu",
-           eta: float = 1.0) -> dict:
+           eta: float = 1.0, guide: Guidance | None = None) -> dict:
     """Write `count` sampled meshes (or `frames` interpolation frames) into out_dir.
 
     eta: the sampler's noise scale (`Diffusion.sample`: 1 ancestral, 0 deterministic DDIM).
+    guide: None or a `tetrapipe.diffusion.guidance.Guidance` (module docstring); progress
+    then also gets {"event": "guide", "name", ...one trace record} per guided step.
 
     preview: None or False (no preview.png), or a preview function (`PreviewFn`, e.g.
     `tetrapipe.fitting.preview.preview_grid`), called once after sampling as
@@ -185,6 +213,9 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
         raise ValueError(f"steps must be >= 1, got {steps}")
     if not 0.0 <= eta <= 1.0:
         raise ValueError(f"eta must be in [0, 1], got {eta}")
+    if guide is not None and not isinstance(guide, Guidance):
+        raise TypeError(f"guide must be None or a tetrapipe.diffusion.guidance.Guidance, got "
+                        f"{type(guide).__name__}")
     if preview is True or (preview not in (None, False) and not callable(preview)):
         raise TypeError(f"preview must be None, False or a preview function such as "
                         f"tetrapipe.fitting.preview.preview_grid, got {preview!r}: tetrapipe.diffusion.sample "
@@ -218,7 +249,9 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     t_all = time.perf_counter()
     for k, (name, tag, z, g) in enumerate(jobs):
         t0 = time.perf_counter()
-        raw = run.generate(z, g, steps, eta=eta)
+        gr = run.guide_run(guide, log=lambda rec, _n=name: emit({"event": "guide", "name": _n,
+                                                                 **rec}))
+        raw = run.generate(z, g, steps, eta=eta, guide=gr)
         if not np.isfinite(raw).all():       # nothing written for a diverged sample
             raise ValueError(f"{run.run_dir}: sample {name} has non-finite values (a diverged "
                              f"model or a bad checkpoint); nothing written for it")
@@ -229,7 +262,10 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
         atomic.save_npz(stem.with_suffix(".npz"), sdf=raw[:, 0].copy(), deform=raw[:, 1:4].copy(),
                         color=np.clip(raw[:, 4:7], 0, 1))
         entries.append({"name": name, **tag, **paths, "npz": str(stem.with_suffix(".npz")),
-                        "vertices": int(len(v)), "faces": int(len(f)), "seconds": seconds})
+                        "vertices": int(len(v)), "faces": int(len(f)), "seconds": seconds,
+                        "measures": mesh_measures(v, f, c)})
+        if gr is not None:
+            entries[-1]["guidance"] = gr.summary()
         meshes.append((v, f, c))
         emit({"event": "sample", "done": k + 1, "total": len(jobs), "name": name,
               "faces": int(len(f))})
@@ -240,7 +276,9 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
            "ema": ema, "resolution": run.resolution, "samples": entries,
            "device": str(run.device),
            "seconds_per_sample": float(np.mean([e["seconds"] for e in entries])),
-           "seconds": elapsed, "preview": None}
+           "seconds": elapsed, "preview": None,
+           "guide": guide.to_dict() if guide is not None else None,
+           "guide_skipped": sum(e.get("guidance", {}).get("skipped", 0) for e in entries)}
     if preview not in (None, False):
         labels = ([f"t={e['t']:.2f}" for e in entries] if interpolate is not None
                   else [str(e["seed"]) for e in entries])

@@ -693,6 +693,9 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
          f"loss curve {s['loss_png']}")
 
 
+GuideRamp = Literal["constant", "linear"]      # tetrapipe.diffusion.guidance.RAMPS
+
+
 @app.command("sample")
 def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    out: Path = typer.Argument(..., help="output folder (PLY, GLB, npz, preview.png, samples.json)"),
@@ -704,9 +707,23 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    frames: int = typer.Option(8, help="interpolation frames"),
                    device: str = typer.Option("cpu", help="cpu | cuda | auto"),
                    eta: float = typer.Option(1.0, help="sampler noise: 1 ancestral (DDPM posterior), 0 deterministic DDIM"),
-                   as_json: bool = _flag(False, "--json", help="print samples.json on stdout")):
+                   guide: Optional[list[str]] = typer.Option(None, "--guide", metavar="TERM=VALUE[@WEIGHT]",
+                                                             help="test-time guidance term (repeatable): volume=V, extent=X,Y,Z, color=#rrggbb, image=FILE[,CAMERA] (CAMERA: preview, front, back, left, right, top, bottom or AZ:EL[:DIST])"),
+                   guide_weight: float = typer.Option(1.0, "--guide-weight", help="scales every guide term (0: the unguided samples, bit for bit)"),
+                   guide_tmax: float = typer.Option(1.0, "--guide-tmax", help="guide only at sampler times t <= T (1 = noise, 0 = data)"),
+                   guide_tmin: float = typer.Option(0.0, "--guide-tmin", help="guide only at t >= T"),
+                   guide_ramp: GuideRamp = typer.Option("constant", "--guide-ramp", help="strength over [tmin, tmax]: constant, or linear from 0 at tmax to 1 at tmin"),
+                   guide_image_size: int = typer.Option(64, "--guide-image-size", help="pixels (square) an image term's target is resized to and rendered at"),
+                   as_json: bool = _flag(False, "--json", help="print samples.json (with each sample's guidance trace) on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
     from tetrapipe.diffusion.train import CHECKPOINT_NAME, check_run_checkpoint, load_checkpoint
+    from tetrapipe.flows.sample import make_guidance
+
+    try:      # every --guide value checked (and image files read) before anything starts
+        make_guidance(guide, guide_weight, guide_tmax, guide_tmin, guide_ramp, guide_image_size)
+    except ValueError as exc:
+        _err(f"error: --guide: {exc}")
+        raise typer.Exit(2)
 
     ckpt = run / CHECKPOINT_NAME
     if ckpt.is_file():   # its values checked before a flow, a model or a grid is started
@@ -720,14 +737,19 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
     try:
         doc = sample_flow(run=str(run), out=str(out), count=count, steps=steps, seed=seed,
                           interpolate=list(interpolate) if interpolate else None, frames=frames,
-                          device=device, eta=eta)
+                          device=device, eta=eta, guide=guide or None, guide_weight=guide_weight,
+                          guide_tmax=guide_tmax, guide_tmin=guide_tmin, guide_ramp=guide_ramp,
+                          guide_image_size=guide_image_size)
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
     if as_json:
         typer.echo(json.dumps(doc, indent=2, sort_keys=True))
     for e in doc["samples"]:
-        _err(f"{e['ply']}\t{e['faces']} faces")
+        gd = e.get("guidance")
+        extra = "" if gd is None else (f"\tguided {gd['applied']} steps, {gd['skipped']} skipped "
+                                       f"(no surface), volume {e['measures']['volume']:.4g}")
+        _err(f"{e['ply']}\t{e['faces']} faces{extra}")
     _err(f"{len(doc['samples'])} meshes, {doc['seconds_per_sample']:.2f} s per sample; preview {doc['preview']}")
 
 

@@ -46,7 +46,7 @@ from tetrapipe.fitting.losses import (
     umbrella_laplacian,
     weighted_sum,
 )
-from tetrapipe.fitting.oracle import oracle_mesh, oracle_sdf
+from tetrapipe.fitting.oracle import gt_at_grid, oracle_mesh, use_marcher
 from tetrapipe.fitting.render import Renderer, RenderOutput, setup_mitsuba
 from tetrapipe.fitting.targets import TargetViews, load_or_render_targets
 from tetrapipe.pipeline import atomic
@@ -54,6 +54,7 @@ from tetrapipe.pipeline.devices import resolve_device
 from tetrapipe.pipeline.errors import ShapeError
 from tetrapipe.pipeline.grid import TetGrid
 from tetrapipe.pipeline.marching import MarchingTets
+from tetrapipe.pipeline.sdf import AUTO as WINDING_AUTO
 from tetrapipe.pipeline.surface_metrics import TriangleIndex, image_metrics, surface_metrics
 
 CKPT_NAME = "checkpoint.pt"
@@ -320,10 +321,15 @@ class ShapeFitter:
     def _init_state(self) -> _State:
         cfg, n = self.cfg, len(self.grid.vertices)
         t0 = time.perf_counter()
-        self.oracle_sdf = oracle_sdf(self.shape, self.grid)
+        # one winding-number evaluation and one AABB query of the GT at the grid vertices
+        # (tetrapipe.fitting.oracle.gt_at_grid, kept for the oracle mesh at the end): the
+        # oracle SDF, the parity sign and the initial colours all read it
+        gt = gt_at_grid(self.shape, self.grid)
+        use_marcher(self.grid, self.marcher)
+        self.oracle_sdf = gt.query.signed_distance().astype(np.float32)
         if cfg.init == "winding" and cfg.parity:
             sdf = torch.from_numpy(presolve.parity_sdf(self.shape.vertices, self.shape.faces,
-                                                       self.grid.vertices))
+                                                       self.grid.vertices, query=gt.query))
         elif cfg.init == "winding":
             sdf = torch.from_numpy(self.oracle_sdf.copy())
         elif cfg.init == "random":
@@ -335,14 +341,15 @@ class ShapeFitter:
             # open sheets: a thin inside band the grid can carry (projected back in stage 2)
             band, frac = presolve.open_band_sdf(self.shape.vertices, self.shape.faces,
                                                 self.grid.vertices, sdf.numpy(),
-                                                tau=cfg.open_band * self.h, eps=0.25 * self.h)
+                                                tau=cfg.open_band * self.h, eps=0.25 * self.h,
+                                                method=WINDING_AUTO)
             sdf = torch.from_numpy(band)
             self.timings["open_area_fraction"] = frac
-        self.timings["init_s"] = time.perf_counter() - t0
+        color0 = torch.from_numpy(gt.colors.copy()).clamp(0, 1).to(self.dev)
+        self.timings["init_s"] = time.perf_counter() - t0    # the initial colours included
+        self.timings["init_winding"] = gt.query.method
         sdf = sdf.to(self.dev)
         sdf[self.outside] = sdf[self.outside].abs().clamp(min=1e-3)
-        color0 = torch.from_numpy(np.asarray(
-            self.shape.color_at_points(self.grid.vertices), np.float32)).clamp(0, 1).to(self.dev)
         st = _State(sdf.requires_grad_(True), torch.zeros(n, 3, device=self.dev, requires_grad=True),
                     color0.requires_grad_(True), stage=1, it=0, lr_scale=1.0, rollbacks=0)
         st.gen.manual_seed(cfg.seed)

@@ -24,29 +24,39 @@ import scipy.sparse.linalg as spla
 import torch
 from trimesh.triangles import closest_point
 
-from tetrapipe.pipeline.sdf import unsigned_distance, winding_number
+from tetrapipe.pipeline.sdf import SurfaceQuery, unsigned_distance, winding_number
 from tetrapipe.pipeline.surface_metrics import point_mesh_distance
 from tetrapipe.pipeline.texture import barycentric
 
 
-def parity_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+def parity_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+               query: SurfaceQuery | None = None) -> np.ndarray:
     """Signed distance (P,) float32 whose inside is where the winding number rounds to an odd
     number: like |w| > 0.5 for a simple solid, but a part enclosed in another (w ~ 2: seats in
     a closed car body, one part overlapping another) becomes a boundary the grid carries,
     instead of vanishing inside the outer solid. Those surfaces are real GT faces, seen in
     the second depth layer; the threshold sign erases them, the rendered fit has to carve them
-    back out over thousands of iterations."""
+    back out over thousands of iterations.
 
-    w = np.abs(winding_number(vertices, faces, points))
-    d = unsigned_distance(vertices, faces, points)
-    odd = (np.floor(w + 0.5).astype(np.int64) % 2) == 1
+    `query`: the mesh already seen from `points` (tetrapipe.pipeline.sdf.query_surface; the
+    fit's start shares one with the oracle SDF); without it the exact winding number and
+    distance are computed here."""
+    if query is None:
+        w = np.abs(winding_number(vertices, faces, points))
+        d = unsigned_distance(vertices, faces, points)
+        odd = (np.floor(w + 0.5).astype(np.int64) % 2) == 1
+    else:
+        odd, d = query.odd(), query.distance
     return np.where(odd, -d, d).astype(np.float32)
 
 
-def open_faces(vertices: np.ndarray, faces: np.ndarray, eps: float) -> np.ndarray:
+def open_faces(vertices: np.ndarray, faces: np.ndarray, eps: float,
+               method: str = "exact") -> np.ndarray:
     """(F,) bool: GT faces whose two sides, `eps` off the centroid along the normal, are both
     outside by the winding number (|w| <= 0.5): open sheets in the open, which the
-    winding-number sign loses. (Both sides inside is a face within a solid: no band.)"""
+    winding-number sign loses. (Both sides inside is a face within a solid: no band.)
+    `method`: the winding back end (tetrapipe.pipeline.sdf); "auto" re-evaluates near-0.5
+    values exactly but skips the on-surface pass (each point is `eps` off its own face)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     tri = v[f]
@@ -55,19 +65,22 @@ def open_faces(vertices: np.ndarray, faces: np.ndarray, eps: float) -> np.ndarra
     ok = ln > 0
     n[ok] /= ln[ok, None]
     c = tri.mean(1)
-    w = winding_number(v, f, np.concatenate([c + eps * n, c - eps * n]))
+    w = winding_number(v, f, np.concatenate([c + eps * n, c - eps * n]), method=method,
+                       surface_distance=np.inf)
     ins = np.abs(w) > 0.5
     same = ins[:len(f)] == ins[len(f):]
     return same & ok & ~ins[:len(f)]          # both sides outside: an open sheet in the open
 
 
 def open_band_sdf(vertices: np.ndarray, faces: np.ndarray, grid_vertices: np.ndarray,
-                  sdf: np.ndarray, tau: float, eps: float) -> tuple[np.ndarray, float]:
+                  sdf: np.ndarray, tau: float, eps: float,
+                  method: str = "exact") -> tuple[np.ndarray, float]:
     """SDF (N,) float32 with a band of half-width `tau` around the GT's open sheets set inside
-    (min of the signed distance and distance - tau), and the fraction of GT area found open."""
+    (min of the signed distance and distance - tau), and the fraction of GT area found open.
+    `method`: `open_faces`'s winding back end."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    sheet = open_faces(v, f, eps)
+    sheet = open_faces(v, f, eps, method=method)
     area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
     frac = float(area[sheet].sum() / max(area.sum(), 1e-300))
     if not sheet.any():

@@ -35,7 +35,11 @@ remaining faces as usual (0 when there are none).
 """
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
 from pathlib import Path
+from typing import NamedTuple
 
 import igl as _igl
 import numpy as np
@@ -198,6 +202,16 @@ def mesh_metrics(pred_points, pred_normals, pred_vertices, pred_faces, gt_points
     return _scores(d_pg, d_gp, pred_normals, gfn[i_pg], gt_normals, pfn[i_gp], thresholds)
 
 
+def _mesh_metrics_gt(pred_points, pred_normals, pred_vertices, pred_faces, gt: _GTSide,
+                     thresholds) -> tuple[float, float, list[float], float]:
+    """`mesh_metrics` with the GT's samples, tree and normals prepared once (`_gt_side`)."""
+    pf, pfn = _nondegenerate(np.asarray(pred_vertices, np.float64), np.asarray(pred_faces, np.int64))
+    d_pg, i_pg, _ = gt.index.query(pred_points)
+    d_gp, i_gp = point_mesh_distance(gt.points, pred_vertices, pf)
+    return _scores(d_pg, d_gp, pred_normals, gt.face_normals[i_pg], gt.normals, pfn[i_gp],
+                   thresholds)
+
+
 def _scores(d_pg, d_gp, pn, pn_match, gn, gn_match, thresholds):
     """Chamfer L1/L2, F-scores and normal consistency from the two directions' distances and
     each sample's normal with the normal it was matched to."""
@@ -229,6 +243,66 @@ def cloud_metrics(pred_points, pred_normals, gt_points, gt_normals, thresholds
     return _scores(d_pg, d_gp, pn, gn[i_pg], gn, pn[i_gp], thresholds)
 
 
+class _GTSide(NamedTuple):
+    """What `surface_metrics` derives from the GT alone (the same for every mesh scored
+    against it with the same n_samples and seed)."""
+
+    vertices: np.ndarray          # (V, 3) float64, cleaned
+    faces: np.ndarray             # (F, 3) int64, cleaned
+    points: np.ndarray | None     # (n, 3) samples (None: the GT has no area)
+    normals: np.ndarray | None
+    components: int
+    index: "TriangleIndex | None"  # AABB tree on the non-degenerate faces
+    face_normals: np.ndarray | None  # (F', 3) unit normals of those faces
+
+
+def _digest(*arrays: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
+_GT_CACHE: OrderedDict = OrderedDict()
+_GT_CACHE_SIZE = 2
+_GT_LOCK = threading.Lock()
+
+
+def _gt_side(gt_vertices, gt_faces, n_samples: int, seed: int, path) -> _GTSide:
+    """The GT's half of the metrics, cached on the GT's content (a fit scores its mesh and
+    the oracle's against one GT: the samples, components and AABB tree are built once)."""
+    gv, gf = clean_faces(gt_vertices, gt_faces, path)
+    key = (_digest(gv, gf), int(n_samples), int(seed))
+    with _GT_LOCK:
+        hit = _GT_CACHE.get(key)
+        if hit is not None:
+            _GT_CACHE.move_to_end(key)
+            return hit
+    _, gt_seq = np.random.SeedSequence(seed).spawn(2)
+    try:
+        g_pts, g_nrm = sample_surface(gv, gf, n_samples, gt_seq)
+    except ValueError:
+        g_pts = g_nrm = None
+    index = gfn = None
+    if g_pts is not None:
+        gf_nd, gfn = _nondegenerate(gv, gf)
+        index = TriangleIndex(gv, gf_nd)
+    out = _GTSide(gv, gf, g_pts, g_nrm, mesh_components(gv, gf), index, gfn)
+    with _GT_LOCK:
+        _GT_CACHE[key] = out
+        while len(_GT_CACHE) > _GT_CACHE_SIZE:
+            _GT_CACHE.popitem(last=False)
+    return out
+
+
+def clear_cache() -> None:
+    """Drop the GT sides `surface_metrics` keeps (two, keyed on content)."""
+    with _GT_LOCK:
+        _GT_CACHE.clear()
+
+
 def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, h: float,
                     n_samples: int = 100_000, seed: int = 0, *,
                     path: str | Path | None = None) -> dict:
@@ -242,14 +316,15 @@ def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, h: float,
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
     thresholds = (0.01, 0.02, 0.5 * h, h)
-    gv, gf = clean_faces(gt_vertices, gt_faces, path)
+    gt = _gt_side(gt_vertices, gt_faces, n_samples, seed, path)
     pv, pf = clean_faces(pred_vertices, pred_faces, path)
-    pred_seq, gt_seq = np.random.SeedSequence(seed).spawn(2)
-    try:
-        g_pts, g_nrm = sample_surface(gv, gf, n_samples, gt_seq)
-    except ValueError as e:
-        raise ShapeError("degenerate", path, f"ground truth: {e}") from None
-    out = {"gt_components": mesh_components(gv, gf)}
+    pred_seq, _ = np.random.SeedSequence(seed).spawn(2)
+    if gt.points is None:
+        try:   # the same error as before the cache
+            sample_surface(gt.vertices, gt.faces, n_samples, 0)
+        except ValueError as e:
+            raise ShapeError("degenerate", path, f"ground truth: {e}") from None
+    out = {"gt_components": gt.components}
     try:
         p_pts, p_nrm = sample_surface(pv, pf, n_samples, pred_seq)
     except ValueError:  # no faces or no area: the worst score, not an error
@@ -257,7 +332,7 @@ def surface_metrics(pred_vertices, pred_faces, gt_vertices, gt_faces, h: float,
                     "normal_consistency": 0.0, "components": mesh_components(pv, pf)})
         fs = [0.0] * 4
     else:
-        l1, l2, fs, nc = mesh_metrics(p_pts, p_nrm, pv, pf, g_pts, g_nrm, gv, gf, thresholds)
+        l1, l2, fs, nc = _mesh_metrics_gt(p_pts, p_nrm, pv, pf, gt, thresholds)
         out.update({"chamfer_l1": l1, "chamfer_l2": l2, "normal_consistency": nc,
                     "components": mesh_components(pv, pf)})
     out.update(zip(("fscore_0.01", "fscore_0.02", "fscore_half_h", "fscore_h"), fs))

@@ -358,16 +358,19 @@ def status(out: Path = typer.Argument(..., help="dataset output folder"),
 @app.command()
 def rescore(out: Path = typer.Argument(..., help="dataset output folder"),
             force: bool = _flag(False, "--force", help="re-score every record, current ones too"),
-            as_json: bool = _flag(False, "--json", help="the outcome as JSON on stdout")):
+            as_json: bool = _flag(False, "--json", help="the outcome as JSON on stdout"),
+            progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr (only on a terminal)")):
     """Re-score records whose metrics are older than the metric code's, from their mesh.ply (no refit). Exit 0 all fine, 1 some failed, 2 bad arguments or OUT being built."""
+    from tetrapipe.flows.progress import progress_bar
     from tetrapipe.pipeline.lock import BuildLock, BuildLocked
 
     if not out.is_dir():
         _err(f"error: {out} is not a folder")
         raise typer.Exit(2)
     try:
-        with BuildLock(out, command=f"tetrapipe rescore {out}"):
-            doc = _rescore_all(out, force)
+        with BuildLock(out, command=f"tetrapipe rescore {out}"), \
+                progress_bar("rescore", progress) as bar:
+            doc = _rescore_all(out, force, bar.update)
     except BuildLocked as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -378,7 +381,7 @@ def rescore(out: Path = typer.Argument(..., help="dataset output folder"),
     raise typer.Exit(1 if doc["failed"] else 0)
 
 
-def _rescore_all(out: Path, force: bool) -> dict:
+def _rescore_all(out: Path, force: bool, progress=None) -> dict:
     """Re-score the records under OUT (the caller holds the build lock): {"rescored": [...],
     "current": [...], "failed": [{"shape", "folder", "error"}]}. One bad record never stops
     the others; the manifest's low_quality flags follow the new metrics."""
@@ -399,7 +402,10 @@ def _rescore_all(out: Path, force: bool) -> dict:
     entries = manifest.read()
     grids: dict = {}
     doc: dict = {"out": str(out), "force": force, "rescored": [], "current": [], "failed": []}
-    for synset, model_id in mf.scan_output(out):
+    shapes = list(mf.scan_output(out))
+    for i, (synset, model_id) in enumerate(shapes):
+        if progress is not None:
+            progress(i, len(shapes))
         folder = mf.record_folder(out, synset, model_id)
         key = mf.shape_key(synset, model_id)
         if not (folder / store.META_NAME).is_file():
@@ -437,6 +443,8 @@ def _rescore_all(out: Path, force: bool) -> dict:
             low = bool(gate.issues(new_m))
             if low != bool(entry.get("low_quality")):
                 manifest.append({**entry, "low_quality": low})
+    if progress is not None:
+        progress(len(shapes), len(shapes))
     return doc
 
 
@@ -452,14 +460,22 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
                                           help="float32 (exact) or float16 (half the size, "
                                                "relative error <= 2^-11)"),
                 shard_size: int = typer.Option(256, "--shard-size", min=1,
-                                               help="records per shard file")):
-    """Sharded memory-mappable arrays OUT/consolidated/<split>/<synset>/shard_*.npy (n,N,7) + splits.json; unchanged shards are kept."""
+                                               help="records per shard file"),
+                progress: bool = _flag(True, "--progress/--no-progress",
+                                       help="progress bar on stderr (only on a terminal)")):
+    """Sharded memory-mappable arrays OUT/consolidated/<split>/<synset>/shard_*.npy (n,N,7) + splits.json + a README.md dataset card; unchanged shards are kept."""
+    import shlex
+    import sys
+
+    from tetrapipe.flows.progress import progress_bar
     from tetrapipe.pipeline.dataset import CONSOLIDATED_DIR
     from tetrapipe.pipeline.dataset import consolidate as _consolidate
 
     try:
-        doc = _consolidate(out, include_low_quality=include_low_quality, dtype=dtype,
-                           shard_size=shard_size)
+        with progress_bar("consolidate", progress) as bar:
+            doc = _consolidate(out, include_low_quality=include_low_quality, dtype=dtype,
+                               shard_size=shard_size, progress=bar.stage,
+                               command=shlex.join(["tetrapipe", *sys.argv[1:]]))
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -476,19 +492,69 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
            dest: Path = typer.Argument(..., help="export folder"),
            fmt: DatasetFormat = typer.Option("td", "--format", help="td: TetraDiffusion's layout (<synset>/<model_id>/mesh_data/sample.pth, all.csv, tetrahedra/<R>/<R>_tets.npz)"),
            td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match); without it such a dataset is written in Quartet's own order, which equals TD's files"),
-           include_low_quality: bool = _flag(False, "--include-low-quality")):
-    """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's)."""
+           include_low_quality: bool = _flag(False, "--include-low-quality", help="keep records flagged low_quality (left out and counted otherwise)"),
+           split: Optional[str] = typer.Option(None, "--split", help="export this split only (e.g. train: TD's statistics then come from the training data)"),
+           merge_all_csv: Optional[Path] = typer.Option(None, "--merge-all-csv", help="also append the rows to this all.csv (TD's lib/all.csv), without duplicates"),
+           with_hierarchy: bool = _flag(False, "--with-hierarchy", help="also write TD's coarser grids and neighbour / upsample / downsample tables for its cube_range, and td_path.yaml"),
+           cube_range: Optional[str] = typer.Option(None, "--cube-range", help="levels for --with-hierarchy, coarse -> fine, ending at R (default: TD's ratios, 32,48,64,96,128 at R=128)"),
+           progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr (only on a terminal)"),
+           as_json: bool = _flag(False, "--json", help="the export summary as JSON on stdout")):
+    """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's). Says what it wrote and what it left out."""
+    import shlex
+    import sys
+
+    from tetrapipe.flows.progress import progress_bar
     from tetrapipe.pipeline.dataset import export_td
+    from tetrapipe.pipeline.manifest import printable
 
     if td_grid is not None and not td_grid.is_file():
         _err(f"error: --td-grid {td_grid}: no such file")
         raise typer.Exit(2)
-    try:
-        paths = export_td(out, dest, include_low_quality=include_low_quality, td_grid=td_grid)
-    except (FileNotFoundError, ValueError) as exc:
-        _err(f"error: {exc}")
+    if cube_range is not None and not with_hierarchy:
+        _err("error: --cube-range needs --with-hierarchy")
         raise typer.Exit(2)
-    _err(f"{len(paths)} samples written under {dest} (TetraDiffusion layout)")
+    hierarchy = None
+    with progress_bar("export", progress) as bar:
+        if with_hierarchy:
+            from tetrapipe.diffusion.td_hierarchy import write_td_hierarchy
+
+            levels = None if cube_range is None else [x for x in cube_range.split(",") if x.strip()]
+
+            def hierarchy(d, r, finest):
+                return write_td_hierarchy(d, r, finest, levels,
+                                          progress=lambda what: bar.update(0, None, what))
+        try:
+            res = export_td(out, dest, include_low_quality=include_low_quality, td_grid=td_grid,
+                            split=split, merge_all_csv=merge_all_csv, hierarchy=hierarchy,
+                            progress=bar.update, command=shlex.join(["tetrapipe", *sys.argv[1:]]))
+        except (FileNotFoundError, ValueError) as exc:
+            bar.close()
+            _err(f"error: {printable(str(exc))}")
+            raise typer.Exit(2)
+    doc = res.summary
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2, sort_keys=True))
+    for w in doc["warnings"]:
+        _err(f"warning: {w}")
+    per = ", ".join(f"{sp} {sum(c.values())}" for sp, c in sorted(doc["splits"].items()))
+    _err(f"{doc['written']} samples written under {dest} (TetraDiffusion layout; {per})"
+         + (f", {doc['low_quality_included']} of them low quality" if doc["low_quality_included"] else ""))
+    _err(f"skipped: {doc['skipped_low_quality']} low quality"
+         + ("" if include_low_quality else " (--include-low-quality keeps them)")
+         + f", {doc['skipped_failed']} failed"
+         + "".join(f", {n} {st}" for st, n in sorted(doc["not_done"].items())))
+    if doc["all_csv_merge"]:
+        m = doc["all_csv_merge"]
+        _err(f"{m['path']}: {m['appended']} rows appended, {m['already_present']} already there")
+        for c in m["conflicts"][:10]:
+            _err(f"warning: {m['path']}: {c['modelId']} is listed there as {c['file']}, the "
+                 f"export says {c['export']}; the file's row is kept (TD reads the first)")
+        if len(m["conflicts"]) > 10:
+            _err(f"warning: ... {len(m['conflicts']) - 10} more conflicts (--json lists them)")
+    if doc["hierarchy"]:
+        h = doc["hierarchy"]
+        _err(f"TD hierarchy cube_range {h['levels']} under {dest}/tetrahedra/{doc['resolution']}/ "
+             f"({h['seconds']} s); config snippet {dest}/td_path.yaml")
 
 
 @app.command(name="import")
@@ -498,8 +564,10 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
             grid_file: Path = typer.Option(..., "--grid", help="the grid file TD fitted on (e.g. tetrahedra/128/128_tets.npz)"),
             meshes: Optional[Path] = typer.Option(None, "--meshes", help="source mesh tree (e.g. ShapeNet) to score each record against"),
             force: bool = _flag(False, "--force", help="import into an OUT that holds another build (preset or grid) or other files"),
-            as_json: bool = _flag(False, "--json", help="print the import summary as JSON on stdout")):
+            as_json: bool = _flag(False, "--json", help="print the import summary as JSON on stdout"),
+            progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr (only on a terminal)")):
     """Read a TD-fitted dataset into tetrapipe records (status / consolidate / train / sample / export work on OUT). Exit 0 all imported, 3 some failed, 2 bad arguments."""
+    from tetrapipe.flows.progress import progress_bar
     from tetrapipe.pipeline.td import TDError, import_td
 
     if not grid_file.is_file():
@@ -511,7 +579,9 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
     from tetrapipe.pipeline.manifest import printable
 
     try:
-        summary = import_td(src, out, grid_file, meshes=meshes, force=force)
+        with progress_bar("import", progress) as bar:
+            summary = import_td(src, out, grid_file, meshes=meshes, force=force,
+                                progress=bar.update)
     except TDError as exc:
         _err(f"error: {printable(str(exc))}")
         raise typer.Exit(2)

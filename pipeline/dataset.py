@@ -100,11 +100,13 @@ class Selected:
 
 
 def select_records(out: str | Path, include_low_quality: bool = False,
-                   gate: mf.QualityGate | None = None) -> tuple[list[Selected], list[str]]:
+                   gate: mf.QualityGate | None = None, progress=None
+                   ) -> tuple[list[Selected], list[str]]:
     """Done records of OUT (manifest entries whose record still validates with its key).
 
-    gate: the quality thresholds (default: those of OUT/build.json). Returns (selected sorted
-    by split then key, keys left out as low quality).
+    gate: the quality thresholds (default: those of OUT/build.json). progress: a callable
+    ``(done, total)`` per manifest entry checked. Returns (selected sorted by split then key,
+    keys left out as low quality).
     """
     out = Path(out)
     entries = mf.Manifest(out).read()
@@ -113,7 +115,9 @@ def select_records(out: str | Path, include_low_quality: bool = False,
     if gate is None:
         gate = mf.QualityGate.from_dict((mf.read_build_info(out) or {}).get("quality"))
     chosen, low = [], []
-    for key in sorted(entries):
+    for i, key in enumerate(sorted(entries)):
+        if progress is not None:
+            progress(i, len(entries))
         e = entries[key]
         if e.get("status") != "done":
             continue
@@ -133,6 +137,8 @@ def select_records(out: str | Path, include_low_quality: bool = False,
             continue
         chosen.append(Selected(e["synset"], e["model_id"], e.get("split") or NO_SPLIT, folder,
                                is_low))
+    if progress is not None:
+        progress(len(entries), len(entries))
     chosen.sort(key=lambda s: (s.split, s.key))
     return chosen, low
 
@@ -215,7 +221,7 @@ def _shard_intact(path: Path, shard: dict, old: dict | None, n: int, dtype: str)
 
 def consolidate(out: str | Path, include_low_quality: bool = False,
                 gate: mf.QualityGate | None = None, *, shard_size: int = DEFAULT_SHARD_SIZE,
-                dtype: str = "float32") -> dict:
+                dtype: str = "float32", progress=None, command: str | None = None) -> dict:
     """Write the sharded OUT/consolidated/ (module docstring) + splits.json; returns splits.json.
 
     shard_size: records per shard file (per split and synset). dtype: "float32" (exact) or
@@ -227,7 +233,9 @@ def consolidate(out: str | Path, include_low_quality: bool = False,
     Every record must be on the same grid (same vertex count and grid hash), else ValueError.
     Shards whose content key is unchanged since the last consolidation are left as they
     are; shard files, split folders and single-file <split>.npy arrays that this one does
-    not list are removed.
+    not list are removed. Writes the dataset card OUT/consolidated/README.md
+    (`tetrapipe.pipeline.card`; `command`: the command line it names). progress: a callable
+    ``(stage, done, total)``, stage "check" per manifest entry, then "write" per record.
     """
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
@@ -240,15 +248,18 @@ def consolidate(out: str | Path, include_low_quality: bool = False,
     except BuildLocked as exc:
         raise ValueError(str(exc)) from None
     try:
-        return _consolidate_locked(out, include_low_quality, gate, shard_size, dtype)
+        return _consolidate_locked(out, include_low_quality, gate, shard_size, dtype, progress,
+                                   command)
     finally:
         lock.release()
 
 
 def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: int,
-                        dtype: str) -> dict:
+                        dtype: str, progress=None, command: str | None = None) -> dict:
+    step = progress or (lambda stage, done, total: None)
     with mf.stat_cache(out):     # records checked in full before and unchanged are trusted
-        chosen, low = select_records(out, include_low_quality, gate)
+        chosen, low = select_records(out, include_low_quality, gate,
+                                     progress=lambda i, n: step("check", i, n))
     if not chosen:
         raise ValueError(f"{out}: no done records to consolidate"
                          + (f" ({len(low)} low quality left out)" if low else ""))
@@ -271,16 +282,19 @@ def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: 
     old_shards = {sh.get("file"): sh for shs in (previous.get("shards") or {}).values()
                   for sh in shs if isinstance(sh, dict)}
     shards: dict[str, list[dict]] = {}
-    written = kept = 0
+    written = kept = done = 0
     for split in sorted(by_split):
         shards[split] = _plan_shards(split, by_split[split], metas, shard_size, dtype, n)
         for sh in shards[split]:
             path = folder / sh["file"]
+            done += sh["count"]
             if _shard_intact(path, sh, old_shards.get(sh["file"]), n, dtype):
                 kept += 1
+                step("write", done, len(chosen))
                 continue
             _write_shard(path, sh.pop("_members"), n, dtype)
             written += 1
+            step("write", done, len(chosen))
         for sh in shards[split]:
             sh.pop("_members", None)
     grid_file = None
@@ -299,7 +313,28 @@ def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: 
            "excluded_low_quality": low, "created_at": mf.now_iso()}
     atomic.write_json(folder / SPLITS_NAME, doc)
     _remove_unlisted(folder, {sh["file"] for shs in shards.values() for sh in shs})
-    return {**doc, "shards_written": written, "shards_kept": kept}
+    counts: dict[str, dict[str, int]] = {}
+    for s in chosen:
+        counts.setdefault(s.split, {}).setdefault(s.synset or NO_SYNSET_DIR, 0)
+        counts[s.split][s.synset or NO_SYNSET_DIR] += 1
+    failed = _entry_counts(out, None).get("failed", 0)
+    notes = ([f"split '{NO_SPLIT}': the build had no split CSV for these shapes (TetDataset(out, "
+              f"'{NO_SPLIT}'); export writes them as 'train' in TD's all.csv)"]
+             if NO_SPLIT in counts else [])
+    card = _write_card(out, folder / "README.md", "consolidate", command, counts,
+                       [metas[s.key].get("metrics") or {} for s in chosen],
+                       {"low quality (left out)": len(low), "failed": failed,
+                        "low quality (included)": sum(s.low_quality for s in chosen)},
+                       {"resolution": doc["resolution"], "num_vertices": int(n),
+                        "hash": grid_hash, "source": doc["grid_source"]},
+                       ["`splits.json`: splits, shard list, channels, grid hash",
+                        "`<split>/<synset>/shard_<j>_<key>.npy`: (n, N, 7) "
+                        f"{dtype}, channels {', '.join(CHANNELS)} (deform in grid steps h, "
+                        "colour sRGB in [0, 1]); read with tetrapipe.pipeline.dataset.TetDataset",
+                        *(["`grid.npz`: the grid file the records were fitted on"]
+                          if grid_file else [])], notes)
+    return {**doc, "shards_written": written, "shards_kept": kept, "card": str(card),
+            "failed": failed}
 
 
 def _remove_unlisted(folder: Path, listed: set[str]) -> None:
@@ -425,35 +460,85 @@ def denormalize(y: np.ndarray, deform_bound: float) -> np.ndarray:
     return x
 
 
-class TetDataset:
-    """torch Dataset over one consolidated split; item i: (N, 7) float32 tensor.
+class MissingSplit(KeyError):
+    """A split that a consolidated dataset does not have (a KeyError, as before); the message
+    lists the splits present."""
 
-    root: OUT or OUT/consolidated. normalize: each channel to [-1, 1] by its fixed bound
-    (module docstring); mask_non_surface: sdf +-1 and deform 0 away from the surface (needs
-    the grid's edges: `dataset_grid(root)`, or pass `edges`); sdf_band: w > 0 makes the
-    normalised sdf the signed band of `sdf_band` (with normalize and mask_non_surface). With neither option and a
-    float32 dataset an item is a view of the memory map (no copy); a float16 one is
-    converted to float32.
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+#: What a `TetDataset` item is: the (N, 7) tensor (default) or a dict (`TetDataset.item`).
+ITEM_KINDS = ("tensor", "dict")
+
+
+def resolve_synsets(selection, available) -> list[str]:
+    """Synset ids or names ('chair', '03001627', 'motorcycle') -> ids, in the order given;
+    ValueError naming what matches none of `available` (the dataset's synsets)."""
+    from tetrapipe.pipeline.shapenet import synset_id
+
+    if isinstance(selection, str):
+        selection = [x for x in selection.split(",") if x.strip()]
+    avail = list(available)
+    out, bad = [], []
+    for x in selection:
+        x = str(x).strip()
+        sid = x if x in avail else synset_id(x)
+        if sid is None or sid not in avail:
+            bad.append(x)
+        elif sid not in out:
+            out.append(sid)
+    if bad:
+        raise ValueError(f"synset(s) {', '.join(map(mf.printable, bad))} not in the dataset "
+                         f"(it has {', '.join(avail) or 'none'})")
+    return out
+
+
+class TetDataset(torch.utils.data.Dataset):
+    """torch Dataset over one consolidated split; item i: (N, 7) float32 tensor, or a dict.
+
+    root: OUT or OUT/consolidated. split: a split name splits.json lists (train / val / test
+    from the build's split CSV; "all" when the build had none); a missing one raises
+    `MissingSplit` (a KeyError) listing the splits present. normalize: each channel to [-1, 1]
+    by its fixed bound (module docstring); mask_non_surface: sdf +-1 and deform 0 away from the
+    surface (needs the grid's edges: `dataset_grid(root)`, or pass `edges`); sdf_band: w > 0
+    makes the normalised sdf the signed band of `sdf_band` (with normalize and
+    mask_non_surface). With neither option and a float32 dataset a tensor item is a view of
+    the memory map (no copy); a float16 one is converted to float32.
+
+    synsets: only these categories (ids or names, e.g. ["chair", "02691156"]); `classes` is
+    then that list in that order, else every synset of the dataset (all splits, sorted), so a
+    synset has the same `label` in every split. item: "tensor" (default: the (N, 7) tensor,
+    what the trainer and the existing callers read) or "dict": ``sdf`` (N,), ``deform`` (N, 3),
+    ``color`` (N, 3) float32 tensors (the same values as the tensor's channels), ``synset``,
+    ``label`` (index into `classes`), ``model_id``, ``split``, ``key``, ``index``; torch's
+    default collate batches either. transform: a callable applied to each item (after the
+    normalisation) before it is returned.
 
     Reads the sharded layout (shards opened on first use and kept open) and the earlier
-    single-file <split>.npy. `blocks()` / `channel(c)` stream the split shard by shard.
+    single-file <split>.npy. `blocks()` / `channel(c)` stream the (selected) split shard by shard.
     """
 
     def __init__(self, root: str | Path, split: str, normalize: bool = True,
                  mask_non_surface: bool = True, edges: np.ndarray | None = None,
-                 sdf_band: int = 0):
+                 sdf_band: int = 0, *, synsets=None, item: str = "tensor", transform=None):
         folder = _consolidated(root)
         self.folder = folder
         self.info = json.loads((folder / SPLITS_NAME).read_text())
         if split not in self.info["splits"]:
-            raise KeyError(f"no split {split!r} in {folder} ({', '.join(self.info['splits'])})")
+            present = {k: len(v) for k, v in self.info["splits"].items()}
+            raise MissingSplit(missing_split_message(split, present, folder / SPLITS_NAME))
+        if item not in ITEM_KINDS:
+            raise ValueError(f"item must be one of {', '.join(ITEM_KINDS)}, got {item!r}")
         self.split = split
-        self.keys: list[str] = list(self.info["splits"][split])
+        self.item = item
+        self.transform = transform
+        all_keys: list[str] = list(self.info["splits"][split])
         self.num_vertices = int(self.info["num_vertices"])
         if "shards" in self.info:
             shards = self.info["shards"][split]
             self.dtype = np.dtype(self.info.get("dtype", "float32"))
-            if [k for sh in shards for k in sh["keys"]] != self.keys:
+            if [k for sh in shards for k in sh["keys"]] != all_keys:
                 raise ValueError(f"{folder / SPLITS_NAME}: the shards of {split!r} do not list "
                                  f"its keys in order")
             self._files = [folder / sh["file"] for sh in shards]
@@ -461,10 +546,22 @@ class TetDataset:
         else:                                  # the earlier layout: one <split>.npy
             self.dtype = np.dtype(np.float32)
             self._files = [folder / f"{split}.npy"]
-            counts = [len(self.keys)]
-        # starts[j] = index of shard j's first item; starts[-1] = len
+            counts = [len(all_keys)]
+        # starts[j] = index of shard j's first row; starts[-1] = rows in the split
         self._starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
         self._maps: list[np.ndarray | None] = [None] * len(self._files)
+        every = sorted({_key_synset(k) for ks in self.info["splits"].values() for k in ks})
+        if synsets is None:
+            self.classes = every
+            self._rows = None                  # every row of the split, in order
+            self.keys = all_keys
+        else:
+            self.classes = resolve_synsets(synsets, every)
+            want = set(self.classes)
+            self._rows = np.array([i for i, k in enumerate(all_keys) if _key_synset(k) in want],
+                                  np.int64)
+            self.keys = [all_keys[i] for i in self._rows]
+        self._label = {s: i for i, s in enumerate(self.classes)}
         if "shards" not in self.info:
             self._shard(0)                     # as before: the file is checked up front
         self.normalize = normalize
@@ -518,6 +615,8 @@ class TetDataset:
             i += n
         if not 0 <= i < n:
             raise IndexError(f"index {i} out of range for {n} items")
+        if self._rows is not None:
+            i = int(self._rows[i])
         j = int(np.searchsorted(self._starts, i, side="right")) - 1
         return j, i - int(self._starts[j])
 
@@ -526,34 +625,51 @@ class TetDataset:
         j, r = self.locate(i)
         return self._shard(j)[r]
 
-    def blocks(self, max_rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
-        """(first index, (b, N, 7) float32 raw channels) for the whole split in order, shard
-        by shard (at most `max_rows` rows at a time). Each shard is mapped only while it is
-        read, so memory stays at one block."""
+    def _selected(self, j: int) -> np.ndarray | None:
+        """Rows of shard j in the selection (None: all of them)."""
+        if self._rows is None:
+            return None
+        lo, hi = int(self._starts[j]), int(self._starts[j + 1])
+        sel = self._rows[(self._rows >= lo) & (self._rows < hi)]
+        return sel - lo
+
+    def _pieces(self, max_rows: int | None):
+        """(first item index, rows of shard j to read) for the selection, shard by shard."""
+        first = 0
         for j in range(len(self._files)):
+            sel = self._selected(j)
+            count = int(self._starts[j + 1] - self._starts[j]) if sel is None else len(sel)
+            if count == 0:
+                continue
             a = self._maps[j] if self._maps[j] is not None else self._open(j)
-            step = len(a) if max_rows is None else max(1, int(max_rows))
-            for lo in range(0, len(a), step):
-                yield int(self._starts[j]) + lo, np.asarray(a[lo:lo + step], np.float32)
+            step = count if max_rows is None else max(1, int(max_rows))
+            for lo in range(0, count, step):
+                rows = slice(lo, lo + step) if sel is None else sel[lo:lo + step]
+                yield first + lo, a, rows
+            first += count
             del a
+
+    def blocks(self, max_rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """(first index, (b, N, 7) float32 raw channels) for the whole (selected) split in
+        order, shard by shard (at most `max_rows` rows at a time). Each shard is mapped only
+        while it is read, so memory stays at one block."""
+        for first, a, rows in self._pieces(max_rows):
+            yield first, np.asarray(a[rows], np.float32)
 
     def channel(self, c: int | str, max_rows: int | None = None) -> Iterator[np.ndarray]:
         """(b, N) float32 blocks of raw channel c (index or a CHANNELS name) for the whole
-        split in order (see `blocks`): e.g. the training sdf for pruning, `channel(0)`."""
+        (selected) split in order (see `blocks`): e.g. the training sdf for pruning, `channel(0)`."""
         c = CHANNELS.index(c) if isinstance(c, str) else int(c)
-        for j in range(len(self._files)):
-            a = self._maps[j] if self._maps[j] is not None else self._open(j)
-            step = len(a) if max_rows is None else max(1, int(max_rows))
-            for lo in range(0, len(a), step):
-                yield np.asarray(a[lo:lo + step, :, c], np.float32)
-            del a
+        for _, a, rows in self._pieces(max_rows):
+            yield np.asarray(a[rows, :, c] if isinstance(rows, slice) else a[rows][:, :, c],
+                             np.float32)
 
     @property
     def array(self) -> np.ndarray:
-        """(S, N, 7) raw channels of the whole split: the memory map itself when the split is
-        one float32 file, else a float32 copy assembled from the shards (refused above
-        ARRAY_MAX_BYTES: stream with `blocks` / `channel` instead)."""
-        if len(self._files) == 1 and self.dtype == np.float32:
+        """(S, N, 7) raw channels of the whole (selected) split: the memory map itself when the
+        split is one float32 file read whole, else a float32 copy assembled from the shards
+        (refused above ARRAY_MAX_BYTES: stream with `blocks` / `channel` instead)."""
+        if len(self._files) == 1 and self.dtype == np.float32 and self._rows is None:
             return self._shard(0)
         size = len(self) * self.num_vertices * len(CHANNELS) * 4
         if size > ARRAY_MAX_BYTES:
@@ -564,7 +680,7 @@ class TetDataset:
             x[lo:lo + len(b)] = b
         return x
 
-    def __getitem__(self, i: int):
+    def _tensor(self, i: int) -> torch.Tensor:
         x = self.raw(i)
         if x.dtype != np.float32:
             x = x.astype(np.float32)
@@ -579,35 +695,120 @@ class TetDataset:
         y[off, 1:4] = 0.0
         return torch.from_numpy(y)
 
+    def __getitem__(self, i: int):
+        x = self._tensor(i)
+        if self.item == "dict":
+            key = self.keys[int(i)]
+            synset = _key_synset(key)
+            x = {"sdf": x[:, 0], "deform": x[:, 1:4], "color": x[:, 4:7], "synset": synset,
+                 "label": self._label.get(synset, -1), "model_id": key.rsplit("/", 1)[-1],
+                 "split": self.split, "key": key, "index": int(i) % len(self)}
+        return self.transform(x) if self.transform is not None else x
+
+
+def _key_synset(key: str) -> str:
+    """The synset of a shape key 'synset/model_id' (a plain tree's synset may hold '/')."""
+    return key.rsplit("/", 1)[0] if "/" in key else ""
+
+
+class ExportResult(list):
+    """What `export_td` returns: the sample paths written (a list, as before) and `summary`,
+    a JSON-able dict of what it did (counts written / left out and why, splits, warnings,
+    the all.csv merge, the hierarchy)."""
+
+    def __init__(self, paths: list[Path], summary: dict):
+        super().__init__(paths)
+        self.summary = summary
+
+
+#: Top-level files an export writes into DEST (besides the synset and tetrahedra folders).
+EXPORT_FILES = (td.SPLITS_NAME, "README.md", td.PATH_YAML)
+
+
+def _entry_counts(out: Path, split: str | None) -> dict[str, int]:
+    """Manifest entries by status (of one split, when given): the export's 'failed' count."""
+    counts: dict[str, int] = {}
+    for e in mf.Manifest(out).read().values():
+        if split is not None and (e.get("split") or NO_SPLIT) != split:
+            continue
+        st = str(e.get("status", "?"))
+        counts[st] = counts.get(st, 0) + 1
+    return counts
+
+
+def _split_counts(out: Path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for e in mf.Manifest(out).read().values():
+        if e.get("status") == "done":
+            sp = e.get("split") or NO_SPLIT
+            counts[sp] = counts.get(sp, 0) + 1
+    return counts
+
+
+def missing_split_message(split: str, present: dict[str, int], where) -> str:
+    """The error for a split that is not there, listing the splits that are."""
+    listed = ", ".join(f"{k} ({v})" for k, v in sorted(present.items())) or "none"
+    msg = f"no split '{mf.printable(split)}' in {where}; splits present: {listed}"
+    if set(present) == {NO_SPLIT}:
+        msg += (f" (the build had no split CSV, so every shape is in '{NO_SPLIT}'; use "
+                f"'{NO_SPLIT}', or rebuild with --split-csv)")
+    return msg
+
 
 def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = False,
-              gate: mf.QualityGate | None = None, td_grid: str | Path | None = None) -> list[Path]:
+              gate: mf.QualityGate | None = None, td_grid: str | Path | None = None, *,
+              split: str | None = None, merge_all_csv: str | Path | None = None,
+              hierarchy=None, progress=None, command: str | None = None) -> ExportResult:
     """Write the dataset OUT in TetraDiffusion's layout, readable by its loader unchanged.
 
     DEST/<synset>/<model_id>/mesh_data/sample.pth per done record: ``[sdf, deform, color]``
     float32 tensors in the grid file's vertex order, deform in TD's units (ours / 2), colour
-    linear RGB; DEST/all.csv (split from the build's split CSV, else train);
-    DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `tetrapipe.pipeline.td`).
+    linear RGB; DEST/all.csv (split from the build's split CSV; a record without one, split
+    'all', is written as 'train', TD's word for data it trains on);
+    DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `tetrapipe.pipeline.td`);
+    DEST/README.md, the dataset card (`tetrapipe.pipeline.card`).
+
+    split: export only that split (TD computes its normalisation from every sample under its
+    data folder; exporting `train` alone makes it the training data's); TDError listing the
+    splits present when it has no done record. merge_all_csv: also append the rows to that
+    all.csv (TD's lib/all.csv; `td.plan_all_csv_merge`: no duplicates, conflicts reported).
+    Model ids TD's pandas lookup would not find are refused (TDError) before anything is
+    written, for DEST/all.csv and the merged file alike. hierarchy: a callable
+    ``(dest, R, (vertices, indices)) -> (paths, stats)`` writing TD's coarser grids and tables
+    (`tetrapipe.diffusion.td_hierarchy.write_td_hierarchy`; this library cannot import it);
+    with it DEST/td_path.yaml gets the config snippet for TD's config/path.yaml. progress: a
+    callable ``(done, total)`` per sample written. command: the command line for the card.
 
     The dataset's grid must be a grid file (``build --grid FILE``) or the generated
     ``make_grid(R, "quartet")``, which is mapped by exact coordinate match onto Quartet's own
     order (`tetrapipe.pipeline.quartet.quartet_cube`, equal to TD's grid files), or with
-    `td_grid` onto that file's order. Anything else (the default cube grid) raises td.TDError before a file
-    is written. Every file is written atomically; a rerun rewrites the same bytes. Returns
-    the sample paths.
+    `td_grid` onto that file's order. Anything else (the default cube grid) raises td.TDError
+    before a file is written. Every file is written atomically; a rerun rewrites the same
+    bytes (the card's date aside). Returns the sample paths (an `ExportResult`).
     """
     out, dest = Path(out), Path(dest)
     _check_dest(out, dest)
-    chosen, _ = select_records(out, include_low_quality, gate)
+    chosen, low = select_records(out, include_low_quality, gate)
+    entries = mf.Manifest(out).read()
+    if split is not None:
+        present = _split_counts(out)
+        chosen = [s for s in chosen if s.split == split]
+        low = [k for k in low if (entries.get(k, {}).get("split") or NO_SPLIT) == split]
+        if not chosen:
+            raise td.TDError(missing_split_message(split, present, out)
+                             + (f" ({len(low)} low quality left out)" if low else ""))
     if not chosen:
-        raise td.TDError(f"{out}: no done records to export")
+        raise td.TDError(f"{out}: no done records to export"
+                         + (f" ({len(low)} low quality left out: --include-low-quality)"
+                            if low else ""))
     for s in chosen:                      # names come from a file: never a path outside DEST
         if s.synset:
             td.check_name(s.synset, "synset")
         td.check_name(s.model_id, "model id")
+    metas = {s.key: json.loads((s.folder / store.META_NAME).read_text()) for s in chosen}
     grids = {}
     for s in chosen:
-        g = json.loads((s.folder / store.META_NAME).read_text()).get("grid") or {}
+        g = metas[s.key].get("grid") or {}
         grids.setdefault(g.get("hash"), g)
     if len(grids) != 1:
         raise td.TDError(f"{out}: records on {len(grids)} different grids; rebuild")
@@ -641,11 +842,23 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
             f"TetraDiffusion")
     if grid_src is not None:
         tv, tt = td.grid_arrays(grid_src)
-    paths, rows = [], []
+    rows = [(s.synset or td.NO_SYNSET, s.model_id, s.split if s.split in td.SPLITS else "train")
+            for s in chosen]
+    model_ids = [m for _, m, _ in rows]
+    td.check_all_csv_ids(dest / td.SPLITS_NAME, model_ids, model_ids)
+    merge = td.plan_all_csv_merge(merge_all_csv, rows) if merge_all_csv is not None else None
+    if merge is not None and os.path.realpath(merge.path).startswith(os.path.realpath(dest) + os.sep):
+        raise td.TDError(f"{merge.path}: --merge-all-csv names a file inside the export folder")
+    warnings = []
+    odd = td.non_shapenet_synsets({sy for sy, _, _ in rows})
+    if odd:
+        warnings.append(f"synset ids that are not ShapeNet synsets: {', '.join(map(mf.printable, odd))} "
+                        f"(TD's config lists shapenet_ids; these folders are its ids here)")
     for s in chosen:          # no symlinked folder on the way: nothing written outside DEST
         _no_dir_links(dest, td.sample_path(dest, s.synset, s.model_id).parent)
     _no_dir_links(dest, td.grid_path(dest, r).parent)
-    for s in chosen:
+    paths: list[Path] = []
+    for i, s in enumerate(chosen):
         rec = store.read_record(s.folder)
         arrays = td.to_td(rec.sdf, rec.deform, rec.color, store.read_extra(s.folder, "color_linear"))
         if perm is not None:
@@ -655,11 +868,69 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
         p = td.sample_path(dest, s.synset, s.model_id)
         td.write_sample(p, *arrays)
         paths.append(p)
-        rows.append((s.synset or td.NO_SYNSET, s.model_id, s.split if s.split in td.SPLITS else "train"))
+        if progress is not None:
+            progress(i + 1, len(chosen))
     atomic.save_npz(td.grid_path(dest, r), compressed=True, vertices=tv, indices=tt)
     td.write_splits_csv(dest / td.SPLITS_NAME, rows)
-    _remove_orphans(dest, set(paths) | {td.grid_path(dest, r)})
-    return paths
+    written = set(paths) | {td.grid_path(dest, r), dest / td.SPLITS_NAME}
+    hstats = None
+    train_split = len({sp for _, _, sp in rows}) > 1
+    if hierarchy is not None:
+        hpaths, hstats = hierarchy(dest, r, (tv, tt))
+        written |= set(hpaths)
+        atomic.write_text(dest / td.PATH_YAML, td.path_yaml(
+            r, hstats["levels"], dest, {sy for sy, _, _ in rows}, train_split))
+        written.add(dest / td.PATH_YAML)
+    if merge is not None:
+        atomic.write_bytes(merge.path, merge.text.encode("utf-8"))
+    by_split: dict[str, dict[str, int]] = {}
+    for (sy, _, sp) in rows:
+        by_split.setdefault(sp, {}).setdefault(sy, 0)
+        by_split[sp][sy] += 1
+    status = _entry_counts(out, split)
+    summary = {
+        "dest": str(dest), "written": len(paths), "split": split,
+        "low_quality_included": sum(s.low_quality for s in chosen),
+        "skipped_low_quality": len(low), "skipped_failed": status.get("failed", 0),
+        "not_done": {k: v for k, v in status.items() if k not in ("done", "failed")},
+        "splits": by_split, "warnings": warnings, "resolution": r,
+        "all_csv_merge": merge.to_dict() if merge is not None else None,
+        "hierarchy": hstats, "renamed_splits": sorted({s.split for s in chosen}
+                                                      - set(td.SPLITS))}
+    notes = []
+    if summary["renamed_splits"]:
+        notes.append(f"split(s) {', '.join(summary['renamed_splits'])} written as 'train' in "
+                     f"all.csv (TD knows train / val / test only)")
+    layout = ["`<synset>/<model_id>/mesh_data/sample.pth`: torch.save([sdf (N,), deform (N, 3), "
+              "color (N, 3)]) float32, TD's units (deform in grid steps / 2, colour linear RGB)",
+              "`all.csv`: id, synsetId, subSynsetId, modelId, split (TD's lib/all.csv)",
+              f"`tetrahedra/{r}/{r}_tets.npz`: the grid, vertices in [0, 1]^3, Quartet's order"]
+    if hstats is not None:
+        layout.append(f"`tetrahedra/{r}/`: TD's hierarchy for cube_range {hstats['levels']} "
+                      f"(coarser grids, neighbors / upsample / downsample tables); "
+                      f"`{td.PATH_YAML}`: the snippet for TD's config/path.yaml")
+    _write_card(out, dest / "README.md", "export", command, by_split,
+                [metas[s.key].get("metrics") or {} for s in chosen],
+                {"low quality (left out)": len(low), "failed": status.get("failed", 0),
+                 "low quality (included)": summary["low_quality_included"]},
+                {"resolution": r, "num_vertices": len(tv), "hash": ghash,
+                 "source": gdoc.get("source")}, layout, notes + warnings)
+    written.add(dest / "README.md")
+    _remove_orphans(dest, written)
+    return ExportResult(paths, summary)
+
+
+def _write_card(out: Path, path: Path, verb: str, command: str | None, counts: dict,
+                metrics: list[dict], left_out: dict, grid: dict, layout: list[str],
+                notes: list[str]) -> Path:
+    from tetrapipe.pipeline.card import dataset_card, write_card
+
+    info = mf.read_build_info(out) or {}
+    text = dataset_card(title=f"{Path(out).resolve().name}: tetrapipe dataset ({verb})",
+                        written_by=command or f"tetrapipe {verb} {out}", command=None,
+                        info=info, layout=layout, counts=counts, metrics=metrics,
+                        left_out=left_out, grid=grid, notes=notes, version=store.code_version())
+    return write_card(path, text)
 
 
 def _check_dest(out: Path, dest: Path) -> None:
@@ -677,7 +948,7 @@ def _check_dest(out: Path, dest: Path) -> None:
         raise td.TDError(f"{dest} is not empty and holds no {td.SPLITS_NAME}: not an earlier "
                          f"export; choose a new or empty folder")
     for entry in os.scandir(dest):
-        if entry.is_file(follow_symlinks=False) and entry.name in (td.SPLITS_NAME,) or \
+        if entry.is_file(follow_symlinks=False) and entry.name in EXPORT_FILES or \
                 atomic.is_temp_name(entry.name):
             continue
         if not entry.is_dir(follow_symlinks=False):
@@ -698,10 +969,12 @@ def _no_dir_links(dest: Path, folder: Path) -> None:
 
 def _remove_orphans(dest: Path, written: set[Path]) -> None:
     """Remove from an earlier export the sample.pth and grid files this export did not write
-    (a record removed since: all.csv no longer lists it, TD's loader would trip on it), and the
-    folders left empty; nothing else is touched."""
+    (a record removed since: all.csv no longer lists it, TD's loader would trip on it), the
+    hierarchy tables and td_path.yaml of an earlier --with-hierarchy export that this one did
+    not write, and the folders left empty; nothing else is touched."""
     keep = {os.path.abspath(p) for p in written}
-    for pattern in (f"*/*/{td.MESH_DATA}/{td.SAMPLE_NAME}", "tetrahedra/*/*_tets.npz"):
+    for pattern in (f"*/*/{td.MESH_DATA}/{td.SAMPLE_NAME}", "tetrahedra/*/*_tets.npz",
+                    "tetrahedra/*/*_sorted.pth", td.PATH_YAML):
         for p in dest.glob(pattern):
             if os.path.abspath(p) not in keep and p.is_file() and not p.is_symlink():
                 p.unlink()

@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import logging
 import os
+import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -287,6 +289,210 @@ def write_splits_csv(path: str | Path, rows: list[tuple[str, str, str]]) -> None
     atomic.write_bytes(path, buf.getvalue().encode())
 
 
+# --------------------------------------------------------------------------- TD's all.csv
+#: What pandas.read_csv reads as missing by default (pandas' STR_NA_VALUES): a model id among
+#: them becomes NaN, and TD's ``assert model_id in splits['modelId'].values`` fails for it.
+PANDAS_NA = frozenset({"", "#N/A", "#N/A N/A", "#NA", "-1.#IND", "-1.#QNAN", "-NaN", "-nan",
+                       "1.#IND", "1.#QNAN", "<NA>", "N/A", "NA", "NULL", "NaN", "None", "n/a",
+                       "nan", "null"})
+_PANDAS_NUMBER = re.compile(r"\s*[+-]?((\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|inf|infinity)\s*",
+                            re.IGNORECASE)
+_PANDAS_BOOL = frozenset({"True", "TRUE", "true", "False", "FALSE", "false"})
+
+
+def pandas_unreadable_ids(column: list[str], ids: list[str]) -> dict[str, str]:
+    """Which of `ids` TD could not find after pandas reads the modelId `column` (all the
+    file's values, `ids` among them), with the reason. pandas' C parser reads a column as
+    numbers when every value that is not missing looks like a number (and as booleans when
+    every one is True/False): then no string is `in` its values. A missing-value word is NaN
+    in any column. A number-like id in a column that also holds words stays a string."""
+    present = [v for v in column if v not in PANDAS_NA]
+    numeric = bool(present) and all(_PANDAS_NUMBER.fullmatch(v) for v in present)
+    boolean = bool(present) and all(v in _PANDAS_BOOL for v in present)
+    bad = {}
+    for v in ids:
+        if v in PANDAS_NA:
+            bad[v] = "pandas reads it as a missing value (NaN)"
+        elif numeric:
+            bad[v] = "every modelId in the file looks like a number, so pandas reads the column as numbers"
+        elif boolean:
+            bad[v] = "every modelId in the file is True/False, so pandas reads the column as booleans"
+    return bad
+
+
+def check_all_csv_ids(path: str | Path, column: list[str], ids: list[str]) -> None:
+    """TDError naming the model ids TD's loader would not find in all.csv (`pandas_unreadable_ids`)."""
+    bad = pandas_unreadable_ids(column, ids)
+    if bad:
+        shown = "; ".join(f"'{mf.printable(k)}': {v}" for k, v in list(bad.items())[:5])
+        raise TDError(f"{path}: TetraDiffusion reads all.csv with pandas and asserts "
+                      f"`model_id in splits['modelId'].values`; it would fail for {len(bad)} "
+                      f"model id(s): {shown}{' ...' if len(bad) > 5 else ''}. Rename those "
+                      f"shapes (an id with a letter is read as text) or merge into an all.csv "
+                      f"that holds other ids")
+
+
+def non_shapenet_synsets(synsets) -> list[str]:
+    """The synset ids among `synsets` that are not ShapeNetCore's 55 (sorted)."""
+    from tetrapipe.pipeline.shapenet import SYNSETS
+
+    return sorted({s for s in synsets if s not in SYNSETS})
+
+
+@dataclass
+class CsvMerge:
+    """What `plan_all_csv_merge` found: the text to write and the counts."""
+
+    path: Path
+    text: str
+    appended: list[str] = field(default_factory=list)
+    present: list[str] = field(default_factory=list)
+    conflicts: list[dict] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"path": str(self.path), "appended": len(self.appended),
+                "already_present": len(self.present), "conflicts": self.conflicts}
+
+
+def plan_all_csv_merge(path: str | Path, rows: list[tuple[str, str, str]]) -> CsvMerge:
+    """rows (synset, model_id, split) appended to an existing TD all.csv (or a new one),
+    without duplicates: a model id already in it is left as it is (TD reads the first row of
+    a model id); one listed with another split or synset is a `conflict` (reported; the file's
+    row stays). The file's own bytes are kept; new rows follow its column order and line ends,
+    with ids counting on from its largest numeric id. TDError for an unreadable file, one
+    without modelId and split columns, or model ids pandas would not read back (`check_all_csv_ids`).
+    Nothing is written."""
+    path = Path(path)
+    text = ""
+    if path.exists():
+        if not path.is_file():
+            raise TDError(f"{path}: not a file")
+        try:
+            text = path.read_bytes().decode("utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise TDError(f"{path}: unreadable ({type(exc).__name__})") from None
+    elif not path.parent.is_dir():
+        raise TDError(f"{path}: its folder {path.parent} does not exist")
+    newline = "\r\n" if "\r\n" in text.split("\n", 1)[0] + "\n" else "\n"
+    try:
+        reader = csv.DictReader(io.StringIO(text, newline=""))
+        existing = list(reader)
+        header = list(reader.fieldnames or [])
+    except csv.Error as exc:
+        raise TDError(f"{path}: not a CSV file ({exc})") from None
+    if text.strip() and not {"modelId", "split"} <= set(header):
+        raise TDError(f"{path}: an all.csv needs the columns modelId and split, it has "
+                      f"{', '.join(map(mf.printable, header)) or 'none'}")
+    if not header:
+        header = list(SPLIT_COLUMNS)
+    by_id: dict[str, dict] = {}
+    for r in existing:
+        by_id.setdefault(r.get("modelId") or "", r)
+    ids = [int(r["id"]) for r in existing if (r.get("id") or "").isdigit()]
+    next_id = max(ids) + 1 if ids else 0
+    plan = CsvMerge(path=path, text=text)
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator=newline)
+    if not text.strip():
+        w.writerow(header)
+    elif not text.endswith(("\n", "\r")):
+        out.write(newline)
+    for synset, model_id, split in rows:
+        old = by_id.get(model_id)
+        if old is not None:
+            if old.get("split") != split or ("synsetId" in old and old.get("synsetId") != synset):
+                plan.conflicts.append({"modelId": model_id, "file": {"synsetId": old.get("synsetId"),
+                                       "split": old.get("split")},
+                                       "export": {"synsetId": synset, "split": split}})
+            else:
+                plan.present.append(model_id)
+            continue
+        vals = {"id": f"{next_id:06d}", "synsetId": synset, "subSynsetId": synset,
+                "modelId": model_id, "split": split}
+        next_id += 1
+        w.writerow([vals.get(c, "") for c in header])
+        by_id[model_id] = vals
+        plan.appended.append(model_id)
+    column = [r.get("modelId") or "" for r in existing] + plan.appended
+    check_all_csv_ids(path, column, [m for _, m, _ in rows])
+    plan.text = (text if text.strip() else "") + out.getvalue()
+    return plan
+
+
+# --------------------------------------------------------------------------- TD's hierarchy
+#: TD's cube_range at R=128 (its config/config.yaml) as fractions of R, coarse -> fine.
+TD_LEVEL_FRACTIONS = (0.25, 0.375, 0.5, 0.75, 1.0)
+#: The coarsest level of a written hierarchy (R=8: 120 vertices, more than a 16-NN table needs).
+MIN_LEVEL = 8
+#: The config snippet for TD's config/path.yaml that `export --with-hierarchy` writes.
+PATH_YAML = "td_path.yaml"
+#: TD's network lists, one entry per level (fine -> coarse), from its config.yaml.
+TD_NETWORK_LISTS = {
+    "GC": [True, True, True, True, True], "num_blocks": [2, 2, 2, 2, 2],
+    "channel_multiplier": [1, 1, 1, 4, 8], "dropout": [0.0, 0.0, 0.0, 0.1, 0.1],
+    "downsample": [True, True, True, True, False], "upsample": [False, True, True, True, True],
+    "attentions": [False, False, False, False, True],
+    "linear_attentions": [True, True, True, True, False],
+}
+
+
+def td_cube_range(resolution: int) -> list[int]:
+    """The cube_range (coarse -> fine) written for a dataset of resolution R: TD's
+    [32, 48, 64, 96, 128] at R=128, i.e. R x (1/4, 3/8, 1/2, 3/4, 1); at another R the same
+    ratios rounded to the nearest multiple of 4 (the A15 period, which grids need), keeping
+    levels >= MIN_LEVEL and strictly increasing: R=32 -> [8, 12, 16, 24, 32], 48 -> [12, 16,
+    24, 36, 48], 64 -> [16, 24, 32, 48, 64], 16 -> [8, 12, 16] (3 levels)."""
+    r = int(resolution)
+    if r < MIN_LEVEL or r % 4:
+        raise TDError(f"resolution {r}: TD's hierarchy needs a multiple of 4, at least {MIN_LEVEL}")
+    levels: list[int] = []
+    for f in TD_LEVEL_FRACTIONS:
+        lv = r if f == 1.0 else 4 * int(round(r * f / 4))
+        if lv >= MIN_LEVEL and (not levels or lv > levels[-1]):
+            levels.append(lv)
+    return levels
+
+
+def check_cube_range(levels, resolution: int) -> list[int]:
+    """A given cube_range: strictly increasing multiples of 4, >= MIN_LEVEL, ending at R
+    (TD's last level is its grid_res), else TDError."""
+    try:
+        lv = [int(x) for x in levels]
+    except (TypeError, ValueError):
+        raise TDError(f"cube_range {levels!r}: not a list of integers") from None
+    r = int(resolution)
+    if not lv or lv[-1] != r:
+        raise TDError(f"cube_range {lv} must end at the dataset's resolution {r}")
+    if any(a >= b for a, b in zip(lv, lv[1:])):
+        raise TDError(f"cube_range {lv} must be strictly increasing")
+    bad = [x for x in lv if x % 4 or x < MIN_LEVEL]
+    if bad:
+        raise TDError(f"cube_range {lv}: {bad} are not multiples of 4 of at least {MIN_LEVEL}")
+    return lv
+
+
+def path_yaml(resolution: int, levels, data_path: str | Path, shapenet_ids, train_split: bool) -> str:
+    """The snippet for TD's config/path.yaml (main.py merges it over config.yaml). With other
+    than 5 levels it also gives TD's network lists at that length (TD's finest entries plus
+    its bottleneck one): TD indexes them per level."""
+    lv = [int(x) for x in levels]
+    lines = ["# TetraDiffusion config/path.yaml, written by `tetrapipe export --with-hierarchy`",
+             f"data_path: {json.dumps(str(Path(data_path).resolve()))}",
+             "dataset:",
+             f"  grid_res: {int(resolution)}",
+             f"  cube_range: {json.dumps(lv)}",
+             f"  shapenet_ids: {json.dumps(sorted(shapenet_ids))}",
+             f"  train_split: {json.dumps(bool(train_split))}"
+             + ("   # statistics and training from the train split only" if train_split else "")]
+    if len(lv) != len(TD_LEVEL_FRACTIONS):
+        k = len(lv)
+        lines.append(f"network:   # {k} levels: one entry per level, fine -> coarse")
+        for name, full in TD_NETWORK_LISTS.items():
+            vals = [False] + full[1:k] if name == "upsample" else full[:k - 1] + full[-1:]
+            lines.append(f"  {name}: {json.dumps(vals)}")
+    return "\n".join(lines) + "\n"
+
+
 # --------------------------------------------------------------------------- import
 @dataclass
 class ImportSummary:
@@ -368,7 +574,7 @@ def _check_import_out(out: Path, ghash: str, force: bool) -> None:
 
 def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
               meshes: str | Path | None = None, n_samples: int = 100_000, *,
-              force: bool = False) -> ImportSummary:
+              force: bool = False, progress=None) -> ImportSummary:
     """Read a TD-fitted dataset (``SRC/<synset>/<model_id>/*/sample.pth``, optional
     ``SRC/all.csv``) into tetrapipe records in OUT, on the grid file TD fitted on.
 
@@ -381,7 +587,8 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     the quality gate is off. One bad file or name never stops the others (failure.json,
     reason ``unreadable``, ``bad_name``, ``outside_source``). Writes OUT/grid.npz, build.json
     and the manifest, so status, consolidate, train and export work on OUT, holding OUT's
-    build lock (BuildLocked, a TDError here, while a build or another writer runs). OUT must
+    build lock (BuildLocked, a TDError here, while a build or another writer runs). progress:
+    a callable ``(done, total)`` per sample file. OUT must
     be new, empty, or an earlier import on the same grid (`force`: any). Names are made ids
     as the build makes them (`import_name`). Returns an ImportSummary.
     """
@@ -408,13 +615,13 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     try:
         _check_import_out(out, ghash, force)          # again, now that nobody else writes
         return _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources,
-                              meshes, n_samples)
+                              meshes, n_samples, progress)
     finally:
         lock.release()
 
 
 def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, meshes,
-                   n_samples) -> ImportSummary:
+                   n_samples, progress=None) -> ImportSummary:
     copy_grid_file(grid_file, out)
     gdoc = {**grid_meta(grid), "file": "grid.npz", "origin": str(grid_file.resolve())}
     summary = ImportSummary(out=str(out), grid_hash=ghash, num_vertices=grid.num_vertices)
@@ -422,7 +629,9 @@ def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, m
     gate = _gate(bool(sources))
     src_real = os.path.realpath(src)
     seen: dict[tuple[str, str], str] = {}
-    for synset_td, model_td, path in samples:
+    for done, (synset_td, model_td, path) in enumerate(samples):
+        if progress is not None:
+            progress(done, len(samples))
         try:
             synset, model_id = import_name(synset_td), import_name(model_td)
         except TDError as exc:      # no folder to write a failure.json into: reported only
@@ -498,6 +707,8 @@ def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, m
                                   config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
                                   num_vertices=grid.num_vertices, gate=gate,
                                   split=split))
+    if progress is not None:
+        progress(len(samples), len(samples))
     mf.rebuild_manifest(out, states, config_hash=IMPORT_CONFIG_HASH, grid_hash=ghash,
                         num_vertices=grid.num_vertices, gate=gate)
     mf.write_build_info(out, {
@@ -516,7 +727,9 @@ def _gate(scored: bool) -> mf.QualityGate:
     return mf.QualityGate() if scored else mf.QualityGate(minimum={}, maximum={})
 
 
-__all__ = ["IMPORT_CONFIG_HASH", "import_name", "sample_budget", "ImportSummary", "TDError", "check_name", "find_samples",
+__all__ = ["PANDAS_NA", "PATH_YAML", "CsvMerge", "check_all_csv_ids", "check_cube_range",
+           "non_shapenet_synsets", "pandas_unreadable_ids", "path_yaml", "plan_all_csv_merge",
+           "td_cube_range", "IMPORT_CONFIG_HASH", "import_name", "sample_budget", "ImportSummary", "TDError", "check_name", "find_samples",
            "from_td", "grid_arrays", "grid_path", "import_td", "lattice_permutation",
            "linear_to_srgb", "read_sample", "read_splits_csv", "sample_path", "srgb_to_linear",
            "to_td", "write_sample", "write_splits_csv"]

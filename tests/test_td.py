@@ -225,8 +225,10 @@ def test_export_import_export_is_identical(td_build, procedural_tree, tmp_path):
                            meshes=procedural_tree)
     assert summary.imported == 1 and summary.failed == 0 and summary.scored == 1
     ds.export_td(imp, b)
-    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
-    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    # the data files; the dataset card (README.md) describes each export's own source
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != "README.md")
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*")
+                           if p.is_file() and p.name != "README.md")
     for f in files:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     # the imported record: same arrays as the fit's, scored against its source mesh

@@ -1,8 +1,8 @@
 """Test-time guidance of the sampler (TetraDiffusion's supplement, "Test time guidance").
 
 At each reverse step t the sampler's mean prediction x_hat(z_t; t) is turned into a mesh by
-the differentiable marching tets (tetrapipe.pipeline.marching: vertices interpolated by the
-sdf values of x_hat, colours with the same weights), guiding losses are evaluated on that
+the differentiable marching tets (tetrapipe.pipeline.marching: a vertex per sign-crossing
+edge, colours interpolated with the position weights), guiding losses are evaluated on that
 mesh, and x_hat is moved along their gradient before the step's posterior mean is formed
 (`Diffusion.sample(guide=...)`). The gradient flows through the losses, the renderer (for
 `image`), marching tets, the channel de-normalisation, the un-pruning and the
@@ -39,6 +39,16 @@ W s w = 1 halves r (to first order), so weights near 1 are a full-strength guide
 the resolution, and the step falls to 0 as a term reaches its target. W = 0 (or every
 w_k = 0) installs no guide at all: the samples are bit-identical to unguided ones of the same
 seeds.
+
+Which mesh (`GuideContext.surface`): "sign" (default) is the mesh `extract_mesh` will write
+for these channels (the records' sign marching: each vertex at the midpoint of its deformed
+edge), so the loss is measured on what the sample becomes; its sdf gradient is the
+straight-through one (the sdf enters as sign(s) + s - stop_grad(s): the forward pass sees
++-1, the backward pass the derivative of sdf-interpolated marching at +-1, a bounded
+sensitivity instead of the 1 / (s_b - s_a) of near-zero pairs); deform and colour gradients
+are exact. "sdf" interpolates with the sdf values themselves (the fully differentiable
+marching; exact gradients in every channel, but the mesh is not the one written when the
+sdf values are far from +-1).
 
 A step whose x_hat has no surface (no sign-crossing edge), or whose gradient is not finite,
 is skipped (x_hat unchanged) and counted; nothing raises.
@@ -341,8 +351,11 @@ class GuideContext:
     pruning: object | None = None
     clip: bool = True
     device: object = "cpu"
+    surface_mode: str = "sign"
 
     def __post_init__(self):
+        if self.surface_mode not in ("sign", "sdf"):
+            raise ValueError(f"surface_mode must be 'sign' or 'sdf', got {self.surface_mode!r}")
         self.marching = MarchingTets.from_grid(self.grid, device=self.device)
         self._verts = torch.from_numpy(np.asarray(self.grid.vertices)).to(self.device)
         self.spacing = float(self.grid.spacing)
@@ -355,10 +368,14 @@ class GuideContext:
         return torch.cat([y[:, :1], y[:, 1:4] * self.deform_bound, (y[:, 4:7] + 1.0) * 0.5], 1)
 
     def surface(self, raw: torch.Tensor):
-        """raw (N, 7) -> marching tets Surface on the deformed grid with the sdf values
-        (differentiable in sdf, deform and colour)."""
+        """raw (N, 7) -> marching tets Surface on the deformed grid (differentiable in sdf,
+        deform and colour; `surface_mode` says how the sdf enters, module docstring)."""
         pos = self._verts.to(raw) + raw[:, 1:4] * self.spacing
-        return self.marching.extract(pos, raw[:, 0].contiguous(), raw[:, 4:7].clamp(0.0, 1.0))
+        sdf = raw[:, 0]
+        if self.surface_mode == "sign":
+            sign = torch.where(sdf.detach() < 0, -1.0, 1.0).to(sdf)
+            sdf = sign + (sdf - sdf.detach())
+        return self.marching.extract(pos, sdf.contiguous(), raw[:, 4:7].clamp(0.0, 1.0))
 
 
 def term_loss(term: Term, verts: torch.Tensor, faces: torch.Tensor, colors: torch.Tensor,

@@ -79,6 +79,17 @@ def _err(msg: str) -> None:
     typer.echo(msg, err=True)
 
 
+def _command(verb: str, *args) -> str:
+    """The command line of this invocation for a dataset card: sys.argv when it runs `verb`,
+    else (called in-process, e.g. by a test) the verb and its arguments."""
+    import shlex
+    import sys
+
+    if sys.argv[1:2] == [verb]:
+        return shlex.join(["tetrapipe", *sys.argv[1:]])
+    return shlex.join(["tetrapipe", verb, *map(str, args)])
+
+
 def _fail(exc) -> None:
     """Bad input: exit 2 with the ShapeError reason on stderr."""
     reason = getattr(exc, "reason", "error")
@@ -464,9 +475,6 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
                 progress: bool = _flag(True, "--progress/--no-progress",
                                        help="progress bar on stderr (only on a terminal)")):
     """Sharded memory-mappable arrays OUT/consolidated/<split>/<synset>/shard_*.npy (n,N,7) + splits.json + a README.md dataset card; unchanged shards are kept."""
-    import shlex
-    import sys
-
     from tetrapipe.flows.progress import progress_bar
     from tetrapipe.pipeline.dataset import CONSOLIDATED_DIR
     from tetrapipe.pipeline.dataset import consolidate as _consolidate
@@ -475,7 +483,7 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
         with progress_bar("consolidate", progress) as bar:
             doc = _consolidate(out, include_low_quality=include_low_quality, dtype=dtype,
                                shard_size=shard_size, progress=bar.stage,
-                               command=shlex.join(["tetrapipe", *sys.argv[1:]]))
+                               command=_command("consolidate", out))
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -500,9 +508,6 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
            progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr (only on a terminal)"),
            as_json: bool = _flag(False, "--json", help="the export summary as JSON on stdout")):
     """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's). Says what it wrote and what it left out."""
-    import shlex
-    import sys
-
     from tetrapipe.flows.progress import progress_bar
     from tetrapipe.pipeline.dataset import export_td
     from tetrapipe.pipeline.manifest import printable
@@ -526,7 +531,7 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
         try:
             res = export_td(out, dest, include_low_quality=include_low_quality, td_grid=td_grid,
                             split=split, merge_all_csv=merge_all_csv, hierarchy=hierarchy,
-                            progress=bar.update, command=shlex.join(["tetrapipe", *sys.argv[1:]]))
+                            progress=bar.update, command=_command("export", out, dest))
         except (FileNotFoundError, ValueError) as exc:
             bar.close()
             _err(f"error: {printable(str(exc))}")

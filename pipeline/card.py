@@ -26,10 +26,10 @@ SHAPENET_TERMS = (
     "of their meshes and textures) is subject to ShapeNet's terms of use "
     f"({SHAPENET_TERMS_URL}), which every user accepted to download ShapeNet. In short, and "
     "the terms themselves govern: use for non-commercial research and educational purposes "
-    "only; no redistribution except to researchers who have agreed to the same terms; the "
-    "models remain their creators' and are provided without warranty; publications using it "
-    "cite ShapeNet (Chang et al., 2015, arXiv:1512.03012). Share this folder only under "
-    "those terms.")
+    "only; access may be given to research colleagues only if they first agree to the same "
+    "terms; the providers make no warranty and each user is responsible for their use; "
+    "publications using it cite ShapeNet (Chang et al., 2015, arXiv:1512.03012). Share this "
+    "folder only under those terms.")
 OTHER_TERMS = (
     "The source meshes are not ShapeNet's (or not all of them): their own licences apply to "
     "this derived data, and tetrapipe does not record them. State them here before sharing.")

@@ -323,7 +323,7 @@ def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: 
              if NO_SPLIT in counts else [])
     card = _write_card(out, folder / "README.md", "consolidate", command, counts,
                        [metas[s.key].get("metrics") or {} for s in chosen],
-                       {"low quality (left out)": len(low), "failed": failed,
+                       {"low quality": len(low), "failed": failed,
                         "low quality (included)": sum(s.low_quality for s in chosen)},
                        {"resolution": doc["resolution"], "num_vertices": int(n),
                         "hash": grid_hash, "source": doc["grid_source"]},
@@ -911,7 +911,7 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
                       f"`{td.PATH_YAML}`: the snippet for TD's config/path.yaml")
     _write_card(out, dest / "README.md", "export", command, by_split,
                 [metas[s.key].get("metrics") or {} for s in chosen],
-                {"low quality (left out)": len(low), "failed": status.get("failed", 0),
+                {"low quality": len(low), "failed": status.get("failed", 0),
                  "low quality (included)": summary["low_quality_included"]},
                 {"resolution": r, "num_vertices": len(tv), "hash": ghash,
                  "source": gdoc.get("source")}, layout, notes + warnings)

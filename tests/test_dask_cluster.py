@@ -399,3 +399,17 @@ def test_build_on_slurm_stopped_and_resumed(procedural_tree, tmp_path):
     assert summary["done"] == n and summary["shapes"] == n
     assert summary["skipped"] >= done_first and summary["fitted"] == n - summary["skipped"]
     assert summary["failed"] == 0
+
+
+def test_default_local_cluster_gets_the_preload_and_the_users_kwargs():
+    """No class: the build's own LocalCluster of --workers one-thread processes, now with
+    the preload; user kwargs (--dask-cluster-kwargs alone) override its defaults."""
+    from tetrapipe.flows.build import DASK_PRELOAD, dask_cluster_kwargs
+
+    kw, note = dask_cluster_kwargs(None, None, 3, "http://h:1/api")
+    assert note is None and kw == {"n_workers": 3, "threads_per_worker": 1, "processes": True,
+                                   "dashboard_address": None, "preload": [DASK_PRELOAD],
+                                   "env": {"PREFECT_API_URL": "http://h:1/api"}}
+    kw, _ = dask_cluster_kwargs(None, {"n_workers": 1, "memory_limit": "2GB"}, 3, "u",
+                                adapt=(1, 2))
+    assert kw["n_workers"] == 1 and kw["memory_limit"] == "2GB" and kw["threads_per_worker"] == 1

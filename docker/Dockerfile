@@ -86,7 +86,9 @@ RUN useradd --create-home --uid 1000 --shell /bin/bash tetrapipe \
     && mkdir -p /data/source /data/out \
     && chown tetrapipe:tetrapipe /data/source /data/out
 USER tetrapipe
-ENV PREFECT_HOME=/home/tetrapipe/.prefect
+# the server copies its UI bundle to a writable folder (the venv is root's)
+ENV PREFECT_HOME=/home/tetrapipe/.prefect \
+    PREFECT_SERVER_UI_STATIC_DIRECTORY=/home/tetrapipe/.prefect/ui
 WORKDIR /home/tetrapipe
 
 ENTRYPOINT ["tetrapipe"]

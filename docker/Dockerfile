@@ -55,7 +55,8 @@ ENV PYTHONUNBUFFERED=1 \
     VENV=/opt/venv \
     PATH=/opt/venv/bin:$PATH \
     TETRAPIPE_MI_VARIANT=llvm_ad_rgb \
-    PREFECT_SERVER_ANALYTICS_ENABLED=false
+    PREFECT_SERVER_ANALYTICS_ENABLED=false \
+    DO_NOT_TRACK=1
 
 # system libraries, as scripts/setup.sh installs them: libLLVM 19 (Mitsuba's llvm variants need
 # libLLVM >= 16) and the GL/X11 client libraries pymeshlab's bundled libraries link

@@ -15,8 +15,11 @@ import time
 from pathlib import Path
 from typing import Literal, Optional
 
-# Prefect's telemetry: off for the temporary local server that a command starts when no
-# PREFECT_API_URL is set (set before anything imports Prefect; an explicit setting wins)
+# Prefect's telemetry, set before anything imports Prefect (an explicit setting wins): the
+# SDK's (DO_NOT_TRACK; its first-run notice otherwise lands among a build's progress lines,
+# and builds run offline on clusters) and the temporary local server's, when a command
+# starts one (no PREFECT_API_URL)
+os.environ.setdefault("DO_NOT_TRACK", "1")
 if not os.environ.get("PREFECT_API_URL"):
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
@@ -823,7 +826,7 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
     for e in doc["samples"]:
         gd = e.get("guidance")
         extra = "" if gd is None else (f"\tguided {gd['applied']} steps, {gd['skipped']} skipped "
-                                       f"(no surface), volume {e['measures']['volume']:.4g}")
+                                       f"(no surface / non-finite), volume {e['measures']['volume']:.4g}")
         _err(f"{e['ply']}\t{e['faces']} faces{extra}")
     _err(f"{len(doc['samples'])} meshes, {doc['seconds_per_sample']:.2f} s per sample; preview {doc['preview']}")
 

@@ -135,8 +135,13 @@ def test_bad_choices_exit_2_at_once(args, tmp_path):
 def test_cli_import_leaves_out_prefect_and_torch():
     """The CLI module loads the registries but not Prefect, torch or Mitsuba, so choices
     are checked in a fraction of a second."""
-    code = ("import sys, tetrapipe.flows.cli; "
-            "print(sorted(m for m in ('prefect', 'torch', 'mitsuba', 'trimesh') if m in sys.modules))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    code = ("import os, sys, tetrapipe.flows.cli; "
+            "print(sorted(m for m in ('prefect', 'torch', 'mitsuba', 'trimesh') if m in sys.modules), "
+            "os.environ.get('DO_NOT_TRACK'), os.environ.get('PREFECT_SERVER_ANALYTICS_ENABLED'))")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("DO_NOT_TRACK", "PREFECT_API_URL", "PREFECT_SERVER_ANALYTICS_ENABLED")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env=env)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "[]"
+    # and the telemetry switches are set before Prefect is ever imported
+    assert r.stdout.split() == ["[]", "1", "false"]

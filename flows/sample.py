@@ -72,7 +72,11 @@ def summary_markdown(doc: dict) -> str:
                       f"{len(doc['samples'])} meshes, {what}, {doc['steps']} sampler steps "
                       f"(eta {doc.get('eta', 1.0):g}), "
                       f"{doc['seconds_per_sample']:.2f} s per sample; preview `{doc['preview']}`",
-                      ""] + rows) + "\n"
+                      ""]
+                     + ([f"Guided: `{' '.join(t['text'] for t in doc['guide']['terms'])}`, weight "
+                         f"{doc['guide']['weight']:g}; {doc['guide_skipped']} steps skipped", ""]
+                        if doc.get("guide") else [])
+                     + rows) + "\n"
 
 
 @flow(name=FLOW_NAME, log_prints=True)
@@ -114,7 +118,7 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
                   guide=guidance)
     if guidance is not None:
         log.info(f"guidance: {sum(e.get('guidance', {}).get('applied', 0) for e in doc['samples'])}"
-                 f" steps guided, {doc['guide_skipped']} skipped (no surface)")
+                 f" steps guided, {doc['guide_skipped']} skipped (no surface / non-finite)")
     safe_artifact(create_markdown_artifact, summary_markdown(doc), key="sample-summary",
           description=f"samples of {run}")
     return doc

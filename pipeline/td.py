@@ -229,6 +229,10 @@ def grid_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return (v - lo) / (hi - lo), t
 
 
+#: How far (in cells) a TD grid file's vertex may lie off the 1/R lattice and still match.
+TD_LATTICE_TOLERANCE = 0.05
+
+
 def lattice_permutation(ours: np.ndarray, resolution: int, td_unit: np.ndarray) -> np.ndarray:
     """(N,) int64 `perm` with ``ours[perm[i]]`` at TD vertex i, by exact lattice match.
 
@@ -237,20 +241,24 @@ def lattice_permutation(ours: np.ndarray, resolution: int, td_unit: np.ndarray) 
     """
     r = int(resolution)
 
-    def keys(u: np.ndarray, what: str) -> np.ndarray:
+    def keys(u: np.ndarray, what: str, tol: float) -> np.ndarray:
         x = u * r
         k = np.rint(x).astype(np.int64)
-        if len(u) and np.abs(x - k).max() > 1e-4:
+        if len(u) and np.abs(x - k).max() > tol:
             raise TDError(f"{what} vertices are not on the R={r} lattice")
         return (k[:, 0] * (r + 1) + k[:, 1]) * (r + 1) + k[:, 2]
 
-    a = keys((np.asarray(ours, np.float64) + 1.0) / 2.0, "the dataset grid's")
-    b = keys(np.asarray(td_unit, np.float64), "the TD grid file's")
+    a = keys((np.asarray(ours, np.float64) + 1.0) / 2.0, "the dataset grid's", 1e-4)
+    # TD's R=128 file was made with spacing 0.007812, not 1/128: its vertices lie up to 0.012
+    # cells off the lattice (Quartet's float32 grid; quartet.TD_SPACING); matched to the
+    # nearest lattice point (one to one, checked below)
+    b = keys(np.asarray(td_unit, np.float64), "the TD grid file's", TD_LATTICE_TOLERANCE)
     if len(a) != len(b):
         raise TDError(f"the dataset grid has {len(a)} vertices, the TD grid file {len(b)}")
     order = np.argsort(a)
     pos = np.searchsorted(a[order], b).clip(0, len(a) - 1)
-    if len(np.unique(a)) != len(a) or not np.array_equal(a[order][pos], b):
+    if (len(np.unique(a)) != len(a) or len(np.unique(b)) != len(b)
+            or not np.array_equal(a[order][pos], b)):
         raise TDError("the TD grid file's vertices are not the dataset grid's (another lattice "
                       "or axis convention)")
     return order[pos]
@@ -471,19 +479,31 @@ def check_cube_range(levels, resolution: int) -> list[int]:
     return lv
 
 
+#: TD's config/path.yaml `dataset` block (its repository's values), which the snippet keeps
+#: but for the keys an export decides (cube_range, grid_res, shapenet_ids, train_split).
+TD_DATASET_DEFAULTS = {"sdf_masking_value": 1.0, "deform_masking_value": 0.0, "training": True,
+                       "num_samples": 1000000, "mask_data": True, "color": True,
+                       "grid_pruning": True, "mask_lossy": True, "threshold": 0}
+
+
 def path_yaml(resolution: int, levels, data_path: str | Path, shapenet_ids, train_split: bool) -> str:
-    """The snippet for TD's config/path.yaml (main.py merges it over config.yaml). With other
-    than 5 levels it also gives TD's network lists at that length (TD's finest entries plus
-    its bottleneck one): TD indexes them per level."""
+    """A whole config/path.yaml for TD (main.py merges it over config/config.yaml; TD's own
+    path.yaml holds data_path, results_folder and the whole `dataset` block, so this one does
+    too, with TD's values for the keys an export does not decide). With other than 5 levels it
+    also gives TD's network lists at that length (TD's finest entries plus its bottleneck one):
+    TD indexes them per level."""
     lv = [int(x) for x in levels]
     lines = ["# TetraDiffusion config/path.yaml, written by `tetrapipe export --with-hierarchy`",
              f"data_path: {json.dumps(str(Path(data_path).resolve()))}",
+             f"results_folder: {json.dumps(f'results/tetrapipe_{int(resolution)}')}"
+             "   # main.py --name overrides it",
              "dataset:",
-             f"  grid_res: {int(resolution)}",
              f"  cube_range: {json.dumps(lv)}",
+             f"  grid_res: {int(resolution)}",
              f"  shapenet_ids: {json.dumps(sorted(shapenet_ids))}",
              f"  train_split: {json.dumps(bool(train_split))}"
-             + ("   # statistics and training from the train split only" if train_split else "")]
+             + ("   # statistics and training from the train split only" if train_split else ""),
+             *(f"  {k}: {json.dumps(v)}" for k, v in TD_DATASET_DEFAULTS.items())]
     if len(lv) != len(TD_LEVEL_FRACTIONS):
         k = len(lv)
         lines.append(f"network:   # {k} levels: one entry per level, fine -> coarse")

@@ -282,3 +282,21 @@ def test_build_command_from_build_json():
     imp = build_command({"preset": "import-td", "source": "/td", "out": "/o",
                          "grid": {"origin": "/g.npz"}, "imported": {"meshes": "/m"}})
     assert imp == "tetrapipe import /td /o --format td --grid /g.npz --meshes /m"
+
+
+def test_td_file_slightly_off_its_lattice_still_maps(tmp_path):
+    """TD's R=128 file (spacing 0.007812) lies up to 0.012 cells off the 1/128 lattice: such a
+    file maps one to one; one further off, or with two vertices on one point, is refused."""
+    from tetrapipe.pipeline.quartet import quartet_cube
+
+    grid = make_grid(R, boundary="quartet")
+    v, _ = quartet_cube(R)
+    squeeze = v * (1 - 0.012 / R)                 # the far faces 0.012 cells in, as at R=128
+    perm = td.lattice_permutation(grid.vertices, R, squeeze)
+    np.testing.assert_array_equal(perm, td.lattice_permutation(grid.vertices, R, v))
+    with pytest.raises(td.TDError, match="not on the R=16 lattice"):
+        td.lattice_permutation(grid.vertices, R, v * (1 - 0.2 / R))
+    dup = v.copy()
+    dup[1] = dup[0]
+    with pytest.raises(td.TDError, match="not the dataset grid's"):
+        td.lattice_permutation(grid.vertices, R, dup)

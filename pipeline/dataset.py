@@ -787,6 +787,11 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
     bytes (the card's date aside). Returns the sample paths (an `ExportResult`).
     """
     out, dest = Path(out), Path(dest)
+    for e in mf.Manifest(out).read().values():   # names from a file: refused, not skipped
+        if e.get("status") == "done":
+            if e.get("synset"):
+                td.check_name(e["synset"], "synset")
+            td.check_name(e.get("model_id"), "model id")
     _check_dest(out, dest)
     chosen, low = select_records(out, include_low_quality, gate)
     entries = mf.Manifest(out).read()

@@ -801,6 +801,18 @@ _COUNT_CHUNK = 1 << 20
 
 
 def _record_tokens(buf, key: str | None, skip: int = 1) -> np.ndarray:
+    """(see `_record_chunks`) the counts of every such line, as one array."""
+    parts = list(_record_chunks(buf, key, skip))
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
+def _record_triangles(buf, key: str, skip: int = 1) -> int:
+    """sum(max(k - 2, 0)) over `_record_chunks`' counts k, chunk by chunk (no per-line array
+    for the whole file: 6M triangle lines stay within the file's bytes plus a few MB)."""
+    return sum(_polygon_triangles(c) for c in _record_chunks(buf, key, skip))
+
+
+def _record_chunks(buf, key: str | None, skip: int = 1):
     """Whitespace-separated tokens on each line of `buf` that starts with `key` and a blank
     (as `_count_records` counts them), less `skip`, one int64 per such line in order.
 
@@ -810,10 +822,11 @@ def _record_tokens(buf, key: str | None, skip: int = 1) -> np.ndarray:
     if isinstance(buf, str):
         buf = buf.encode("utf-8", "surrogatepass")
     if key is None:                       # every non-blank line
-        return _line_tokens(buf) - skip
+        for c in _line_chunks(buf):
+            yield c - skip
+        return
     k = key.encode()
     data = np.frombuffer(buf, np.uint8)
-    out: list[np.ndarray] = []
     carry_tok, carry_rec, prev_ws = 0, False, True
     at_line_start = True
     for lo in range(0, len(data), _COUNT_CHUNK):
@@ -849,22 +862,20 @@ def _record_tokens(buf, key: str | None, skip: int = 1) -> np.ndarray:
         per_line[0] += carry_tok if not at_line_start or lo else 0
         done = per_line[:-1][is_rec[:-1]]             # lines ended by a newline here
         if len(nl):
-            out.append(done)
+            yield done.astype(np.int64) - skip
             carry_tok, carry_rec = int(per_line[-1]), bool(is_rec[-1])
         else:                                          # no newline: the line goes on
             carry_tok, carry_rec = int(per_line[0]), bool(is_rec[0])
         prev_ws = bool(ws[-1])
         at_line_start = False
     if carry_rec:
-        out.append(np.array([carry_tok], np.int64))
-    counts = np.concatenate(out) if out else np.zeros(0, np.int64)
-    return counts - skip
+        yield np.array([carry_tok - skip], np.int64)
 
 
-def _line_tokens(buf: bytes) -> np.ndarray:
-    """Tokens per non-blank line of `buf`, chunked like `_record_tokens`."""
+def _line_chunks(buf: bytes):
+    """Tokens per non-blank line of `buf`, one array per 1 MiB chunk (like `_record_chunks`)."""
     data = np.frombuffer(buf, np.uint8)
-    out, carry, prev_ws = [], 0, True
+    carry, prev_ws = 0, True
     for lo in range(0, len(data), _COUNT_CHUNK):
         a = data[lo:lo + _COUNT_CHUNK]
         ws = _WS[a]
@@ -873,13 +884,13 @@ def _line_tokens(buf: bytes) -> np.ndarray:
         st[0] &= prev_ws
         nl = np.flatnonzero(a == 10)
         cs = np.cumsum(st, dtype=np.int32)
-        per_line = np.diff(np.concatenate((cs[nl], cs[-1:])), prepend=0)
+        per_line = np.diff(np.concatenate((cs[nl], cs[-1:])), prepend=0).astype(np.int64)
         per_line[0] += carry
-        out.append(per_line[:-1])
+        done = per_line[:-1]
+        yield done[done > 0]
         carry, prev_ws = int(per_line[-1]), bool(ws[-1])
-    out.append(np.array([carry], np.int64))
-    counts = np.concatenate(out)
-    return counts[counts > 0]
+    if carry > 0:
+        yield np.array([carry], np.int64)
 
 
 def _polygon_triangles(corners: np.ndarray) -> int:
@@ -1037,8 +1048,13 @@ def _ply_triangles(data: bytes, end: int, fmt: bytes, elements: list) -> int | N
             if pos <= 0:
                 return None
         n_scalar = sum(1 for p in props if p[0] == b"scalar")
-        tokens = _record_tokens(data[pos:], None, skip=1 + n_scalar)[:nf]
-        return _polygon_triangles(tokens)
+        tri, left = 0, nf
+        for c in _record_chunks(memoryview(data)[pos:], None, skip=1 + n_scalar):
+            tri += _polygon_triangles(c[:left])
+            left -= len(c)
+            if left <= 0:
+                break
+        return tri
     return None
 
 
@@ -1078,7 +1094,7 @@ def count_elements(path: Path, data: bytes, suffix: str,
         buf = _text_for_counting(data)
         nf = _count_records(buf, "f")
         if nf:       # a polygon of k corners is k - 2 triangles (issue 27, item 3)
-            nf = max(nf, _polygon_triangles(_record_tokens(buf, "f")))
+            nf = max(nf, _record_triangles(buf, "f"))
         return _count_records(buf, "v"), nf
     if suffix == ".ply":
         return _ply_counts(data)
@@ -1086,8 +1102,9 @@ def count_elements(path: Path, data: bytes, suffix: str,
         nv, nf = _off_counts(data)
         if nf:      # polygons: a line of T > 12 tokens (more than any vertex line has) is a
             # face of k >= T - 5 corners (at most 4 colour values follow), so >= T - 7 triangles
-            t = _record_tokens(_text_for_counting(data), None, skip=0)
-            nf = max(nf, int((t[t > 12] - 7).sum()))
+            big = sum(int((t[t > 12] - 7).sum())
+                      for t in _record_chunks(_text_for_counting(data), None, skip=0))
+            nf = max(nf, big)
         return nv, nf
     if suffix == ".stl":
         return _stl_counts(data)

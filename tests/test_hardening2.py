@@ -255,9 +255,17 @@ def test_item7_malformed_cache_entries_cost_one_rehash(tmp_path):
 
 
 def test_item7_status_survives_a_malformed_cache(imported):
-    (imported / mf.CACHE_NAME).write_bytes(b'{"version": 1, "states": {"x": 5}}\n{"/a": [1]}\n')
+    assert cli.invoke(app, ["status", str(imported)]).exit_code == 0      # writes the cache
+    head, _, tail = (imported / mf.CACHE_NAME).read_bytes().partition(b"\n")
+    doc, files = json.loads(head), json.loads(tail)
+    assert doc["states"] and files
+    bad = [5, [1, 2], {"a": 1}, "x"]
+    doc["states"] = {k: bad[i % 4] for i, k in enumerate(doc["states"])}
+    files = {k: bad[i % 4] for i, k in enumerate(files)}
+    (imported / mf.CACHE_NAME).write_bytes(json.dumps(doc).encode() + b"\n"
+                                           + json.dumps(files).encode() + b"\n")
     r = cli.invoke(app, ["status", str(imported)])
-    assert r.exit_code == 0 and "done 3" in r.stdout
+    assert r.exit_code == 0 and "done 3" in r.stdout, r.output
 
 
 # ------------------------------------------------------------------------ item 8: split names

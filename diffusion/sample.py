@@ -112,7 +112,9 @@ class LoadedRun:
         if not path.is_file():
             raise FileNotFoundError(f"{path} is missing: train first")
         ck = load_checkpoint(path)
-        check_run_checkpoint(ck, path)     # values checked before anything is built
+        # values checked before anything is built (a custom factory's config is its own)
+        check_run_checkpoint(ck, path, default_model=model_factory is None or
+                             ck.get("pruning") is not None)
         self.checkpoint = ck
         self.data = ck["data"]
         self.step = int(ck["step"])

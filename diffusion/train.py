@@ -280,7 +280,7 @@ def load_checkpoint(path: str | Path) -> dict:
                          f"({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
-def check_run_checkpoint(ck, path: str | Path, device: str = "cpu") -> dict:
+def check_run_checkpoint(ck, path: str | Path, default_model: bool = True):
     """Check the values inside a run checkpoint before anything is built from them (they
     come from a file: weights-only loading keeps code out, not a resolution of 384 or a
     17 GB layer). ValueError naming the file: the structure (data, model_config, step,
@@ -288,7 +288,8 @@ def check_run_checkpoint(ck, path: str | Path, device: str = "cpu") -> dict:
     `grid.MAX_RESOLUTION`), its vertex count (that of the generated grid of that R, or at
     most the grid file cap), the model config (ModelConfig's own checks, level 0 = the data's
     R, at most MAX_MODEL_PARAMS parameters by `estimate_parameters`) and a finite, positive
-    deform_bound. Returns the ModelConfig."""
+    deform_bound. `default_model=False` (a run of a custom `model_factory`, whose config is
+    its own): the model config is not read. Returns the ModelConfig (or None)."""
     from tetrapipe.pipeline.grid import MAX_GRID_VERTICES, check_doc_resolution
 
     def bad(why: str) -> ValueError:
@@ -321,6 +322,8 @@ def check_run_checkpoint(ck, path: str | Path, device: str = "cpu") -> dict:
     if not isinstance(bound, (int, float)) or isinstance(bound, bool) \
             or not math.isfinite(bound) or not 0 < bound <= 1e3:
         raise bad(f"data.deform_bound {bound!r} (a finite number in (0, 1000])")
+    if not default_model:
+        return None
     try:
         mcfg = model_config_from_dict(ck["model_config"])
     except (TypeError, ValueError, KeyError) as exc:
@@ -629,7 +632,7 @@ class Trainer:
         if not path.is_file():
             return None
         ckpt = load_checkpoint(path)
-        check_run_checkpoint(ckpt, path)
+        check_run_checkpoint(ckpt, path, default_model=self.model_factory is None)
         if not _same_model(ckpt["model_config"], config_to_dict(self.model_config)):
             raise ValueError(f"{path}: trained with another model config; use a new run folder")
         if ckpt["data"]["grid_hash"] != self.data_facts["grid_hash"]:

@@ -136,7 +136,7 @@ def child(a) -> None:
                  tcolor=fitter.targets.views.color.numpy() if fitter.targets is not None else np.zeros(0))
     if a.ref:
         # the baseline run's meshes, scored by this code: same mesh in, same metrics out?
-        z = np.load(a.ref)
+        z = np.load(a.ref, allow_pickle=False)
         ref = json.loads(Path(a.ref).with_suffix(".json").read_text())
         fit_m = fitter.evaluate(z["v"], z["f"].astype(np.int64), torch.from_numpy(z["c"]),
                                 torch.from_numpy(z["v"]))

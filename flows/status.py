@@ -68,6 +68,13 @@ def _imported_status(out: Path, info: dict) -> dict:
     grid = grid_from_doc(info["grid"], out)
     grid_hash, nv = grid.hash, grid.num_vertices
     gate = mf.QualityGate.from_dict(info.get("quality"))
+    # against this code's import version, not build.json's: records of an older import
+    # (import-td-v1 converted TD's colour) show as stale until imported again (deferred:
+    # pipeline.td loads torch, which a status of a build does not need)
+    from tetrapipe.pipeline import td
+
+    config_hash = td.IMPORT_CONFIG_HASH if str(info.get("config_hash", "")).startswith(
+        td.IMPORT_CONFIG_PREFIX) else info["config_hash"]
     entries = mf.Manifest(out).read()
     states = []
     for synset, model_id in mf.scan_output(out):
@@ -75,11 +82,11 @@ def _imported_status(out: Path, info: dict) -> dict:
         meta, failure = mf._meta(folder), mf.read_failure(folder)
         src = (meta or {}).get("source") or (failure or {}).get("source")
         split = (entries.get(mf.shape_key(synset, model_id)) or {}).get("split")
-        states.append(mf.classify(out, synset, model_id, src, config_hash=info["config_hash"],
+        states.append(mf.classify(out, synset, model_id, src, config_hash=config_hash,
                                   grid_hash=grid_hash, num_vertices=nv,
                                   gate=gate, split=split))
     doc = mf.summarize(states)
-    doc.update(out=str(out), source=info["source"], config_hash=info["config_hash"],
+    doc.update(out=str(out), source=info["source"], config_hash=config_hash,
                grid_hash=grid_hash)
     return doc
 

@@ -16,8 +16,16 @@ preprocessing/):
   outside, as here: TD's fit sets vertices outside the GT's hull to +1); so a TD
   displacement is ``2 deform / R`` in its [0, 1] frame and TD deform = our deform / 2 (ours
   is in units of h = 2/R in [-1, 1]^3);
-- colours are linear RGB (its fit converts textures sRGB -> linear and its mesh export
-  converts back); ours are sRGB.
+- colours are the texture's own numbers: sRGB-encoded values in [0, 1], as ours. TD's code
+  names its space "linear" (nvdiffrec's ``srgb_to_rgb`` on the material's kd, ``rgb_to_srgb``
+  on the exported mesh's vertex colours), but in TD's preprocessing/render/util.py both
+  functions ``return f`` on their first line (the conversions below them are dead code), so
+  TD fits, stores (preprocessing/train.py: ``torch.save([sdf, deform, color])``), averages
+  (lib/Tetradata.py ``get_mesh``: the midpoint of each crossing edge of sign(sdf), colour the
+  mean of its two grid colours) and writes (lib/ops/Utils.py: ``clamp(color, 0, 1) * 255`` as
+  uint8 vertex colours) those numbers unconverted. An export therefore writes our sRGB
+  colours as they are, and TD's extracted colour at a surface vertex is the mean of its two
+  grid colours, which is what our marching gives at sdf = +-1 (``mesh.ply``).
 
 Our ``make_grid(R, boundary="quartet")`` has exactly the vertex set of TD's files (another
 order); ``--grid FILE`` fits on the file itself, in its order.
@@ -60,8 +68,11 @@ SPLIT_COLUMNS = ("id", "synsetId", "subSynsetId", "modelId", "split")
 SPLITS = ("train", "val", "test")
 #: The synset folder of records whose source tree had none (TD's glob needs one level).
 NO_SYNSET = "00000000"
-#: Config hash of imported records (no fit config made them).
-IMPORT_CONFIG_HASH = "import-td-v1"
+#: Config hash of imported records (no fit config made them). v2: TD's colour taken as it is
+#: (sRGB numbers); v1 records converted it linear -> sRGB (too bright) and are stale now.
+IMPORT_CONFIG_HASH = "import-td-v2"
+#: What every import's config hash starts with (older versions included).
+IMPORT_CONFIG_PREFIX = "import-td-v"
 
 
 class TDError(ValueError):
@@ -70,7 +81,8 @@ class TDError(ValueError):
 
 # --------------------------------------------------------------------------- conversions
 def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    """(..., 3) sRGB in [0, 1] -> linear RGB, float32 (IEC 61966-2-1, as TD's util)."""
+    """(..., 3) sRGB in [0, 1] -> linear RGB, float32 (IEC 61966-2-1; TD's util has it as
+    ``_srgb_to_rgb`` but never calls it: an export does not convert)."""
     c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
@@ -85,18 +97,20 @@ def linear_to_srgb(c: np.ndarray) -> np.ndarray:
 
 def to_td(sdf: np.ndarray, deform: np.ndarray, color: np.ndarray,
           color_linear: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Our record arrays -> TD's: sdf as is, deform / 2, colour sRGB -> linear (or the
-    record's exact linear colour when it was imported from TD). All float32."""
-    lin = srgb_to_linear(color) if color_linear is None else np.asarray(color_linear, np.float32)
+    """Our record arrays -> TD's: sdf as is, deform / 2, colour as is (TD's colour is the same
+    sRGB numbers: see the module's docstring). All float32. `color_linear`: the exact TD
+    colour that records imported before import-td-v2 kept beside their (converted) colour;
+    exported in its place, so those records still export TD's own values."""
+    col = color if color_linear is None else color_linear
     return (np.asarray(sdf, np.float32), (np.asarray(deform, np.float32) * 0.5).astype(np.float32),
-            lin)
+            np.array(col, np.float32))
 
 
 def from_td(sdf: np.ndarray, deform: np.ndarray, color: np.ndarray
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """TD arrays -> ours: sdf as is, deform * 2 (exact), colour linear -> sRGB."""
+    """TD arrays -> ours: sdf as is, deform * 2 (exact), colour as is (bit for bit)."""
     return (np.asarray(sdf, np.float32), (np.asarray(deform, np.float32) * 2.0).astype(np.float32),
-            linear_to_srgb(color))
+            np.array(color, np.float32))
 
 
 # --------------------------------------------------------------------------- files
@@ -583,7 +597,8 @@ def _check_import_out(out: Path, ghash: str, force: bool) -> None:
     info = mf.read_build_info(out)
     if force or info is None:
         return
-    if info.get("preset") != "import-td" or info.get("config_hash") != IMPORT_CONFIG_HASH:
+    if info.get("preset") != "import-td" or not str(info.get("config_hash")).startswith(
+            IMPORT_CONFIG_PREFIX):          # an older import's version is an import too
         raise TDError(f"{out} holds a build of preset {mf.printable(info.get('preset'))}, not an "
                       f"import: importing would replace its build.json, grid.npz and manifest "
                       f"(use another OUT, or --force)")
@@ -598,8 +613,8 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     """Read a TD-fitted dataset (``SRC/<synset>/<model_id>/*/sample.pth``, optional
     ``SRC/all.csv``) into tetrapipe records in OUT, on the grid file TD fitted on.
 
-    Each record: sample.npz (deform * 2, colour -> sRGB, plus the exact linear colour as
-    ``color_linear`` so a re-export is bit-identical), mesh.ply (TD's extraction), meta.json
+    Each record: sample.npz (deform * 2, TD's colour as it is, so a re-export is
+    bit-identical), mesh.ply (TD's extraction), meta.json
     with ``imported`` (format, source file and sha256, and the TD names when they had to
     change). With `meshes` (a source tree, e.g.
     ShapeNet) each record is scored against its source mesh normalised as tetrapipe's
@@ -706,7 +721,7 @@ def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, m
                     "warnings": [], "timings": {},
                     "mesh": {"vertices": int(len(mv)), "faces": int(len(mfaces))}}
             store.write_record(folder, sdf=sdf, deform=deform, color=color, meta=meta,
-                               mesh=(mv, mfaces, mc), extra={"color_linear": color_td})
+                               mesh=(mv, mfaces, mc))
             mf.clear_failure(folder)
             summary.imported += 1
         except Exception as exc:  # noqa: BLE001 - one bad file never stops the import
@@ -749,7 +764,7 @@ def _gate(scored: bool) -> mf.QualityGate:
 
 __all__ = ["PANDAS_NA", "PATH_YAML", "CsvMerge", "check_all_csv_ids", "check_cube_range",
            "non_shapenet_synsets", "pandas_unreadable_ids", "path_yaml", "plan_all_csv_merge",
-           "td_cube_range", "IMPORT_CONFIG_HASH", "import_name", "sample_budget", "ImportSummary", "TDError", "check_name", "find_samples",
+           "td_cube_range", "IMPORT_CONFIG_HASH", "IMPORT_CONFIG_PREFIX", "import_name", "sample_budget", "ImportSummary", "TDError", "check_name", "find_samples",
            "from_td", "grid_arrays", "grid_path", "import_td", "lattice_permutation",
            "linear_to_srgb", "read_sample", "read_splits_csv", "sample_path", "srgb_to_linear",
            "to_td", "write_sample", "write_splits_csv"]

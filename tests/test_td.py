@@ -204,11 +204,11 @@ def test_tds_loader_reads_the_export(td_build, tmp_path):
         assert len(halves) == 2 and set(halves[0]) | set(halves[1]) == qs
         covered.update(dict.fromkeys(halves))
     assert set(covered) == rest
-    # colours: TD's linear values are the record's after linear -> sRGB
+    # colours: TD's are the record's sRGB numbers, unconverted (TD's srgb_to_rgb and
+    # rgb_to_srgb return their input: tests/test_linear_colour.py)
     rec = store.read_record(folder)
-    np.testing.assert_allclose(srgb(color.numpy()), rec.color, atol=2e-6)
+    np.testing.assert_array_equal(color.numpy(), rec.color)
     np.testing.assert_array_equal(deform.numpy() * 2, rec.deform)
-    assert float(np.abs(rec.color - color.numpy()).max()) > 0.01   # really another space
 
 
 def sm_read(path: Path):
@@ -237,7 +237,7 @@ def test_export_import_export_is_identical(td_build, procedural_tree, tmp_path):
     r0, r1 = store.read_record(orig), store.read_record(imp / rel)
     np.testing.assert_array_equal(r0.sdf, r1.sdf)
     np.testing.assert_array_equal(r0.deform, r1.deform)
-    np.testing.assert_allclose(r0.color, r1.color, atol=2e-6)
+    np.testing.assert_array_equal(r0.color, r1.color)
     assert r1.meta["imported"]["format"] == "td"
     assert r1.meta["metrics"]["chamfer_l1"] == pytest.approx(r0.meta["metrics"]["chamfer_l1"], rel=0.05)
     # OUT is a dataset: status via the manifest, consolidate on the file's grid
@@ -315,7 +315,7 @@ def test_td_grid_maps_a_quartet_dataset_by_coordinates(tmp_path):
     assert k[0].max() < 1e-7
     np.testing.assert_array_equal(s_td.numpy(), sdf[k[1]])
     np.testing.assert_array_equal(d_td.numpy(), deform[k[1]] / 2)
-    np.testing.assert_allclose(srgb(c_td.numpy()), color[k[1]], atol=2e-6)
+    np.testing.assert_array_equal(c_td.numpy(), color[k[1]])
     assert list(csv.DictReader(open(dest / "all.csv")))[0]["split"] == "val"
 
 

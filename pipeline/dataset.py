@@ -763,7 +763,7 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
 
     DEST/<synset>/<model_id>/mesh_data/sample.pth per done record: ``[sdf, deform, color]``
     float32 tensors in the grid file's vertex order, deform in TD's units (ours / 2), colour
-    linear RGB; DEST/all.csv (split from the build's split CSV; a record without one, split
+    the record's sRGB numbers unconverted (TD's space: `tetrapipe.pipeline.td`); DEST/all.csv (split from the build's split CSV; a record without one, split
     'all', is written as 'train', TD's word for data it trains on);
     DEST/tetrahedra/<R>/<R>_tets.npz, the grid in TD's convention (see `tetrapipe.pipeline.td`);
     DEST/README.md, the dataset card (`tetrapipe.pipeline.card`).

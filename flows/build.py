@@ -176,6 +176,9 @@ class _SummaryFlow(Flow):
 #: on every build-dataset run (with the preset and the dataset's label): the lost-run
 #: automation selects runs by it, CLI runs included (tetrapipe.flows.deploy.DEFAULT_TAG)
 RUN_TAG = "tetrapipe"
+#: set on the log records of a shape's fit log (_show_log): `tetrapipe build` keeps them off
+#: its console (the run's API log and UI have them; a terminal gets one line per shape)
+FIT_LOG_RECORD = "tetrapipe_fit_log"
 
 
 def run_tags(preset: str, out) -> list[str]:
@@ -328,7 +331,8 @@ def _show_log(outcome: dict) -> dict:
     lines = outcome.pop(LOG_KEY, None) or []
     log = get_run_logger()
     for level, text in lines:
-        log.log(int(level), f"{outcome.get('synset')}/{outcome.get('model_id')}: {text}")
+        log.log(int(level), f"{outcome.get('synset')}/{outcome.get('model_id')}: {text}",
+                extra={FIT_LOG_RECORD: True})
     return outcome
 
 

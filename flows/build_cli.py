@@ -59,6 +59,25 @@ def _prefect_console_handlers() -> list:
     return found
 
 
+def _no_fit_log(record: logging.LogRecord) -> bool:
+    return not getattr(record, build_flow.FIT_LOG_RECORD, False)
+
+
+@contextmanager
+def fit_logs_off_console() -> Iterator[None]:
+    """While a CLI build runs, the shapes' fit logs (up to 200 lines a shape, tagged by
+    tetrapipe.flows.build._show_log) stay off Prefect's console handlers: they reach the
+    run's API log, which the UI shows per task run, and the terminal keeps one line a shape."""
+    handlers = _prefect_console_handlers()
+    for h in handlers:
+        h.addFilter(_no_fit_log)
+    try:
+        yield
+    finally:
+        for h in handlers:
+            h.removeFilter(_no_fit_log)
+
+
 class ProgressBar:
     """rich progress bar with ETA on stderr, fed by progress_listener events.
 
@@ -194,7 +213,8 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
         err(TEMPORARY_SERVER_NOTE)
     bar = ProgressBar(progress)
     try:
-        with stop_on_sigterm(), progress_listener(bar), tags(*run_tags(cfg.preset, out)):
+        with stop_on_sigterm(), progress_listener(bar), tags(*run_tags(cfg.preset, out)), \
+                fit_logs_off_console():
             # by module attribute: a test replaces the flow to see that it never starts
             summary = build_flow.build_dataset(**cfg.to_params())
     except (BuildArgumentError, BuildLocked) as exc:

@@ -73,7 +73,10 @@ def run_demo(out: Path, preset: str = "toy", workers: int = 2, train: bool = Tru
     src, dataset = out / "source", out / "dataset"
     make_toy_tree(src, samples=True, bad=True)
     t0 = time.perf_counter()
-    code = run_build_cli(source=src, out=dataset, preset=preset, workers=workers, echo=echo, err=err)
+    # the toy tree's malformed entries fail on purpose (4 of 11): their share must not make the
+    # build Failed under the default --max-failed 0.05; a build with no shape done still is
+    code = run_build_cli(source=src, out=dataset, preset=preset, workers=workers, echo=echo,
+                         err=err, max_failed=1.0)
     if code in (2, EXIT_FAILED):       # bad arguments, or no shape done: nothing to train on
         return code
     echo(format_status(build_status(dataset, src)))

@@ -145,3 +145,18 @@ def test_cli_import_leaves_out_prefect_and_torch():
     assert r.returncode == 0, r.stderr
     # and the telemetry switches are set before Prefect is ever imported
     assert r.stdout.split() == ["[]", "1", "false"]
+
+
+def test_cli_builds_keep_fit_logs_off_the_console(prefect_harness):
+    """A CLI build's terminal gets one line a shape: the fit logs (tagged by _show_log) are
+    filtered from Prefect's console handlers while it runs, and only then."""
+    from tetrapipe.flows.build import FIT_LOG_RECORD
+    from tetrapipe.flows.build_cli import _prefect_console_handlers, fit_logs_off_console
+
+    handlers = _prefect_console_handlers()
+    assert handlers
+    fit = logging.makeLogRecord({"msg": "it 20/50", FIT_LOG_RECORD: True})
+    other = logging.makeLogRecord({"msg": "a/b fitted in 3 s"})
+    with fit_logs_off_console():
+        assert all(not h.filter(fit) and h.filter(other) for h in handlers)
+    assert all(h.filter(fit) for h in handlers)

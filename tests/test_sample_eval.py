@@ -21,6 +21,7 @@ from tetrapipe.diffusion import train as tr
 from tetrapipe.diffusion.extract import extract_mesh
 from tetrapipe.fitting.preview import preview_grid
 from tetrapipe.flows import demo
+from tetrapipe.flows.build_config import DEFAULT_MAX_FAILED
 from tetrapipe.flows.cli import app
 from tetrapipe.flows.evaluate import evaluate_folders, mesh_files, point_clouds
 from tetrapipe.pipeline import manifest as mf
@@ -353,8 +354,11 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     here it is replaced by one that writes a small dataset and reports a failed entry."""
     calls = []
 
+    max_failed = {}
+
     def fake_build(*, source, out, **kw):
         calls.append((kw["preset"], Path(out).name, kw.get("split_csv")))
+        max_failed[Path(out).name] = kw.get("max_failed", DEFAULT_MAX_FAILED)
         write_dataset(out, shapes=2, resolution=16)
         return 3
 
@@ -368,6 +372,9 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     # the toy tree with the given preset, then the category (oracle, with its split CSV)
     cat_src = tmp_path / "d" / "category-source"
     assert code == 3 and calls == [("smoke", "dataset", None), ("oracle", "category", cat_src / "split.csv")]
+    # the toy tree's malformed entries (4 of 11 model folders, one without a mesh) fail on
+    # purpose: the default --max-failed 0.05 would make that build Failed (exit 4)
+    assert max_failed["dataset"] >= 3 / 10 and max_failed["category"] == DEFAULT_MAX_FAILED
     assert len(list((cat_src / "02958343").iterdir())) == 6 and (cat_src / "split.csv").is_file()
     # the demo's category is drawn in solid colours (no texture patterns)
     mtl = next((cat_src / "02958343").glob("*/models/model_normalized.mtl")).read_text()

@@ -576,7 +576,8 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
             progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr (only on a terminal)")):
     """Read a TD-fitted dataset into tetrapipe records (status / consolidate / train / sample / export work on OUT). Exit 0 all imported, 3 some failed, 2 bad arguments."""
     from tetrapipe.flows.progress import progress_bar
-    from tetrapipe.pipeline.td import TDError, import_td
+    from tetrapipe.pipeline.grid import load_grid
+    from tetrapipe.pipeline.manifest import printable
 
     if not grid_file.is_file():
         _err(f"error: --grid {grid_file}: no such file")
@@ -584,12 +585,17 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
     if meshes is not None and not meshes.is_dir():
         _err(f"error: --meshes {meshes}: not a folder")
         raise typer.Exit(2)
-    from tetrapipe.pipeline.manifest import printable
+    try:        # a bad grid file is refused before torch and the import code load (numpy only)
+        grid = load_grid(grid_file)
+    except (ValueError, OSError) as exc:
+        _err(f"error: --grid: {printable(str(exc))}")
+        raise typer.Exit(2)
+    from tetrapipe.pipeline.td import TDError, import_td
 
     try:
         with progress_bar("import", progress) as bar:
             summary = import_td(src, out, grid_file, meshes=meshes, force=force,
-                                progress=bar.update)
+                                progress=bar.update, grid=grid)
     except TDError as exc:
         _err(f"error: {printable(str(exc))}")
         raise typer.Exit(2)

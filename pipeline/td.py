@@ -609,7 +609,7 @@ def _check_import_out(out: Path, ghash: str, force: bool) -> None:
 
 def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
               meshes: str | Path | None = None, n_samples: int = 100_000, *,
-              force: bool = False, progress=None) -> ImportSummary:
+              force: bool = False, progress=None, grid: TetGrid | None = None) -> ImportSummary:
     """Read a TD-fitted dataset (``SRC/<synset>/<model_id>/*/sample.pth``, optional
     ``SRC/all.csv``) into tetrapipe records in OUT, on the grid file TD fitted on.
 
@@ -625,14 +625,16 @@ def import_td(src: str | Path, out: str | Path, grid_file: str | Path,
     build lock (BuildLocked, a TDError here, while a build or another writer runs). progress:
     a callable ``(done, total)`` per sample file. OUT must
     be new, empty, or an earlier import on the same grid (`force`: any). Names are made ids
-    as the build makes them (`import_name`). Returns an ImportSummary.
+    as the build makes them (`import_name`). grid: `grid_file` already loaded and checked
+    (load_grid), e.g. by a caller that refuses a bad grid before importing torch. Returns an
+    ImportSummary.
     """
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise TDError(f"{src}: not a folder")
     grid_file = Path(grid_file)
     try:
-        grid = load_grid(grid_file)
+        grid = grid if grid is not None else load_grid(grid_file)
     except ValueError as exc:
         raise TDError(str(exc)) from None
     samples = find_samples(src)

@@ -69,6 +69,23 @@ def test_item1_tiny_grid_is_refused_fast(tmp_path):
     _refused_fast(lambda: G.load_grid(H.tiny_grid(tmp_path / "t5.npz", 1e-5)), "not a tet grid")
 
 
+def test_item1_import_refuses_a_bad_grid_before_loading_torch(tmp_path):
+    """`tetrapipe import --grid BAD` exits 2 from the grid check alone: torch, trimesh and the
+    import code are never loaded (the whole command stays far below the review's bounds)."""
+    import subprocess
+    import sys
+
+    (tmp_path / "td").mkdir()
+    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
+            f"sys.argv = ['tetrapipe', 'import', {str(tmp_path / 'td')!r}, {str(tmp_path / 'o')!r},"
+            f" '--grid', {str(H.tiny_grid(tmp_path / 't9.npz'))!r}]\n"
+            "try:\n    main()\nexcept SystemExit as e:\n"
+            "    print(e.code, sorted(m for m in ('torch', 'trimesh') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[-2] == "2 []", r.stdout + r.stderr
+    assert "use 4 of its 12" in r.stderr and not (tmp_path / "o").exists()
+
+
 def test_item1_infer_resolution_is_capped_and_bounded():
     v = np.array([[-1, -1, -1], [1, 1, 1], [-1, -1 + 1e-9, -1]], np.float64)
     _refused_fast(lambda: G._infer_resolution(v, np.array([[0, 2]])), "implausible resolution")

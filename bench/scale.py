@@ -162,6 +162,13 @@ def synthesise(src: Path, out: Path, resolution: int) -> int:
     with ProcessPoolExecutor(2, initializer=_synth_init,
                              initargs=(resolution,)) as ex:
         done = sum(1 for _ in ex.map(_synth_one, jobs, chunksize=64))
+    # the folder is a build output (as an earlier build would have left it): the build
+    # refuses a non-empty OUT without build.json, and rewrites this one when it runs
+    from tetrapipe.pipeline import manifest as mf
+
+    mf.write_build_info(out, {"source": str(Path(src).resolve()), "out": str(out),
+                              "resolution": resolution, "state": "finished",
+                              "synthesised": True, "finished_at": mf.now_iso()})
     # the synthesised key must be the one the build computes: check a few against ingest
     from tetrapipe.pipeline.ingest import load_shape
 

@@ -115,12 +115,15 @@ _FRESH_OK = frozenset({".lock", CACHE_NAME, "grid.npz", WORK_DIR})
 
 
 def check_out_folder(out: str | Path, force: bool = False) -> None:
-    """Refuse (ValueError) an existing, non-empty OUT that holds no build.json and not only
-    tetrapipe's own files (.lock, .statcache.json, grid.npz, .work, temp files): a folder of
-    other files is no build output, and a build there would sweep temp-named files in it and
-    mix its records with them (issue 27, item 5). `force` accepts it."""
+    """Refuse (ValueError) an existing, non-empty OUT that holds no build.json nor manifest
+    and not only tetrapipe's own files (.lock, .statcache.json, grid.npz, .work, temp files):
+    a folder of other files is no build output, and a build there would sweep temp-named
+    files in it and mix its records with them (issue 27, item 5). Records written with their
+    manifest by the library (pipeline.store, e.g. bench/scale.py) are an output. `force`
+    accepts it."""
     out = Path(out)
-    if force or not out.is_dir() or (out / BUILD_INFO_NAME).is_file():
+    if force or not out.is_dir() or (out / BUILD_INFO_NAME).is_file() \
+            or (out / MANIFEST_NAME).is_file():
         return
     other = sorted(e.name for e in os.scandir(out)
                    if e.name not in _FRESH_OK and not atomic.is_temp_name(e.name))

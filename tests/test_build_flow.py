@@ -405,15 +405,20 @@ def test_config_change_recomputes_only_stale_shapes(full_build, procedural_tree,
 
 
 def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
-    """Each bad mesh fails with its reason, the good one is done, exit status 3."""
+    """Each bad mesh fails with its reason, the good one is done: exit status 3 with
+    --max-failed 1.0, 4 (Failed) under the default 0.05 (3 of 4 shapes with a mesh failed)."""
     from tetrapipe.flows.build_cli import run_build_cli
     from tetrapipe.pipeline.toy import BAD_CASES, BAD_SYNSET
 
     out = tmp_path / "out"
     lines = []
     code = run_build_cli(source=toy_tree_bad, out=out, synsets=[BAD_SYNSET], workers=2,
-                         runner="thread", progress=False, err=lines.append, **SMOKE)
+                         runner="thread", progress=False, err=lines.append, max_failed=1.0,
+                         **SMOKE)
     assert code == 3
+    # the same dataset again (nothing refitted) under the default threshold: Failed
+    assert run_build_cli(source=toy_tree_bad, out=out, synsets=[BAD_SYNSET], workers=2,
+                         runner="thread", progress=False, err=lines.append, **SMOKE) == 4
     from tetrapipe.flows.status import build_status
 
     doc = build_status(out)
@@ -434,13 +439,14 @@ def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
     failed_at = {m: mf.read_failure(out / BAD_SYNSET / m)["failed_at"] for m in BAD_CASES}
     time.sleep(1.1)                      # failed_at has one-second resolution
     again = run_build_cli(source=toy_tree_bad, out=out, synsets=[BAD_SYNSET], workers=1,
-                          runner="thread", progress=False, err=lines.append, **SMOKE)
+                          runner="thread", progress=False, err=lines.append, max_failed=1.0,
+                          **SMOKE)
     assert again == 3
     assert {m: mf.read_failure(out / BAD_SYNSET / m)["failed_at"] for m in BAD_CASES} == failed_at
     # --retry-failed attempts them again (and they fail again, with the same reasons)
     assert run_build_cli(source=toy_tree_bad, out=out, synsets=[BAD_SYNSET], workers=1,
                          runner="thread", retry_failed=True, progress=False, err=lines.append,
-                         **SMOKE) == 3
+                         max_failed=1.0, **SMOKE) == 3
     for m, reason in BAD_CASES.items():
         failure = mf.read_failure(out / BAD_SYNSET / m)
         assert failure["failed_at"] != failed_at[m] and failure["reason"] == reason

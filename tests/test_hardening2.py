@@ -208,6 +208,11 @@ def test_item5_foreign_out_is_refused(tmp_path):
         mf.check_out_folder(tmp_path)
     mf.check_out_folder(tmp_path, force=True)
     mf.check_out_folder(tmp_path / "new")
+    # records written with their manifest by the library (no build.json yet) are an output
+    lib = tmp_path / "lib"
+    (lib / "02691156" / "a").mkdir(parents=True)
+    (lib / mf.MANIFEST_NAME).write_text("")
+    mf.check_out_folder(lib)
     src = _td_tree(tmp_path / "td")
     r = cli.invoke(app, ["import", str(src), str(tmp_path), "--grid", str(TD16)])
     assert r.exit_code == 2 and "not a tetrapipe output" in r.stderr

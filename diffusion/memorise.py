@@ -7,7 +7,6 @@ and names each one's nearest shape. Used by bench/memorise.py and tests/test_mem
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -35,7 +34,7 @@ def training_shapes(dataset_root: str | Path, split: str | None = None, gt: bool
     for key in ds.keys:
         synset, model_id = key.split("/", 1)
         rec = mf.record_folder(folder.parent, synset, model_id)
-        meta = json.loads((rec / store.META_NAME).read_text())
+        meta = store.read_meta(rec)
         g = None
         if gt:
             shape = load_shape(meta["source"])

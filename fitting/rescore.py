@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -47,14 +46,10 @@ def needs_rescore(meta: dict) -> bool:
 
 
 def read_meta(folder: str | Path) -> dict:
-    path = Path(folder) / store.META_NAME
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise RescoreError(f"{folder}: unreadable {store.META_NAME}: {exc}") from None
-    if not isinstance(meta, dict):
-        raise RescoreError(f"{folder}: {store.META_NAME} is not a JSON object")
-    return meta
+        return store.read_meta(folder)
+    except store.MetaError as exc:
+        raise RescoreError(str(exc)) from None
 
 
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -24,7 +24,6 @@ trimesh; measured). Worker processes preload them (tetrapipe.flows.build.WORKER_
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -36,6 +35,7 @@ from pathlib import Path
 
 from tetrapipe.flows.build_config import grid_for, make_config
 from tetrapipe.pipeline import manifest as mf
+from tetrapipe.pipeline import store
 from tetrapipe.pipeline.errors import ShapeError
 from tetrapipe.pipeline.shapenet import ShapeRecord
 from tetrapipe.pipeline.workers import worker_info
@@ -193,10 +193,9 @@ def _needs_rescore(meta: dict) -> bool:
 
 def _read_meta(folder: Path) -> dict | None:
     try:
-        meta = json.loads((folder / "meta.json").read_text())
-    except (OSError, ValueError):
+        return store.read_meta(folder)
+    except store.MetaError:
         return None
-    return meta if isinstance(meta, dict) else None
 
 
 def _rescore(job: ShapeJob, folder: Path, key: str, meta: dict) -> dict:

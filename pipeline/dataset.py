@@ -130,7 +130,7 @@ def select_records(out: str | Path, include_low_quality: bool = False,
             continue
         if store.validate_record(folder, key=e.get("record_key"), cache=mf.active_stat_cache()):
             continue     # changed since the manifest was written: not a done record any more
-        metrics = json.loads((folder / store.META_NAME).read_text()).get("metrics", {})
+        metrics = store.read_meta(folder).get("metrics", {})
         is_low = bool(gate.issues(metrics))
         if is_low and not include_low_quality:
             low.append(key)
@@ -263,7 +263,7 @@ def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: 
     if not chosen:
         raise ValueError(f"{out}: no done records to consolidate"
                          + (f" ({len(low)} low quality left out)" if low else ""))
-    metas = {s.key: json.loads((s.folder / store.META_NAME).read_text()) for s in chosen}
+    metas = {s.key: store.read_meta(s.folder) for s in chosen}
     grids = {(m["num_vertices"], (m.get("grid") or {}).get("hash")) for m in metas.values()}
     if len(grids) != 1:
         raise ValueError(f"{out}: records on different grids {sorted(map(str, grids))}; rebuild")
@@ -810,7 +810,7 @@ def export_td(out: str | Path, dest: str | Path, include_low_quality: bool = Fal
         if s.synset:
             td.check_name(s.synset, "synset")
         td.check_name(s.model_id, "model id")
-    metas = {s.key: json.loads((s.folder / store.META_NAME).read_text()) for s in chosen}
+    metas = {s.key: store.read_meta(s.folder) for s in chosen}
     grids = {}
     for s in chosen:
         g = metas[s.key].get("grid") or {}

@@ -263,8 +263,8 @@ def current_key(folder: str | Path, source: str | Path | None, config_hash: str,
     meta: the record's meta.json when the caller has read it already."""
     if meta is None:
         try:
-            meta = json.loads((Path(folder) / store.META_NAME).read_text())
-        except (OSError, ValueError):
+            meta = store.read_meta(folder)
+        except store.MetaError:
             return None
     hashes = current_source_hashes(meta, source)
     return None if hashes is None else store.record_key(hashes, config_hash, grid_hash)
@@ -430,8 +430,8 @@ _STATE_DEFAULTS = {f: v for f, v in ShapeState("", "", "").to_dict().items() if 
 
 def _meta(folder: Path) -> dict | None:
     try:
-        return json.loads((folder / store.META_NAME).read_text())
-    except (OSError, ValueError):
+        return store.read_meta(folder)
+    except store.MetaError:
         return None
 
 

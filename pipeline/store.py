@@ -196,6 +196,35 @@ def read_extra(folder: str | Path, name: str) -> np.ndarray | None:
         return z[name] if name in z.files else None
 
 
+#: The largest meta.json read (a record's is a few KB; timings, warnings and metrics stay small).
+META_MAX_BYTES = 8 << 20
+
+
+class MetaError(ValueError):
+    """A record's meta.json that cannot be read, is too large, or is not a JSON object."""
+
+
+def read_meta(folder: str | Path) -> dict:
+    """The record's meta.json -> dict: the one reader of the file (size checked before
+    reading, a JSON object required). Raises MetaError naming the file and the reason
+    (missing included)."""
+    path = Path(folder) / META_NAME
+    try:
+        fd = open_regular(path)
+        with os.fdopen(fd, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > META_MAX_BYTES:
+                raise MetaError(f"{path}: {size} bytes, more than {META_MAX_BYTES} for a meta.json")
+            meta = json.loads(f.read(META_MAX_BYTES + 1))
+    except MetaError:
+        raise
+    except (OSError, ValueError) as exc:
+        raise MetaError(f"{path}: unreadable: {exc}") from None
+    if not isinstance(meta, dict):
+        raise MetaError(f"{path}: not a JSON object")
+    return meta
+
+
 #: Bytes per vertex a record's sample.npz may declare uncompressed (sdf, deform, color,
 #: color_linear in float64 at worst), and its fixed slack.
 _SAMPLE_BYTES_PER_VERTEX, _SAMPLE_SLACK = 10 * 8, 1 << 20
@@ -203,8 +232,8 @@ _SAMPLE_BYTES_PER_VERTEX, _SAMPLE_SLACK = 10 * 8, 1 << 20
 
 def read_record(folder: str | Path) -> Record:
     folder = Path(folder)
-    meta = json.loads((folder / META_NAME).read_text())
-    n = meta.get("num_vertices") if isinstance(meta, dict) else None
+    meta = read_meta(folder)
+    n = meta.get("num_vertices")
     n = n if isinstance(n, int) and not isinstance(n, bool) and 0 < n <= 1 << 24 else 1 << 24
     # sizes from the zip directory and .npy headers before anything is decompressed
     atomic.check_npz(folder / SAMPLE_NAME, _SAMPLE_BYTES_PER_VERTEX * n + _SAMPLE_SLACK,
@@ -228,8 +257,8 @@ def validate_record(folder: str | Path, key: str | None = None,
     if cache is not None:
         if meta is None:
             try:
-                meta = json.loads((folder / META_NAME).read_text())
-            except (OSError, ValueError) as exc:
+                meta = read_meta(folder)
+            except MetaError as exc:
                 return [f"unreadable record: {exc}"]
         if cache.verified(folder / SAMPLE_NAME, meta.get("sample_sha256")):
             problems = []

@@ -133,3 +133,25 @@ def test_record_checksum_is_the_sample_file_sha256(tmp_path):
     meta = store.write_record(tmp_path / "r", sdf=sdf, deform=deform, color=color, meta={})
     data = (tmp_path / "r" / store.SAMPLE_NAME).read_bytes()
     assert meta["sample_sha256"] == hashlib.sha256(data).hexdigest()
+
+
+def test_read_meta_is_the_one_checked_reader(tmp_path):
+    """read_meta: a JSON object or MetaError naming the file; an oversized file is refused
+    from its size, before it is read."""
+    from tetrapipe.pipeline import store
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    with pytest.raises(store.MetaError, match="meta.json"):
+        store.read_meta(folder)                      # missing
+    (folder / store.META_NAME).write_text("[1, 2]")
+    with pytest.raises(store.MetaError, match="not a JSON object"):
+        store.read_meta(folder)
+    (folder / store.META_NAME).write_text("{not json")
+    with pytest.raises(store.MetaError, match="unreadable"):
+        store.read_meta(folder)
+    with open(folder / store.META_NAME, "wb") as f:  # sparse: no bytes are written
+        f.truncate(store.META_MAX_BYTES + 1)
+    with pytest.raises(store.MetaError, match="bytes, more than"):
+        store.read_meta(folder)
+    (folder / store.META_NAME).write_text('{"key": "k", "num_vertices": 5}')
+    assert store.read_meta(folder) == {"key": "k", "num_vertices": 5}

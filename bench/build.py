@@ -131,7 +131,7 @@ def main() -> None:
 
     from prefect import flow
 
-    from tetrapipe.pipeline.toy import make_toy_tree
+    from tetrapipe.toydata.toy import make_toy_tree
 
     @flow(name="bench-warm-up")
     def warm_up() -> int:

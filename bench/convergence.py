@@ -46,7 +46,7 @@ KEYS = ("chamfer_l1", "fscore_half_h", "fscore_h", "normal_consistency", "color_
 
 def shape_paths(root: Path) -> dict[str, Path]:
     """name -> mesh path in a toy tree written under `root`."""
-    from tetrapipe.pipeline.toy import make_toy_tree
+    from tetrapipe.toydata.toy import make_toy_tree
 
     paths = make_toy_tree(root, samples=True)
     out = {}

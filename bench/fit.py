@@ -28,7 +28,7 @@ from tetrapipe.fitting.render import RenderConfig  # noqa: E402
 from tetrapipe.pipeline.grid import make_grid  # noqa: E402
 from tetrapipe.pipeline.ingest import load_shape  # noqa: E402
 from tetrapipe.pipeline.surface_metrics import cloud_metrics, sample_surface  # noqa: E402
-from tetrapipe.pipeline.toy import make_toy_tree  # noqa: E402
+from tetrapipe.toydata.toy import make_toy_tree  # noqa: E402
 
 PARTS = ("marching", "raycast", "shading", "antialias", "losses", "backward", "optimizer")
 

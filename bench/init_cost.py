@@ -70,7 +70,7 @@ def make_meshes(root: Path) -> dict[str, Path]:
     sys.path.insert(0, str(HERE))
     from convergence import shape_paths
 
-    from tetrapipe.pipeline.toy import sample_mesh_dir
+    from tetrapipe.toydata.toy import sample_mesh_dir
 
     out = dict(shape_paths(root / "toy"))
     bunny = trimesh.load(sample_mesh_dir() / "bunny.obj", force="mesh", process=False)

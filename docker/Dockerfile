@@ -37,6 +37,7 @@ COPY pipeline/ pipeline/
 COPY fitting/ fitting/
 COPY diffusion/ diffusion/
 COPY flows/ flows/
+COPY toydata/ toydata/
 RUN python3 -m venv /opt/wheel \
     && /opt/wheel/bin/pip install -q --upgrade pip \
     && /opt/wheel/bin/pip wheel -q --no-deps -w /wheels . \

@@ -116,7 +116,7 @@ def toy(out: Path = typer.Argument(..., help="folder to write the toy ShapeNet-v
     proportions, part counts, thicknesses and colours, plus OUT/split.csv (train/val/test
     70/10/20 %); prints the mesh paths and the CSV path, a summary on stderr. --plain: the
     same members in solid part colours (what `tetrapipe demo` trains on)."""
-    from tetrapipe.pipeline.toy import SYNSETS, category_splits, make_category, make_toy_tree
+    from tetrapipe.toydata.toy import SYNSETS, category_splits, make_category, make_toy_tree
 
     if category is None:
         if count is not None:

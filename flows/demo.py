@@ -1,6 +1,6 @@
 """The README's main job (`make demo` / `tetrapipe demo`): write the toy tree, build its
 dataset with the build-dataset flow (Mitsuba fits, malformed entries failing with their
-reasons), print the status; then write a procedural category (`tetrapipe.pipeline.toy.make_category`,
+reasons), print the status; then write a procedural category (`tetrapipe.toydata.toy.make_category`,
 64 cars in solid colours by default), build it with the `oracle` preset at R=32, train the
 demo model on its train split (the train flow, preset "demo", up to 4.5 minutes on 2 threads) and
 sample a few meshes from it (the sample flow); and
@@ -28,7 +28,7 @@ from tetrapipe.pipeline.ingest import load_record
 from tetrapipe.pipeline.shapenet import discover
 from tetrapipe.pipeline.store import ply_bytes
 from tetrapipe.pipeline.surface_metrics import surface_metrics
-from tetrapipe.pipeline.toy import CATEGORIES, make_category, make_toy_tree
+from tetrapipe.toydata.toy import CATEGORIES, make_category, make_toy_tree
 
 #: the category the demo's model trains on, its size and grid resolution. Cars, in solid
 #: part colours: at R=32 a chair's legs, seat and slats are one or two cells thick, and a

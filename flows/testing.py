@@ -1,7 +1,7 @@
 """pytest plugin (entry point `pytest11: tetrapipe`) for testing flows built on tetrapipe.
 
 Fixtures:
-- `toy_tree`: a session-wide toy ShapeNet-v2 tree (tetrapipe.pipeline.toy: procedural airplane, car,
+- `toy_tree`: a session-wide toy ShapeNet-v2 tree (tetrapipe.toydata.toy: procedural airplane, car,
   chair, motorbike + pymeshlab's samples) in a temporary folder. Treat it as read-only.
 - `toy_tree_bad`: the same with the malformed entries (missing mesh, garbage, no faces, NaN).
 - `procedural_tree`: the procedural shapes only (no pymeshlab samples: quicker fits).
@@ -25,7 +25,7 @@ import pytest
 @pytest.fixture(scope="session")
 def toy_tree(tmp_path_factory) -> Path:
     """Root of the toy ShapeNet-v2 tree (good shapes only)."""
-    from tetrapipe.pipeline.toy import make_toy_tree
+    from tetrapipe.toydata.toy import make_toy_tree
 
     root = tmp_path_factory.mktemp("toy_tree")
     make_toy_tree(root, samples=True, bad=False)
@@ -34,8 +34,8 @@ def toy_tree(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def toy_tree_bad(tmp_path_factory) -> Path:
-    """Root of a toy tree that also holds the malformed entries (tetrapipe.pipeline.toy.BAD_CASES)."""
-    from tetrapipe.pipeline.toy import make_toy_tree
+    """Root of a toy tree that also holds the malformed entries (tetrapipe.toydata.toy.BAD_CASES)."""
+    from tetrapipe.toydata.toy import make_toy_tree
 
     root = tmp_path_factory.mktemp("toy_tree_bad")
     make_toy_tree(root, samples=True, bad=True)
@@ -45,7 +45,7 @@ def toy_tree_bad(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def procedural_tree(tmp_path_factory) -> Path:
     """Root of a toy tree of the four procedural shapes only (quicker fits); read-only."""
-    from tetrapipe.pipeline.toy import make_toy_tree
+    from tetrapipe.toydata.toy import make_toy_tree
 
     root = tmp_path_factory.mktemp("procedural_tree")
     make_toy_tree(root, samples=False, bad=False)

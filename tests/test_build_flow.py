@@ -408,7 +408,7 @@ def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
     """Each bad mesh fails with its reason, the good one is done: exit status 3 with
     --max-failed 1.0, 4 (Failed) under the default 0.05 (3 of 4 shapes with a mesh failed)."""
     from tetrapipe.flows.build_cli import run_build_cli
-    from tetrapipe.pipeline.toy import BAD_CASES, BAD_SYNSET
+    from tetrapipe.toydata.toy import BAD_CASES, BAD_SYNSET
 
     out = tmp_path / "out"
     lines = []
@@ -454,7 +454,7 @@ def test_good_and_malformed_meshes(toy_tree_bad, tmp_path, prefect_harness):
 
 def test_fail_fast_stops_at_first_failure(toy_tree_bad, tmp_path, prefect_harness):
     from tetrapipe.flows.build import build_dataset
-    from tetrapipe.pipeline.toy import BAD_CASES, BAD_SYNSET
+    from tetrapipe.toydata.toy import BAD_CASES, BAD_SYNSET
 
     src = tmp_path / "bad_only"
     for model_id in BAD_CASES:

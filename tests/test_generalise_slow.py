@@ -24,7 +24,7 @@ from tetrapipe.flows.build import build_dataset
 from tetrapipe.pipeline.dataset import consolidate, select_records
 from tetrapipe.pipeline.meshio import read_mesh
 from tetrapipe.pipeline.metrics import mmd_cov, nna_accuracy, pairwise_chamfer, sample_point_cloud
-from tetrapipe.pipeline.toy import make_category
+from tetrapipe.toydata.toy import make_category
 
 pytestmark = pytest.mark.slow
 

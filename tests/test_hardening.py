@@ -31,7 +31,7 @@ from tetrapipe.pipeline import atomic
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline.grid import make_grid
 from tetrapipe.pipeline.ingest import load_shape
-from tetrapipe.pipeline.toy import make_toy_tree
+from tetrapipe.toydata.toy import make_toy_tree
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -31,7 +31,7 @@ DOCKER = ROOT / "docker"
 DOCKERFILES = ("Dockerfile", "Dockerfile.gpu")
 IGNORE_FILES = (DOCKER / "Dockerfile.dockerignore", DOCKER / "Dockerfile.gpu.dockerignore",
                 ROOT / ".dockerignore")
-SUBPACKAGES = ("pipeline", "fitting", "diffusion", "flows")
+SUBPACKAGES = ("pipeline", "fitting", "diffusion", "flows", "toydata")
 VENV_PY = Path(sys.executable)
 
 

@@ -17,7 +17,7 @@ from tetrapipe.pipeline import surface_metrics as sm
 from tetrapipe.pipeline.grid import make_grid
 from tetrapipe.pipeline.ingest import load_shape
 from tetrapipe.pipeline.marching import marching_tets
-from tetrapipe.pipeline.toy import sample_mesh_dir
+from tetrapipe.toydata.toy import sample_mesh_dir
 
 
 @pytest.fixture(scope="module")

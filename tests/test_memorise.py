@@ -25,7 +25,7 @@ from tetrapipe.pipeline.dataset import consolidate
 from tetrapipe.pipeline.grid import make_grid
 from tetrapipe.pipeline.ingest import load_shape
 from tetrapipe.pipeline.meshio import read_mesh
-from tetrapipe.pipeline.toy import SYNSETS
+from tetrapipe.toydata.toy import SYNSETS
 
 pytestmark = pytest.mark.slow
 

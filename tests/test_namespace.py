@@ -1,5 +1,5 @@
 """One import namespace (issue 23): the wheel installs `tetrapipe` alone at top level, the bare
-names `pipeline`, `fitting`, `diffusion`, `flows` are not importable outside the checkout,
+names `pipeline`, `fitting`, `diffusion`, `flows`, `toydata` are not importable outside the checkout,
 `python -m tetrapipe` and `tetrapipe.__version__` work, and the pytest plugin's fixtures work
 in a user's project that has a `flows` package of its own."""
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SUBPACKAGES = ("pipeline", "fitting", "diffusion", "flows")
+SUBPACKAGES = ("pipeline", "fitting", "diffusion", "flows", "toydata")
 
 
 def _run(args, cwd, **kw) -> subprocess.CompletedProcess:
@@ -69,7 +69,7 @@ def test_bare_names_fail_outside_the_checkout(tmp_path):
     code = textwrap.dedent("""
         import importlib, sys
         bad = []
-        for name in ("pipeline", "fitting", "diffusion", "flows"):
+        for name in ("pipeline", "fitting", "diffusion", "flows", "toydata"):
             try:
                 importlib.import_module(name)
                 bad.append(name)

@@ -1,5 +1,5 @@
 """The OBJ parser (pipeline/obj.py, through tetrapipe.pipeline.ingest.load_shape) against trimesh's OBJ
-loader, on pymeshlab's bundled sample meshes (tetrapipe.pipeline.toy.sample_mesh_dir).
+loader, on pymeshlab's bundled sample meshes (tetrapipe.toydata.toy.sample_mesh_dir).
 
 Documented differences, both before cleaning only: trimesh drops vertices no face uses
 (airplane.obj: 1617 of them) and duplicates a vertex for each distinct UV it carries
@@ -15,7 +15,7 @@ import trimesh
 
 from tetrapipe.pipeline.ingest import clean_mesh, load_shape, normalise_transform
 from tetrapipe.pipeline.obj import decode_text, parse_obj
-from tetrapipe.pipeline.toy import sample_mesh_dir
+from tetrapipe.toydata.toy import sample_mesh_dir
 
 SAMPLES = sorted(sample_mesh_dir().glob("*.obj"))
 

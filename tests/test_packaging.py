@@ -16,7 +16,7 @@ from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCE_DIRS = ("pipeline", "fitting", "diffusion", "flows", "tetrapipe")
+SOURCE_DIRS = ("pipeline", "fitting", "diffusion", "flows", "toydata", "tetrapipe")
 # imports that need not be in [project].dependencies, each with the one module allowed to
 # make it and why
 EXEMPT = {

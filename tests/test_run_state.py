@@ -89,7 +89,7 @@ def _cli_build(src, out, *extra):
 def car_tree(toy_tree_bad, tmp_path):
     """A source of one good car, one malformed car (unreadable) and one model folder
     without its mesh, copied from the toy tree (so a test may remove entries)."""
-    from tetrapipe.pipeline.toy import BAD_SYNSET
+    from tetrapipe.toydata.toy import BAD_SYNSET
 
     src = tmp_path / "src"
     for model_id in ("toy_car_0", "toy_garbage_0", "toy_missing_0"):
@@ -103,7 +103,7 @@ def test_partial_failed_completed_against_the_server(car_tree, tmp_path, prefect
     exit 0; the mesh-less folder is skipped throughout, never failed."""
     from prefect.client.schemas.objects import StateType
 
-    from tetrapipe.pipeline.toy import BAD_SYNSET
+    from tetrapipe.toydata.toy import BAD_SYNSET
 
     out = tmp_path / "out"
     res, s = _cli_build(car_tree, out, "--max-failed", "1.0")
@@ -159,7 +159,7 @@ def test_zero_done_is_failed_and_python_callers_get_the_summary(toy_tree_bad, tm
 
     from tetrapipe.flows.build import build_dataset
     from tetrapipe.flows.build_cli import run_build_cli
-    from tetrapipe.pipeline.toy import BAD_SYNSET
+    from tetrapipe.toydata.toy import BAD_SYNSET
 
     src, out = tmp_path / "src", tmp_path / "out"
     shutil.copytree(toy_tree_bad / BAD_SYNSET / "toy_noface_0", src / BAD_SYNSET / "toy_noface_0")

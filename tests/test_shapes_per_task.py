@@ -45,7 +45,7 @@ def test_chunks_give_the_same_records_with_fewer_task_runs(procedural_tree, tmp_
 
 
 def test_a_bad_mesh_in_a_chunk_fails_alone(toy_tree_bad, tmp_path, prefect_harness):
-    from tetrapipe.pipeline.toy import BAD_SYNSET
+    from tetrapipe.toydata.toy import BAD_SYNSET
 
     s = build_dataset(source=str(toy_tree_bad), out=str(tmp_path / "out"), synsets=[BAD_SYNSET],
                       shapes_per_task=3, **KW)

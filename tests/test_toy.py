@@ -9,9 +9,9 @@ import pytest
 import trimesh
 from PIL import Image
 
-from tetrapipe.pipeline import toy
+from tetrapipe.toydata import toy
 from tetrapipe.pipeline.errors import REASONS
-from tetrapipe.pipeline.toy import (
+from tetrapipe.toydata.toy import (
     BAD_CASES,
     BAD_SYNSET,
     MIN_THICKNESS,

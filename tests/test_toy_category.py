@@ -1,4 +1,4 @@
-"""Procedural toy categories (`tetrapipe.pipeline.toy.category_member` / `make_category`): determinism,
+"""Procedural toy categories (`tetrapipe.toydata.toy.category_member` / `make_category`): determinism,
 real variation, valid members, the split CSV, the `tetrapipe toy --category` CLI, and the
 classic toy tree left byte-identical."""
 from __future__ import annotations
@@ -15,10 +15,10 @@ import trimesh
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
-from tetrapipe.pipeline import toy
+from tetrapipe.toydata import toy
 from tetrapipe.pipeline.ingest import load_shape
 from tetrapipe.pipeline.shapenet import discover
-from tetrapipe.pipeline.toy import (
+from tetrapipe.toydata.toy import (
     CATEGORY_SPLIT,
     COLOUR_RANGES,
     MIN_THICKNESS,

@@ -1,7 +1,7 @@
 """The colours TetraDiffusion extracts from an export against mesh.ply, per shape.
 
     .venv/bin/python bench/td_colour.py --shape cow [--resolution 128] [--preset fast]
-                                        [--before-td PATH/pipeline/td.py] [--json FILE]
+                                        [--before-td PATH/pipeline/export/td.py] [--json FILE]
 
 Fits one shape (one process, one thread) on make_grid(R, "quartet") (the grid an export maps
 onto TD's files), writes its record, and reports the record's colour PSNR (held-out views,
@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--shape", required=True)
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--preset", default="fast")
-    ap.add_argument("--before-td", help="another tree's pipeline/td.py (its to_td)")
+    ap.add_argument("--before-td", help="another tree's pipeline/export/td.py or pipeline/td.py (its to_td)")
     ap.add_argument("--json")
     a = ap.parse_args()
 
@@ -63,7 +63,8 @@ def main() -> None:
     from tetrapipe.fitting.fit import fit_shape
     from tetrapipe.fitting.record import write_fit_record
     from tetrapipe.flows.presets import fit_config
-    from tetrapipe.pipeline import store, td
+    from tetrapipe.pipeline import store
+    from tetrapipe.pipeline.export import td
     from tetrapipe.pipeline.grid import make_grid
     from tetrapipe.pipeline.ingest import load_shape
 

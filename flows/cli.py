@@ -27,7 +27,12 @@ import typer  # noqa: E402
 
 from tetrapipe.flows.build_config import DEFAULT_MAX_FAILED, RUNNERS  # noqa: E402
 from tetrapipe.flows.presets import FIT_PRESETS, TRAIN_PRESETS  # noqa: E402
-from tetrapipe.pipeline.formats import DATASET_FORMATS  # noqa: E402
+from tetrapipe.pipeline.export import (  # noqa: E402
+    EXPORTERS,
+    export_formats,
+    format_help,
+    import_formats,
+)
 from tetrapipe.pipeline.grid import BOUNDARIES  # noqa: E402
 
 # the choices of --preset, --runner, --boundary, --format: straight from the registries, so
@@ -36,7 +41,8 @@ FitPreset = Literal[tuple(FIT_PRESETS)]
 TrainPreset = Literal[tuple(TRAIN_PRESETS)]
 Runner = Literal[RUNNERS]
 Boundary = Literal[BOUNDARIES]
-DatasetFormat = Literal[DATASET_FORMATS]
+ExportFormat = Literal[export_formats()]
+ImportFormat = Literal[import_formats()]
 CollisionStrategy = Literal["enqueue", "cancel-new"]     # tetrapipe.flows.deploy.COLLISION_STRATEGIES
 
 # The temporary Prefect server a command starts when no PREFECT_API_URL is set must come up
@@ -501,7 +507,7 @@ def consolidate(out: Path = typer.Argument(..., help="dataset output folder"),
 @app.command()
 def export(out: Path = typer.Argument(..., help="dataset output folder"),
            dest: Path = typer.Argument(..., help="export folder"),
-           fmt: DatasetFormat = typer.Option("td", "--format", help="td: TetraDiffusion's layout (<synset>/<model_id>/mesh_data/sample.pth, all.csv, tetrahedra/<R>/<R>_tets.npz)"),
+           fmt: ExportFormat = typer.Option("td", "--format", help=format_help(export_formats())),
            td_grid: Optional[Path] = typer.Option(None, "--td-grid", help="TD grid file to map a dataset built on make_grid(R, 'quartet') onto (exact coordinate match); without it such a dataset is written in Quartet's own order, which equals TD's files"),
            include_low_quality: bool = _flag(False, "--include-low-quality", help="keep records flagged low_quality (left out and counted otherwise)"),
            split: Optional[str] = typer.Option(None, "--split", help="export this split only (e.g. train: TD's statistics then come from the training data)"),
@@ -512,9 +518,15 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
            as_json: bool = _flag(False, "--json", help="the export summary as JSON on stdout")):
     """Export the done records in another project's layout (exit 2, nothing written, when the dataset's grid cannot be TD's). Says what it wrote and what it left out."""
     from tetrapipe.flows.progress import progress_bar
-    from tetrapipe.pipeline.dataset import export_td
     from tetrapipe.pipeline.manifest import printable
 
+    exporter = EXPORTERS[fmt]
+    for opt, flag, given in (("td_grid", "--td-grid", td_grid is not None),
+                             ("merge_all_csv", "--merge-all-csv", merge_all_csv is not None),
+                             ("hierarchy", "--with-hierarchy", with_hierarchy)):
+        if given and opt not in exporter.options:
+            _err(f"error: {flag} does not apply to --format {fmt}")
+            raise typer.Exit(2)
     if td_grid is not None and not td_grid.is_file():
         _err(f"error: --td-grid {td_grid}: no such file")
         raise typer.Exit(2)
@@ -531,10 +543,12 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
             def hierarchy(d, r, finest):
                 return write_td_hierarchy(d, r, finest, levels,
                                           progress=lambda what: bar.update(0, None, what))
+        options = {k: v for k, v in (("td_grid", td_grid), ("merge_all_csv", merge_all_csv),
+                                     ("hierarchy", hierarchy)) if k in exporter.options}
         try:
-            res = export_td(out, dest, include_low_quality=include_low_quality, td_grid=td_grid,
-                            split=split, merge_all_csv=merge_all_csv, hierarchy=hierarchy,
-                            progress=bar.update, command=_command("export", out, dest))
+            res = exporter.export_function()(
+                out, dest, include_low_quality=include_low_quality, split=split,
+                progress=bar.update, command=_command("export", out, dest), **options)
         except (FileNotFoundError, ValueError) as exc:
             bar.close()
             _err(f"error: {printable(str(exc))}")
@@ -542,16 +556,21 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
     doc = res.summary
     if as_json:
         typer.echo(json.dumps(doc, indent=2, sort_keys=True))
+    _export_report(doc, dest, exporter.layout, include_low_quality)
+
+
+def _export_report(doc: dict, dest: Path, layout: str, include_low_quality: bool) -> None:
+    """An export's summary on stderr: what was written, left out, merged and tabled."""
     for w in doc["warnings"]:
         _err(f"warning: {w}")
     per = ", ".join(f"{sp} {sum(c.values())}" for sp, c in sorted(doc["splits"].items()))
-    _err(f"{doc['written']} samples written under {dest} (TetraDiffusion layout; {per})"
+    _err(f"{doc['written']} samples written under {dest} ({layout}; {per})"
          + (f", {doc['low_quality_included']} of them low quality" if doc["low_quality_included"] else ""))
     _err(f"skipped: {doc['skipped_low_quality']} low quality"
          + ("" if include_low_quality else " (--include-low-quality keeps them)")
          + f", {doc['skipped_failed']} failed"
          + "".join(f", {n} {st}" for st, n in sorted(doc["not_done"].items())))
-    if doc["all_csv_merge"]:
+    if doc.get("all_csv_merge"):
         m = doc["all_csv_merge"]
         _err(f"{m['path']}: {m['appended']} rows appended, {m['already_present']} already there")
         for c in m["conflicts"][:10]:
@@ -559,7 +578,7 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
                  f"export says {c['export']}; the file's row is kept (TD reads the first)")
         if len(m["conflicts"]) > 10:
             _err(f"warning: ... {len(m['conflicts']) - 10} more conflicts (--json lists them)")
-    if doc["hierarchy"]:
+    if doc.get("hierarchy"):
         h = doc["hierarchy"]
         _err(f"TD hierarchy cube_range {h['levels']} under {dest}/tetrahedra/{doc['resolution']}/ "
              f"({h['seconds']} s); config snippet {dest}/td_path.yaml")
@@ -568,7 +587,7 @@ def export(out: Path = typer.Argument(..., help="dataset output folder"),
 @app.command(name="import")
 def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<synset>/<model_id>/*/sample.pth, optional all.csv)"),
             out: Path = typer.Argument(..., help="dataset output folder to write tetrapipe records into"),
-            fmt: DatasetFormat = typer.Option("td", "--format", help="td: TetraDiffusion's layout"),
+            fmt: ImportFormat = typer.Option("td", "--format", help=format_help(import_formats())),
             grid_file: Path = typer.Option(..., "--grid", help="the grid file TD fitted on (e.g. tetrahedra/128/128_tets.npz)"),
             meshes: Optional[Path] = typer.Option(None, "--meshes", help="source mesh tree (e.g. ShapeNet) to score each record against"),
             force: bool = _flag(False, "--force", help="import into an OUT that holds another build (preset or grid) or other files"),
@@ -590,11 +609,12 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
     except (ValueError, OSError) as exc:
         _err(f"error: --grid: {printable(str(exc))}")
         raise typer.Exit(2)
-    from tetrapipe.pipeline.td import TDError, import_td
+    from tetrapipe.pipeline.export.td import TDError
 
+    import_fn = EXPORTERS[fmt].import_function()
     try:
         with progress_bar("import", progress) as bar:
-            summary = import_td(src, out, grid_file, meshes=meshes, force=force,
+            summary = import_fn(src, out, grid_file, meshes=meshes, force=force,
                                 progress=bar.update, grid=grid)
     except TDError as exc:
         _err(f"error: {printable(str(exc))}")

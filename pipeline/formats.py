@@ -8,8 +8,3 @@ MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".off", ".stl")
 def is_mesh_name(name: str) -> bool:
     """A visible file name with one of MESH_SUFFIXES (any case)."""
     return name.lower().endswith(MESH_SUFFIXES) and not name.startswith(".")
-
-
-#: dataset layouts of other projects that `tetrapipe export --format` writes and
-#: `tetrapipe import --format` reads ("td": TetraDiffusion's, pipeline/td.py)
-DATASET_FORMATS = ("td",)

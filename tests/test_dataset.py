@@ -1,4 +1,5 @@
-"""consolidate / TetDataset / export_td (pipeline/dataset.py) on synthetic records."""
+"""consolidate / TetDataset (pipeline/dataset.py) and export_td (pipeline/export/td_export.py) on
+synthetic records."""
 from __future__ import annotations
 
 import json
@@ -10,7 +11,8 @@ import torch
 
 from tetrapipe.pipeline import dataset as ds
 from tetrapipe.pipeline import manifest as mf
-from tetrapipe.pipeline import store, td
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.export import td, td_export
 from tetrapipe.pipeline.grid import make_grid
 
 R = 8
@@ -174,10 +176,10 @@ def test_export_td_refuses_the_cube_grid(built, tmp_path):
     out, _ = built
     dest = tmp_path / "td"
     with pytest.raises(td.TDError, match="rebuild with --grid"):
-        ds.export_td(out, dest)
+        td_export.export_td(out, dest)
     assert not dest.exists()
     with pytest.raises(td.TDError, match="quartet"):
-        ds.export_td(out, dest, td_grid=tmp_path / "unused.npz")
+        td_export.export_td(out, dest, td_grid=tmp_path / "unused.npz")
     assert not dest.exists()
 
 

@@ -17,8 +17,9 @@ from tetrapipe.flows.cli import app
 from tetrapipe.flows.progress import Bar, progress_bar
 from tetrapipe.pipeline import dataset as ds
 from tetrapipe.pipeline import manifest as mf
-from tetrapipe.pipeline import store, td
+from tetrapipe.pipeline import store
 from tetrapipe.pipeline.card import SHAPENET_TERMS_URL, build_command
+from tetrapipe.pipeline.export import td, td_export
 from tetrapipe.pipeline.grid import grid_meta, make_grid
 
 pd = pytest.importorskip("pandas")
@@ -181,7 +182,7 @@ def test_progress_bar_only_on_a_terminal_and_not_with_no_progress():
 
 def test_progress_callbacks_of_export_consolidate_import(dataset, tmp_path):
     seen = []
-    ds.export_td(dataset, tmp_path / "td", progress=lambda d, n: seen.append((d, n)))
+    td_export.export_td(dataset, tmp_path / "td", progress=lambda d, n: seen.append((d, n)))
     assert seen == [(1, 4), (2, 4), (3, 4), (4, 4)]
     stages = []
     ds.consolidate(dataset, progress=lambda st, d, n: stages.append((st, d, n)))
@@ -236,7 +237,7 @@ def test_missing_split_lists_the_splits_present(tmp_path):
     r = cli.invoke(app, ["export", str(out), str(tmp_path / "td"), "--split", "train",
                          "--no-progress"])
     assert r.exit_code == 2 and "splits present: all (2)" in r.stderr
-    res = ds.export_td(out, tmp_path / "td", split="all")
+    res = td_export.export_td(out, tmp_path / "td", split="all")
     assert len(res) == 2 and res.summary["renamed_splits"] == ["all"]
     assert set(pd.read_csv(tmp_path / "td" / "all.csv")["split"]) == {"train"}
     assert "written as 'train'" in (tmp_path / "td" / "README.md").read_text()

@@ -16,11 +16,12 @@ import torch
 from typer.testing import CliRunner
 
 from tetrapipe.flows.cli import app
-from tetrapipe.pipeline import atomic, store, td
+from tetrapipe.pipeline import atomic, store
 from tetrapipe.pipeline import dataset as ds
 from tetrapipe.pipeline import grid as G
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline.errors import ShapeError
+from tetrapipe.pipeline.export import td, td_export
 from tetrapipe.pipeline.ingest import count_elements, load_shape
 from tetrapipe.pipeline.lock import BuildLock
 from tetrapipe.pipeline.shapenet import discover
@@ -231,7 +232,7 @@ def test_item5_writers_take_the_lock(imported, tmp_path):
         build_status(imported)                     # reads; its cache write waits for the lock
         assert not (imported / mf.CACHE_NAME).exists(), before
     with pytest.raises(ValueError, match="inside"):
-        ds.export_td(imported, imported / "export")
+        td_export.export_td(imported, imported / "export")
 
 
 # ------------------------------------------------------------------------ item 6: import's lock
@@ -351,27 +352,27 @@ def test_item10_printable_escapes_control_characters():
 # ------------------------------------------------------------------------ item 11: export
 def test_item11_export_removes_orphans_and_refuses_dir_symlinks(imported, tmp_path):
     dest = tmp_path / "dest"
-    ds.export_td(imported, dest)
+    td_export.export_td(imported, dest)
     assert len(list(dest.glob("*/*/mesh_data/sample.pth"))) == 3
     import shutil
 
     shutil.rmtree(imported / "02691156" / "c")
     mf.rebuild_manifest(imported, [], config_hash=td.IMPORT_CONFIG_HASH,
                         grid_hash=mf.read_build_info(imported)["grid_hash"])
-    ds.export_td(imported, dest)
+    td_export.export_td(imported, dest)
     assert sorted(p.parts[-3] for p in dest.glob("*/*/mesh_data/sample.pth")) == ["a", "b"]
     victim, dest2 = tmp_path / "victim", tmp_path / "dest2"
     victim.mkdir()
-    ds.export_td(imported, dest2)
+    td_export.export_td(imported, dest2)
     shutil.rmtree(dest2 / "02691156")
     (dest2 / "02691156").symlink_to(victim)
     with pytest.raises(ValueError, match="symlink"):
-        ds.export_td(imported, dest2)
+        td_export.export_td(imported, dest2)
     assert not any(victim.iterdir())
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "thesis.tex").write_text("mine")
     with pytest.raises(ValueError, match="not an earlier export"):
-        ds.export_td(imported, tmp_path / "full")
+        td_export.export_td(imported, tmp_path / "full")
 
 
 # ------------------------------------------------------------------------ item 13: ids

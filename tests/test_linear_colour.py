@@ -27,10 +27,10 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from tetrapipe.pipeline import dataset as ds
 from tetrapipe.pipeline import grid as G
 from tetrapipe.pipeline import manifest as mf
-from tetrapipe.pipeline import store, td
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.export import td, td_export
 from tetrapipe.pipeline.marching import marching_tets, tet_edge_table
 
 TD32 = Path(__file__).resolve().parent / "data" / "td_grids" / "32_tets.npz"
@@ -38,7 +38,7 @@ R = 32
 
 
 def srgb_to_lin(c):
-    """IEC 61966-2-1, written out here (not pipeline.td's)."""
+    """IEC 61966-2-1, written out here (not pipeline.export.td's)."""
     c = np.clip(np.asarray(c, np.float64), 0, 1)
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
@@ -137,7 +137,7 @@ def fitted(procedural_meshes, tmp_path_factory):
 def test_tds_extraction_of_an_export_equals_mesh_ply(fitted, tmp_path):
     out, folder = fitted
     dest = tmp_path / "td"
-    (p,) = ds.export_td(out, dest)            # Quartet's order: TD's own grid file
+    (p,) = td_export.export_td(out, dest)            # Quartet's order: TD's own grid file
     with np.load(dest / "tetrahedra" / "32" / "32_tets.npz") as z:
         tv, tt = z["vertices"], z["indices"]
     with np.load(TD32) as z:
@@ -171,7 +171,7 @@ def test_import_keeps_tds_colour_and_older_imports_are_stale(fitted, tmp_path, m
 
     out, _ = fitted
     src = tmp_path / "td"
-    (p,) = ds.export_td(out, src)
+    (p,) = td_export.export_td(out, src)
     grid_file = src / "tetrahedra" / "32" / "32_tets.npz"
     c_td = torch.load(p, map_location="cpu")[2].numpy()
     imp = tmp_path / "imp"

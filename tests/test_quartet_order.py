@@ -21,6 +21,7 @@ from tetrapipe.pipeline import grid as G
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline import quartet as Q
 from tetrapipe.pipeline import store
+from tetrapipe.pipeline.export import td_export
 
 HERE = Path(__file__).resolve().parent
 _CANDIDATES = (HERE / "data" / "td_grids", HERE.parent.parent / "shared" / "td-grids")
@@ -110,7 +111,7 @@ def test_export_without_td_grid_is_tds_order(tmp_path):
     r = 16
     out, v, (sdf, deform, color) = _quartet_dataset(tmp_path, r)
     dest = tmp_path / "td"
-    (p,) = ds.export_td(out, dest)                     # no --td-grid
+    (p,) = td_export.export_td(out, dest)                     # no --td-grid
     with np.load(dest / "tetrahedra" / str(r) / f"{r}_tets.npz") as z:
         gv, gt = z["vertices"], z["indices"]
     qv, qt = Q.quartet_cube(r)
@@ -147,5 +148,5 @@ def test_cube_grid_is_still_refused(tmp_path):
     mf.Manifest(out).append({"synset": "s", "model_id": "m", "status": "done", "record_key": "k",
                              "split": "train"})
     with pytest.raises(ds.td.TDError, match="rebuild with --grid"):
-        ds.export_td(out, tmp_path / "refused")
+        td_export.export_td(out, tmp_path / "refused")
     assert not (tmp_path / "refused").exists()

@@ -1,4 +1,4 @@
-"""TetraDiffusion interoperability (pipeline/td.py, export_td, `--grid`, `import --format td`).
+"""TetraDiffusion interoperability (pipeline/export/td.py, td_export.export_td, `--grid`, `import --format td`).
 
 TD's own loading and mesh-extraction steps are re-implemented here from its public code
 (lib/Tetradata.py: the glob, the model-id rule, the all.csv assertion, the list unpacking,
@@ -23,7 +23,8 @@ from typer.testing import CliRunner
 from tetrapipe.pipeline import dataset as ds
 from tetrapipe.pipeline import grid as G
 from tetrapipe.pipeline import manifest as mf
-from tetrapipe.pipeline import store, td
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.export import td, td_export
 
 GRIDS = Path(__file__).resolve().parent / "data" / "td_grids"     # TD's files, see NOTICE
 TD16, TD32 = GRIDS / "16_tets.npz", GRIDS / "32_tets.npz"
@@ -69,7 +70,7 @@ def td_sign_march(pos: np.ndarray, feats: np.ndarray, sdf: np.ndarray, tets: np.
 
 
 def srgb(c: np.ndarray) -> np.ndarray:
-    """linear -> sRGB (IEC 61966-2-1), written out independently of pipeline.td."""
+    """linear -> sRGB (IEC 61966-2-1), written out independently of pipeline.export.td."""
     c = np.clip(c.astype(np.float64), 0, 1)
     return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
 
@@ -84,7 +85,7 @@ def test_quartet_grid_is_tds_grid_file(path, r):
     np.testing.assert_allclose((q.vertices[perm] + 1.0) / 2.0, tv, atol=1e-7)
     inv = np.empty_like(perm)
     inv[perm] = np.arange(len(perm))
-    assert ds._same_tets(inv[q.tets], tt)
+    assert td_export._same_tets(inv[q.tets], tt)
     # the cube grid (our default) is another lattice convention: no exact mapping
     with pytest.raises(td.TDError):
         td.lattice_permutation(G.build_grid(r).vertices, r, tv)
@@ -156,7 +157,7 @@ def test_build_on_a_grid_file_records_it(td_build):
 
 def test_tds_loader_reads_the_export(td_build, tmp_path):
     dest = tmp_path / "td"
-    paths = ds.export_td(td_build, dest)
+    paths = td_export.export_td(td_build, dest)
     (folder,) = [p.parent for p in td_build.glob("*/*/meta.json")]
     synset, model_id = folder.parent.name, folder.name
     files = td_find(dest, [synset])
@@ -220,11 +221,11 @@ def sm_read(path: Path):
 
 def test_export_import_export_is_identical(td_build, procedural_tree, tmp_path):
     a, b, imp = tmp_path / "a", tmp_path / "b", tmp_path / "imported"
-    ds.export_td(td_build, a)
+    td_export.export_td(td_build, a)
     summary = td.import_td(a, imp, a / "tetrahedra" / "32" / "32_tets.npz",
                            meshes=procedural_tree)
     assert summary.imported == 1 and summary.failed == 0 and summary.scored == 1
-    ds.export_td(imp, b)
+    td_export.export_td(imp, b)
     # the data files; the dataset card (README.md) describes each export's own source
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != "README.md")
     assert files == sorted(p.relative_to(b) for p in b.rglob("*")
@@ -248,7 +249,7 @@ def test_export_import_export_is_identical(td_build, procedural_tree, tmp_path):
 
 def test_import_without_meshes_says_imported_and_isolates_bad_files(td_build, tmp_path):
     src = tmp_path / "src"
-    ds.export_td(td_build, src)
+    td_export.export_td(td_build, src)
     (good,) = src.glob("*/*/mesh_data/sample.pth")
     synset = good.parts[-4]
     bad = src / synset / "broken" / "mesh_data" / "sample.pth"
@@ -303,10 +304,10 @@ def test_td_grid_maps_a_quartet_dataset_by_coordinates(tmp_path):
                              "split": "val"})
     # without --td-grid it exports in Quartet's own order (tests/test_quartet_order.py)
     with pytest.raises(td.TDError):
-        ds.export_td(out, tmp_path / "refused", td_grid=TD32)     # another R
+        td_export.export_td(out, tmp_path / "refused", td_grid=TD32)     # another R
     assert not (tmp_path / "refused").exists()
     dest = tmp_path / "td"
-    (p,) = ds.export_td(out, dest, td_grid=TD16)
+    (p,) = td_export.export_td(out, dest, td_grid=TD16)
     s_td, d_td, c_td = td_load(str(p))
     with np.load(TD16) as z:
         tv = z["vertices"]
@@ -331,7 +332,7 @@ def test_export_refuses_unsafe_names_from_the_manifest(tmp_path):
                        meta={"key": "k", "grid": G.grid_meta(grid), "metrics": {"fscore_h": 1.0}})
     mf.Manifest(out).append({"synset": "..", "model_id": "m", "status": "done", "record_key": "k"})
     with pytest.raises(td.TDError, match="unsafe synset"):
-        ds.export_td(out, tmp_path / "dest")
+        td_export.export_td(out, tmp_path / "dest")
     assert not (tmp_path / "dest").exists() and not (tmp_path / "m" / "mesh_data").exists()
 
 

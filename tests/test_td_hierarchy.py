@@ -26,7 +26,8 @@ from typer.testing import CliRunner
 from tetrapipe.diffusion import td_hierarchy as th
 from tetrapipe.flows.cli import app
 from tetrapipe.pipeline import manifest as mf
-from tetrapipe.pipeline import store, td
+from tetrapipe.pipeline import store
+from tetrapipe.pipeline.export import td
 from tetrapipe.pipeline.grid import build_edges, grid_meta, make_grid
 from tetrapipe.pipeline.quartet import quartet_cube
 

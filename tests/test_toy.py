@@ -9,8 +9,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from tetrapipe.toydata import toy
 from tetrapipe.pipeline.errors import REASONS
+from tetrapipe.toydata import toy
 from tetrapipe.toydata.toy import (
     BAD_CASES,
     BAD_SYNSET,

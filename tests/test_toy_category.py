@@ -15,9 +15,9 @@ import trimesh
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
-from tetrapipe.toydata import toy
 from tetrapipe.pipeline.ingest import load_shape
 from tetrapipe.pipeline.shapenet import discover
+from tetrapipe.toydata import toy
 from tetrapipe.toydata.toy import (
     CATEGORY_SPLIT,
     COLOUR_RANGES,

@@ -169,6 +169,55 @@ class ObjData:
 
 def parse_obj(text: str) -> ObjData:
     """OBJ text -> ObjData. Raises ObjSyntaxError for malformed numbers or face indices."""
+    keys, bodies = _records(text)
+    is_v, is_vt, is_f = keys == "v", keys == "vt", keys == "f"
+    warnings: list[str] = []
+    vertices, vertex_colors = _vertices(bodies[is_v], warnings)
+    uvs = _uvs(bodies[is_vt])
+    rec_f = np.flatnonzero(is_f)
+    vi, ti, rows = _face_corners("\n".join(bodies[is_f]))
+
+    n_v, n_t = len(vertices), len(uvs)
+    nv_before = np.cumsum(is_v)[rec_f] if len(rec_f) else np.zeros(0, np.int64)
+    nt_before = np.cumsum(is_vt)[rec_f] if len(rec_f) else np.zeros(0, np.int64)
+    vrow = nv_before[rows] if len(rows) else np.zeros(0, np.int64)
+    trow = nt_before[rows] if len(rows) else np.zeros(0, np.int64)
+    # positive: 1-based into the whole list; negative: relative to the records read so far
+    vres = np.where(vi > 0, vi - 1, vrow + vi)
+    if ((vi == 0) | (vres < 0) | (vres >= n_v)).any():
+        bad = int(vi[(vi == 0) | (vres < 0) | (vres >= n_v)][0])
+        raise ObjSyntaxError(f"face index {bad} out of range ({n_v} vertices)")
+    tres = np.where(ti > 0, ti - 1, trow + ti)
+    tbad = (ti != 0) & ((tres < 0) | (tres >= n_t))
+    tres = np.where((ti == 0) | tbad, -1, tres)
+
+    corners = np.bincount(rows, minlength=len(rec_f)).astype(np.int64)
+    corner_ids, tri_row = fan_triangulate(corners)
+    faces = vres[corner_ids] if len(corner_ids) else np.zeros((0, 3), np.int64)
+    face_uvs = tres[corner_ids] if len(corner_ids) else np.zeros((0, 3), np.int64)
+    names, poly_group = _material_groups(keys, bodies, rec_f)
+    face_groups = poly_group[tri_row] if len(tri_row) else np.zeros(0, np.int64)
+
+    return ObjData(
+        vertices=vertices.reshape(-1, 3),
+        vertex_colors=vertex_colors,
+        uvs=uvs.reshape(-1, 2),
+        faces=faces.astype(np.int64).reshape(-1, 3),
+        face_uvs=face_uvs.astype(np.int64).reshape(-1, 3),
+        face_groups=face_groups.astype(np.int64),
+        material_names=names,
+        mtllibs=[b.strip() for b in bodies[keys == "mtllib"] if b.strip()],
+        n_polygons=len(rec_f),
+        n_short=int((corners < 3).sum()),
+        n_bad_uv=int(tbad.sum()),
+        n_lines=int((keys == "l").sum()),
+        n_points=int((keys == "p").sum()),
+        warnings=warnings,
+    )
+
+
+def _records(text: str) -> tuple[np.ndarray, np.ndarray]:
+    """OBJ text -> (record keywords (R,) <U6, record bodies (R,) object), in file order."""
     if "\\\n" in text or "\\\r\n" in text:  # a trailing backslash continues the line
         text = _CONTINUATION.sub(" ", text)
     found = _RECORD.findall(text)
@@ -179,15 +228,16 @@ def parse_obj(text: str) -> ObjData:
     keys = np.array(keys_t, dtype="<U6")
     bodies = np.empty(len(bodies_t), dtype=object)
     bodies[:] = bodies_t
-    is_v, is_vt, is_f = keys == "v", keys == "vt", keys == "f"
+    return keys, bodies
 
-    # vertices (optionally with colours)
-    values, start, counts = _numeric_rows(bodies[is_v], "v")
+
+def _vertices(bodies: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, np.ndarray | None]:
+    """`v` bodies -> (positions (V, 3) float64, colours (V, 3) in [0, 1] or None)."""
+    values, start, counts = _numeric_rows(bodies, "v")
     if (counts < 3).any():
         raise ObjSyntaxError("a 'v' record has fewer than 3 coordinates")
     vertices = values[start[:, None] + np.arange(3)]
     vertex_colors = None
-    warnings: list[str] = []
     if len(counts) and (counts >= 6).all():
         rgb = values[start[:, None] + np.arange(3, 6)]
         if np.isfinite(rgb).all():
@@ -196,20 +246,22 @@ def parse_obj(text: str) -> ObjData:
             vertex_colors = np.clip(rgb, 0.0, 1.0)
     elif (counts >= 6).any():
         warnings.append("some 'v' records carry colours and some do not: colours ignored")
+    return vertices, vertex_colors
 
-    # texture coordinates
-    values, start, counts = _numeric_rows(bodies[is_vt], "vt")
+
+def _uvs(bodies: np.ndarray) -> np.ndarray:
+    """`vt` bodies -> (T, 2) float64 (v = 0 when a record has u only)."""
+    values, start, counts = _numeric_rows(bodies, "vt")
     if (counts < 1).any():
         raise ObjSyntaxError("a 'vt' record has no coordinates")
     second = np.where(counts >= 2, start + 1, start)
-    uvs = np.stack([values[start], np.where(counts >= 2, values[second], 0.0)], axis=1) \
+    return np.stack([values[start], np.where(counts >= 2, values[second], 0.0)], axis=1) \
         if len(counts) else np.zeros((0, 2))
 
-    # faces
-    rec_f = np.flatnonzero(is_f)
-    nv_before = np.cumsum(is_v)[rec_f] if len(rec_f) else np.zeros(0, np.int64)
-    nt_before = np.cumsum(is_vt)[rec_f] if len(rec_f) else np.zeros(0, np.int64)
-    ftext = "\n".join(bodies[is_f])
+
+def _face_corners(ftext: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`f` bodies joined by '\\n' -> (vertex index, texture index (0: none), face record) per
+    corner, (C,) int64 each, indices as written (1-based or negative)."""
     if "/" in ftext:
         ftext = ftext.replace("//", "/0/")  # the common v//vn form, without a regex pass
         if _has_empty_field(ftext):
@@ -234,25 +286,13 @@ def parse_obj(text: str) -> ObjData:
     vi = nums[off] if len(off) else np.zeros(0, np.int64)
     ti = np.where(fields >= 2, nums[np.minimum(off + 1, max(len(nums) - 1, 0))], 0) \
         if len(off) else np.zeros(0, np.int64)
+    return vi, ti, rows
 
-    n_v, n_t = len(vertices), len(uvs)
-    vrow = nv_before[rows] if len(rows) else np.zeros(0, np.int64)
-    trow = nt_before[rows] if len(rows) else np.zeros(0, np.int64)
-    # positive: 1-based into the whole list; negative: relative to the records read so far
-    vres = np.where(vi > 0, vi - 1, vrow + vi)
-    if ((vi == 0) | (vres < 0) | (vres >= n_v)).any():
-        bad = int(vi[(vi == 0) | (vres < 0) | (vres >= n_v)][0])
-        raise ObjSyntaxError(f"face index {bad} out of range ({n_v} vertices)")
-    tres = np.where(ti > 0, ti - 1, trow + ti)
-    tbad = (ti != 0) & ((tres < 0) | (tres >= n_t))
-    tres = np.where((ti == 0) | tbad, -1, tres)
 
-    corners = np.bincount(rows, minlength=len(rec_f)).astype(np.int64)
-    corner_ids, tri_row = fan_triangulate(corners)
-    faces = vres[corner_ids] if len(corner_ids) else np.zeros((0, 3), np.int64)
-    face_uvs = tres[corner_ids] if len(corner_ids) else np.zeros((0, 3), np.int64)
-
-    # material group of each face: the last usemtl record before it
+def _material_groups(keys: np.ndarray, bodies: np.ndarray, rec_f: np.ndarray
+                     ) -> tuple[list[str], np.ndarray]:
+    """(material names in first-use order, group of each face record (P,), -1 before any
+    usemtl): the last usemtl record before each face record."""
     rec_m = np.flatnonzero(keys == "usemtl")
     names: list[str] = []
     gid_of: dict[str, int] = {}
@@ -264,25 +304,7 @@ def parse_obj(text: str) -> ObjData:
             names.append(name)
         rec_gid[i] = gid_of[name]
     last = np.searchsorted(rec_m, rec_f) - 1
-    poly_group = np.where(last >= 0, rec_gid[np.maximum(last, 0)] if len(rec_m) else -1, -1)
-    face_groups = poly_group[tri_row] if len(tri_row) else np.zeros(0, np.int64)
-
-    return ObjData(
-        vertices=vertices.reshape(-1, 3),
-        vertex_colors=vertex_colors,
-        uvs=uvs.reshape(-1, 2),
-        faces=faces.astype(np.int64).reshape(-1, 3),
-        face_uvs=face_uvs.astype(np.int64).reshape(-1, 3),
-        face_groups=face_groups.astype(np.int64),
-        material_names=names,
-        mtllibs=[b.strip() for b in bodies[keys == "mtllib"] if b.strip()],
-        n_polygons=len(rec_f),
-        n_short=int((corners < 3).sum()),
-        n_bad_uv=int(tbad.sum()),
-        n_lines=int((keys == "l").sum()),
-        n_points=int((keys == "p").sum()),
-        warnings=warnings,
-    )
+    return names, np.where(last >= 0, rec_gid[np.maximum(last, 0)] if len(rec_m) else -1, -1)
 
 
 # ---------------------------------------------------------------- MTL
@@ -358,32 +380,9 @@ def parse_mtl(text: str) -> tuple[dict[str, MtlMaterial], list[str]]:
         elif cur is None:
             continue
         elif key == "kd":
-            vals = rest.split()
-            if vals and all(_is_number(v) for v in vals[:3]):
-                nums = [float(v) for v in vals[:3]]
-                if len(nums) == 1:
-                    nums *= 3
-                if len(nums) == 3 and all(np.isfinite(nums)):
-                    cur.kd = tuple(float(np.clip(v, 0.0, 1.0)) for v in nums)
-                else:
-                    warnings.append(f"material {quote_ref(cur.name)}: bad Kd on line {lineno} "
-                                    f"ignored (not 1 or 3 finite numbers)")
-            else:
-                warnings.append(f"material {quote_ref(cur.name)}: unsupported Kd on line "
-                                f"{lineno} ignored (not numbers)")
+            _mtl_kd(cur, rest, lineno, warnings)
         elif key == "map_kd":
-            ref, opts = parse_map_statement(rest)
-            if ref:
-                cur.map_kd = ref
-            for opt, attr in (("-s", "uv_scale"), ("-o", "uv_offset")):
-                if opt in opts and opts[opt]:
-                    vals = [float(v) for v in opts[opt]]
-                    default = getattr(cur, attr)
-                    if not np.isfinite(vals).all():  # nan, inf, 1e400
-                        warnings.append(f"material {quote_ref(cur.name)}: map_Kd {opt} on line "
-                                        f"{lineno} is not finite; default {default} used")
-                        continue
-                    setattr(cur, attr, (vals[0], vals[1] if len(vals) > 1 else default[1]))
+            _mtl_map_kd(cur, rest, lineno, warnings)
         elif key in ("d", "tr") and rest.split() and _is_number(rest.split()[0]):
             val = float(rest.split()[0])
             if np.isfinite(val):
@@ -395,6 +394,39 @@ def parse_mtl(text: str) -> tuple[dict[str, MtlMaterial], list[str]]:
             ref, _ = parse_map_statement(rest)
             cur.map_d = ref or None
     return mats, warnings
+
+
+def _mtl_kd(cur: MtlMaterial, rest: str, lineno: int, warnings: list[str]) -> None:
+    """`Kd r g b` (or one grey value), clipped to [0, 1]; anything else a warning."""
+    vals = rest.split()
+    if vals and all(_is_number(v) for v in vals[:3]):
+        nums = [float(v) for v in vals[:3]]
+        if len(nums) == 1:
+            nums *= 3
+        if len(nums) == 3 and all(np.isfinite(nums)):
+            cur.kd = tuple(float(np.clip(v, 0.0, 1.0)) for v in nums)
+        else:
+            warnings.append(f"material {quote_ref(cur.name)}: bad Kd on line {lineno} "
+                            f"ignored (not 1 or 3 finite numbers)")
+    else:
+        warnings.append(f"material {quote_ref(cur.name)}: unsupported Kd on line "
+                        f"{lineno} ignored (not numbers)")
+
+
+def _mtl_map_kd(cur: MtlMaterial, rest: str, lineno: int, warnings: list[str]) -> None:
+    """`map_Kd [-s u v] [-o u v] ... file`: the reference and the UV scale / offset."""
+    ref, opts = parse_map_statement(rest)
+    if ref:
+        cur.map_kd = ref
+    for opt, attr in (("-s", "uv_scale"), ("-o", "uv_offset")):
+        if opt in opts and opts[opt]:
+            vals = [float(v) for v in opts[opt]]
+            default = getattr(cur, attr)
+            if not np.isfinite(vals).all():  # nan, inf, 1e400
+                warnings.append(f"material {quote_ref(cur.name)}: map_Kd {opt} on line "
+                                f"{lineno} is not finite; default {default} used")
+                continue
+            setattr(cur, attr, (vals[0], vals[1] if len(vals) > 1 else default[1]))
 
 
 # ---------------------------------------------------------------- OFF (Object File Format)

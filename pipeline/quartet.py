@@ -312,8 +312,18 @@ def quartet_cube(resolution: int, spacing: str | None = None) -> tuple[np.ndarra
     if not dx > 0 or round(1.0 / float(dx)) != r:
         raise ValueError(f"spacing {spacing!r} is not 1/{r}")
     n = int(math.ceil(float(F32(1) / dx))) + 5
+    vid, vphi, pos = _cut(r, dx, n)
+    pos, vphi = _warp(vid, vphi, pos)
+    tets, allpos = _trim(r, dx, vid, vphi, pos)
+    # 4. compaction, 5. the text round trip
+    ids, used = _first_use(tets)
+    return _g7(allpos[used]), ids
 
-    # 1. the lattice cut: tiles x fastest, then y, z; the tile's tets in Quartet's order
+
+def _cut(r: int, dx: np.float32, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quartet's step 1, the lattice cut: the tets with a corner inside, (T, 4) vertex ids
+    numbered by first use, each vertex's phi (V,) float32 and position (V, 3) float32."""
+    # tiles x fastest, then y, z; the tile's tets in Quartet's order
     tile = quartet_tile()                                          # (46, 4, 3)
     base = np.arange(0, n, 4, dtype=np.int64)
     kk, jj, ii = np.meshgrid(base, base, base, indexing="ij")
@@ -329,51 +339,58 @@ def quartet_cube(resolution: int, spacing: str | None = None) -> tuple[np.ndarra
     phi_n[near] = _phi(pts[near], dx, n)
     ph = phi_n[inv].reshape(-1, 4)
     emit = (ph < 0).any(axis=1)
-    x, ph = x[emit], ph[emit]
     vid, order_keys = _first_use(key.ravel()[np.repeat(emit, 4)].reshape(-1, 4))  # 1.'s numbering
-    nv = len(order_keys)
     vpts = np.stack([order_keys // (n * n), (order_keys // n) % n, order_keys % n], axis=1)
     vphi = phi_n[np.searchsorted(nodes, order_keys)]
     pos = vpts.astype(F32) * dx + F32(-2) * dx                    # float32 positions
+    return vid, vphi, pos
 
-    # 2. warp: vertices near a crossing move onto it (nearest candidate; first on ties)
-    cand_v, cand_d2, cand_disp = [], [], []
+
+def _pair_crossings(vid: np.ndarray, vphi: np.ndarray, u: int, w: int):
+    """The tets whose corner pair (u, w) crosses phi = 0: (tet rows, i, j, alpha, lo, hi):
+    corner ids, the crossing's parameter from i, and whether i (lo) or j (hi) is near it."""
+    i, j = vid[:, u], vid[:, w]
+    pi_, pj = vphi[i], vphi[j]
+    cross = ((pi_ < 0) & (pj > 0)) | ((pi_ > 0) & (pj < 0))
+    i, j, pi_, pj = i[cross], j[cross], pi_[cross], pj[cross]
+    alpha = pi_ / (pi_ - pj)
+    lo = alpha < WARP_THRESHOLD
+    hi = ~lo & (alpha > F32(1) - WARP_THRESHOLD)
+    return np.flatnonzero(cross), i, j, alpha, lo, hi
+
+
+def _warp(vid: np.ndarray, vphi: np.ndarray, pos: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Quartet's step 2: vertices near a crossing move onto it (nearest candidate; first in
+    traversal order, tet then pair, on ties) and get phi 0. Returns (pos, phi)."""
+    cand_v, cand_d2, cand_disp, tet_of = [], [], [], []
     for u, w in _PAIRS:
-        i, j = vid[:, u], vid[:, w]
-        pi_, pj = vphi[i], vphi[j]
-        cross = ((pi_ < 0) & (pj > 0)) | ((pi_ > 0) & (pj < 0))
-        i, j, pi_, pj = i[cross], j[cross], pi_[cross], pj[cross]
-        alpha = pi_ / (pi_ - pj)
+        t, i, j, alpha, lo, hi = _pair_crossings(vid, vphi, u, w)
         d2 = _dot(pos[i] - pos[j], pos[i] - pos[j])
-        lo = alpha < WARP_THRESHOLD
-        hi = ~lo & (alpha > F32(1) - WARP_THRESHOLD)
         cand_v.append(np.concatenate([i[lo], j[hi]]))
         cand_d2.append(np.concatenate([alpha[lo] * d2[lo], (F32(1) - alpha[hi]) * d2[hi]]))
         cand_disp.append(np.concatenate([alpha[lo][:, None] * (pos[j[lo]] - pos[i[lo]]),
                                          (F32(1) - alpha[hi])[:, None] * (pos[i[hi]] - pos[j[hi]])]))
-    # traversal order of candidates: tet, then pair; rebuild it for the tie-break
-    if sum(len(c) for c in cand_v):
-        tet_of = []
-        for u, w in _PAIRS:
-            i, j = vid[:, u], vid[:, w]
-            pi_, pj = vphi[i], vphi[j]
-            cross = ((pi_ < 0) & (pj > 0)) | ((pi_ > 0) & (pj < 0))
-            t = np.flatnonzero(cross)
-            alpha = pi_[cross] / (pi_[cross] - pj[cross])
-            lo = alpha < WARP_THRESHOLD
-            hi = ~lo & (alpha > F32(1) - WARP_THRESHOLD)
-            tet_of.append(np.concatenate([t[lo], t[hi]]) * 6 + _PAIRS.index((u, w)))
-        cv, cd2 = np.concatenate(cand_v), np.concatenate(cand_d2)
-        cdisp, ct = np.concatenate(cand_disp), np.concatenate(tet_of)
-        pick = np.lexsort((ct, cd2, cv))
-        first = np.ones(len(pick), bool)
-        first[1:] = cv[pick][1:] != cv[pick][:-1]
-        pick = pick[first]
-        pos[cv[pick]] = pos[cv[pick]] + cdisp[pick]
-        vphi = vphi.copy()
-        vphi[cv[pick]] = 0
+        tet_of.append(np.concatenate([t[lo], t[hi]]) * 6 + _PAIRS.index((u, w)))
+    if not sum(len(c) for c in cand_v):
+        return pos, vphi
+    cv, cd2 = np.concatenate(cand_v), np.concatenate(cand_d2)
+    cdisp, ct = np.concatenate(cand_disp), np.concatenate(tet_of)
+    pick = np.lexsort((ct, cd2, cv))
+    first = np.ones(len(pick), bool)
+    first[1:] = cv[pick][1:] != cv[pick][:-1]
+    pick = pick[first]
+    pos[cv[pick]] = pos[cv[pick]] + cdisp[pick]
+    vphi = vphi.copy()
+    vphi[cv[pick]] = 0
+    return pos, vphi
 
-    # 3. trim: "+00-" tets get their outside corner cut; all->=0 tets go (swap with last)
+
+def _trim(r: int, dx: np.float32, vid: np.ndarray, vphi: np.ndarray, pos: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Quartet's step 3: "+00-" tets get their outside corner cut (a new vertex per cut
+    edge); tets with all phi >= 0 go (swap with last). Returns (tets (T, 4), positions)."""
+    nv = len(vphi)
     tp = vphi[vid]
     stick = (tp > 0).any(axis=1)
     sp, sv = tp[stick], vid[stick]
@@ -406,11 +423,7 @@ def quartet_cube(resolution: int, spacing: str | None = None) -> tuple[np.ndarra
     # none on the runs checked; if one appears, say so rather than guess its order
     if np.any(np.all(np.concatenate([vphi, np.zeros(len(ue), F32)])[tets] == 0, axis=1)):
         raise QuartetError(f"R={r}, spacing {dx!r}: a tet with four corners on the surface")
-    allpos = np.concatenate([pos, new_pos])
-
-    # 4. compaction, 5. the text round trip
-    ids, used = _first_use(tets)
-    return _g7(allpos[used]), ids
+    return tets, np.concatenate([pos, new_pos])
 
 
 def _row_order(phi: np.ndarray, vid: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from tetrapipe.pipeline import grid as G
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline import quartet as Q
 from tetrapipe.pipeline import store
-from tetrapipe.pipeline.export import td_export
+from tetrapipe.pipeline.export import td, td_export
 
 HERE = Path(__file__).resolve().parent
 _CANDIDATES = (HERE / "data" / "td_grids", HERE.parent.parent / "shared" / "td-grids")
@@ -147,6 +147,6 @@ def test_cube_grid_is_still_refused(tmp_path):
     store.write_record(mf.record_folder(out, "s", "m"), sdf=sdf, deform=z, color=z, meta=meta)
     mf.Manifest(out).append({"synset": "s", "model_id": "m", "status": "done", "record_key": "k",
                              "split": "train"})
-    with pytest.raises(ds.td.TDError, match="rebuild with --grid"):
+    with pytest.raises(td.TDError, match="rebuild with --grid"):
         td_export.export_td(out, tmp_path / "refused")
     assert not (tmp_path / "refused").exists()

@@ -7,16 +7,37 @@ from pathlib import Path
 import numpy as np
 
 from tetrapipe.pipeline.errors import ShapeError
-from tetrapipe.pipeline.obj import ObjSyntaxError, decode_text, parse_mtl, parse_obj, quote_ref
+from tetrapipe.pipeline.obj import (
+    ObjData,
+    ObjSyntaxError,
+    decode_text,
+    parse_mtl,
+    parse_obj,
+    quote_ref,
+)
 from tetrapipe.pipeline.readers.base import AssetResolver, IngestConfig, Material, RawMesh, as_kd
 
 
 def read_obj(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
-              warnings: list[str]) -> RawMesh:
+             warnings: list[str]) -> RawMesh:
+    """An OBJ file's bytes -> RawMesh: face group g + 1 is the material of `usemtl` name g
+    (0 the default); textures are resolved, not decoded. Raises ShapeError unreadable /
+    empty / no_faces; everything recoverable becomes a warning."""
     try:
         obj = parse_obj(decode_text(data))
     except ObjSyntaxError as exc:
         raise ShapeError("unreadable", path, str(exc)) from None
+    _check_geometry(path, obj, warnings)
+    mtl, n_read = _read_mtllibs(obj.mtllibs, path.parent, assets, warnings)
+    has_vc = obj.vertex_colors is not None
+    materials = _materials(obj, mtl, n_read, has_vc, assets, cfg, warnings)
+    corner_colors = obj.vertex_colors[obj.faces].astype(np.float32) if has_vc else None
+    return RawMesh(obj.vertices, obj.faces, obj.face_groups + 1, materials, _corner_uvs(obj),
+                   corner_colors)
+
+
+def _check_geometry(path: Path, obj: ObjData, warnings: list[str]) -> None:
+    """The parser's warnings and counts as warnings; ShapeError without vertices or faces."""
     warnings.extend(obj.warnings)
     if obj.n_short:
         warnings.append(f"{obj.n_short} face record(s) with fewer than 3 corners dropped")
@@ -29,11 +50,14 @@ def read_obj(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
             if obj.n_lines or obj.n_points else ""
         raise ShapeError("no_faces", path, f"{len(obj.vertices)} vertices, no faces{extra}")
 
-    # materials from every mtllib, first definition of a name wins
+
+def _read_mtllibs(mtllibs: list[str], base: Path, assets: AssetResolver, warnings: list[str]
+                  ) -> tuple[dict, int]:
+    """({material name: (MtlMaterial, its MTL's folder)}, MTL files read): every mtllib, the
+    first definition of a name wins."""
     mtl: dict = {}
     n_read = 0
-    base = path.parent
-    for ref in obj.mtllibs:
+    for ref in mtllibs:
         # "a b.mtl" is one file name with a space, or two files: try the whole string first
         whole = assets.resolve(ref, base, "mtl", quiet=len(ref.split()) > 1)
         paths = [whole] if whole is not None or len(ref.split()) == 1 else \
@@ -51,7 +75,13 @@ def read_obj(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
             n_read += 1
             for k, v in mats.items():
                 mtl.setdefault(k, (v, p.parent))
-    has_vc = obj.vertex_colors is not None
+    return mtl, n_read
+
+
+def _materials(obj: ObjData, mtl: dict, n_read: int, has_vc: bool, assets: AssetResolver,
+               cfg: IngestConfig, warnings: list[str]) -> list[Material]:
+    """[default, one Material per usemtl name in order]; an undefined name gets the default's
+    colour (with a warning when an MTL was read)."""
     default = Material("(default)", as_kd((1.0, 1.0, 1.0) if has_vc else None, cfg.fallback_color))
     materials = [default]
     missing = []
@@ -73,13 +103,14 @@ def read_obj(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
                         + ", ".join(quote_ref(n, 40) for n in missing[:5]))
     elif obj.material_names and not obj.mtllibs:
         warnings.append("usemtl without any mtllib: fallback colour")
+    return materials
 
-    corner_uvs = None
-    if (obj.face_uvs >= 0).any() and len(obj.uvs):
-        uv = obj.uvs[np.maximum(obj.face_uvs, 0)]
-        uv[obj.face_uvs < 0] = np.nan
-        uv[~np.isfinite(uv).all(axis=2)] = np.nan
-        corner_uvs = uv.astype(np.float32)
-    corner_colors = obj.vertex_colors[obj.faces].astype(np.float32) if has_vc else None
-    return RawMesh(obj.vertices, obj.faces, obj.face_groups + 1, materials, corner_uvs,
-                corner_colors)
+
+def _corner_uvs(obj: ObjData) -> np.ndarray | None:
+    """(F, 3, 2) float32 UVs per face corner, NaN where a corner has none; None without UVs."""
+    if not ((obj.face_uvs >= 0).any() and len(obj.uvs)):
+        return None
+    uv = obj.uvs[np.maximum(obj.face_uvs, 0)]
+    uv[obj.face_uvs < 0] = np.nan
+    uv[~np.isfinite(uv).all(axis=2)] = np.nan
+    return uv.astype(np.float32)

@@ -93,10 +93,35 @@ def _unit_colors(colors) -> np.ndarray:
 
 
 def read_trimesh(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConfig,
-                  warnings: list[str]) -> RawMesh:
+                 warnings: list[str]) -> RawMesh:
+    """A GLB / glTF / PLY / STL file's bytes -> RawMesh: every triangle mesh instance of the
+    scene in world coordinates, one material per instance (per distinct face colour for face
+    colours). Raises ShapeError unreadable / empty / no_faces."""
     suffix = path.suffix.lower()
     if suffix == ".stl":
         _check_stl(path, data)
+    geoms = _scene_geometry(path, data, suffix, assets)
+    verts, faces, fmat, uvs, cols, materials = [], [], [], [], [], []
+    any_uv = any_col = False
+    offset = 0
+    for gi, (g, matrix) in enumerate(geoms):
+        v, f, face_m, uv_c, col_c, has_uv, has_col = _instance(path, gi, g, matrix, materials,
+                                                               cfg, warnings)
+        any_uv |= has_uv
+        any_col |= has_col
+        verts.append(v)
+        faces.append(f + offset)
+        fmat.append(face_m)
+        uvs.append(uv_c)
+        cols.append(col_c)
+        offset += len(v)
+    return RawMesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(fmat),
+                   materials, np.concatenate(uvs) if any_uv else None,
+                   np.concatenate(cols) if any_col else None)
+
+
+def _scene_geometry(path: Path, data: bytes, suffix: str, assets: AssetResolver) -> list:
+    """[(trimesh.Trimesh with faces, (4, 4) float64 world matrix)] per instance of the scene."""
     try:
         scene = trimesh.load_scene(io.BytesIO(data), file_type=suffix[1:],
                                    resolver=_TrimeshResolver(assets, path.parent),
@@ -117,58 +142,54 @@ def read_trimesh(path: Path, data: bytes, assets: AssetResolver, cfg: IngestConf
         n = sum(len(getattr(g, "vertices", ())) for g in scene.geometry.values())
         raise ShapeError("no_faces" if n else "empty", path,
                          f"{n} vertices, no triangles" if n else "no geometry")
+    return geoms
 
-    verts, faces, fmat, uvs, cols, materials = [], [], [], [], [], []
-    any_uv = any_col = False
-    offset = 0
-    for gi, (g, matrix) in enumerate(geoms):
-        v = np.asarray(g.vertices, dtype=np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-        f = np.asarray(g.faces, dtype=np.int64)
-        if np.linalg.det(matrix[:3, :3]) < 0:  # a mirroring instance: keep outward winding
-            f = f[:, ::-1]
-        if f.min() < 0 or f.max() >= len(v):
-            raise ShapeError("unreadable", path, "face index out of range")
-        vis = g.visual
-        kind = getattr(vis, "kind", None)
-        mid = len(materials)
-        uv_c = np.full((len(f), 3, 2), np.nan, np.float32)
-        col_c = np.ones((len(f), 3, 3), np.float32)
-        face_m = np.full(len(f), mid, np.int64)
-        if kind == "texture":
-            try:
-                kd, img, factor = _material_from_trimesh(vis.material, f"geometry{gi}", cfg)
-            except Exception as exc:
-                warnings.append(f"material of geometry {gi} unusable: {safe_message(exc)}")
-                kd, img, factor = as_kd(None, cfg.fallback_color), None, None
-            materials.append(Material(f"geometry{gi}", kd, texture_factor=factor,
-                                      texture_source=img))
-            uv = getattr(vis, "uv", None)
-            if uv is not None and len(uv) == len(v):
-                uv_c = np.asarray(uv, dtype=np.float32)[f]
-                any_uv = True
-            # glTF COLOR_0 next to a material: trimesh keeps it as a vertex attribute
-            vc = getattr(vis, "vertex_attributes", {}).get("color")
-            if vc is not None and len(vc) == len(v):
-                col_c = _unit_colors(vc)[f]
-                any_col = True
-        elif kind == "vertex":
-            col_c = _unit_colors(vis.vertex_colors)[f]
-            any_col = True
-            materials.append(Material(f"geometry{gi}", as_kd((1.0, 1.0, 1.0), None)))
-        elif kind == "face":
-            fc = np.asarray(vis.face_colors)[:, :3]
-            uniq, inv = np.unique(fc, axis=0, return_inverse=True)
-            materials.extend(Material(f"geometry{gi}/color{j}", (c / 255.0).astype(np.float32))
-                             for j, c in enumerate(uniq))
-            face_m = mid + inv.reshape(-1).astype(np.int64)
-        else:
-            materials.append(Material(f"geometry{gi}", as_kd(None, cfg.fallback_color)))
-        verts.append(v)
-        faces.append(f + offset)
-        fmat.append(face_m)
-        uvs.append(uv_c)
-        cols.append(col_c)
-        offset += len(v)
-    return RawMesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(fmat), materials,
-                np.concatenate(uvs) if any_uv else None,
-                np.concatenate(cols) if any_col else None)
+
+def _instance(path: Path, gi: int, g, matrix: np.ndarray, materials: list[Material],
+              cfg: IngestConfig, warnings: list[str]):
+    """Instance gi's (vertices (n, 3) world, faces (m, 3), face materials (m,), corner UVs
+    (m, 3, 2), corner colours (m, 3, 3), whether it has UVs, whether it has colours); its
+    materials are appended to `materials`."""
+    v = np.asarray(g.vertices, dtype=np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    f = np.asarray(g.faces, dtype=np.int64)
+    if np.linalg.det(matrix[:3, :3]) < 0:  # a mirroring instance: keep outward winding
+        f = f[:, ::-1]
+    if f.min() < 0 or f.max() >= len(v):
+        raise ShapeError("unreadable", path, "face index out of range")
+    vis = g.visual
+    kind = getattr(vis, "kind", None)
+    mid = len(materials)
+    uv_c = np.full((len(f), 3, 2), np.nan, np.float32)
+    col_c = np.ones((len(f), 3, 3), np.float32)
+    face_m = np.full(len(f), mid, np.int64)
+    has_uv = has_col = False
+    if kind == "texture":
+        try:
+            kd, img, factor = _material_from_trimesh(vis.material, f"geometry{gi}", cfg)
+        except Exception as exc:
+            warnings.append(f"material of geometry {gi} unusable: {safe_message(exc)}")
+            kd, img, factor = as_kd(None, cfg.fallback_color), None, None
+        materials.append(Material(f"geometry{gi}", kd, texture_factor=factor,
+                                  texture_source=img))
+        uv = getattr(vis, "uv", None)
+        if uv is not None and len(uv) == len(v):
+            uv_c = np.asarray(uv, dtype=np.float32)[f]
+            has_uv = True
+        # glTF COLOR_0 next to a material: trimesh keeps it as a vertex attribute
+        vc = getattr(vis, "vertex_attributes", {}).get("color")
+        if vc is not None and len(vc) == len(v):
+            col_c = _unit_colors(vc)[f]
+            has_col = True
+    elif kind == "vertex":
+        col_c = _unit_colors(vis.vertex_colors)[f]
+        has_col = True
+        materials.append(Material(f"geometry{gi}", as_kd((1.0, 1.0, 1.0), None)))
+    elif kind == "face":
+        fc = np.asarray(vis.face_colors)[:, :3]
+        uniq, inv = np.unique(fc, axis=0, return_inverse=True)
+        materials.extend(Material(f"geometry{gi}/color{j}", (c / 255.0).astype(np.float32))
+                         for j, c in enumerate(uniq))
+        face_m = mid + inv.reshape(-1).astype(np.int64)
+    else:
+        materials.append(Material(f"geometry{gi}", as_kd(None, cfg.fallback_color)))
+    return v, f, face_m, uv_c, col_c, has_uv, has_col

@@ -279,22 +279,9 @@ def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: 
         previous = {}
     old_shards = {sh.get("file"): sh for shs in (previous.get("shards") or {}).values()
                   for sh in shs if isinstance(sh, dict)}
-    shards: dict[str, list[dict]] = {}
-    written = kept = done = 0
-    for split in sorted(by_split):
-        shards[split] = _plan_shards(split, by_split[split], metas, shard_size, dtype, n)
-        for sh in shards[split]:
-            path = folder / sh["file"]
-            done += sh["count"]
-            if _shard_intact(path, sh, old_shards.get(sh["file"]), n, dtype):
-                kept += 1
-                step("write", done, len(chosen))
-                continue
-            _write_shard(path, sh.pop("_members"), n, dtype)
-            written += 1
-            step("write", done, len(chosen))
-        for sh in shards[split]:
-            sh.pop("_members", None)
+    shards, written, kept = _write_shards(folder, by_split, metas, shard_size, dtype, n,
+                                          old_shards, lambda done: step("write", done,
+                                                                        len(chosen)))
     grid_file = None
     if ((info.get("grid") or {}).get("file") and (info["grid"].get("hash") == grid_hash)
             and (out / info["grid"]["file"]).is_file()):
@@ -316,23 +303,54 @@ def _consolidate_locked(out: Path, include_low_quality: bool, gate, shard_size: 
         counts.setdefault(s.split, {}).setdefault(s.synset or NO_SYNSET_DIR, 0)
         counts[s.split][s.synset or NO_SYNSET_DIR] += 1
     failed = entry_counts(out, None).get("failed", 0)
+    card = _consolidate_card(out, folder, command, doc, counts, chosen, metas, low, failed)
+    return {**doc, "shards_written": written, "shards_kept": kept, "card": str(card),
+            "failed": failed}
+
+
+def _write_shards(folder: Path, by_split: dict[str, list[Selected]], metas: dict,
+                  shard_size: int, dtype: str, n: int, old_shards: dict, step
+                  ) -> tuple[dict[str, list[dict]], int, int]:
+    """Write the shards whose content key changed (others are kept untouched): (the shard
+    list of each split, shards written, shards kept). step(done) after each shard."""
+    shards: dict[str, list[dict]] = {}
+    written = kept = done = 0
+    for split in sorted(by_split):
+        shards[split] = _plan_shards(split, by_split[split], metas, shard_size, dtype, n)
+        for sh in shards[split]:
+            path = folder / sh["file"]
+            done += sh["count"]
+            if _shard_intact(path, sh, old_shards.get(sh["file"]), n, dtype):
+                kept += 1
+                step(done)
+                continue
+            _write_shard(path, sh.pop("_members"), n, dtype)
+            written += 1
+            step(done)
+        for sh in shards[split]:
+            sh.pop("_members", None)
+    return shards, written, kept
+
+
+def _consolidate_card(out: Path, folder: Path, command: str | None, doc: dict, counts: dict,
+                      chosen: list[Selected], metas: dict, low: list[str], failed: int) -> Path:
+    """consolidated/README.md, the dataset card of a consolidation."""
     notes = ([f"split '{NO_SPLIT}': the build had no split CSV for these shapes (TetDataset(out, "
               f"'{NO_SPLIT}'); export writes them as 'train' in TD's all.csv)"]
              if NO_SPLIT in counts else [])
-    card = write_dataset_card(out, folder / "README.md", "consolidate", command, counts,
-                       [metas[s.key].get("metrics") or {} for s in chosen],
-                       {"low quality": len(low), "failed": failed,
-                        "low quality (included)": sum(s.low_quality for s in chosen)},
-                       {"resolution": doc["resolution"], "num_vertices": int(n),
-                        "hash": grid_hash, "source": doc["grid_source"]},
-                       ["`splits.json`: splits, shard list, channels, grid hash",
-                        "`<split>/<synset>/shard_<j>_<key>.npy`: (n, N, 7) "
-                        f"{dtype}, channels {', '.join(CHANNELS)} (deform in grid steps h, "
-                        "colour sRGB in [0, 1]); read with tetrapipe.pipeline.dataset.TetDataset",
-                        *(["`grid.npz`: the grid file the records were fitted on"]
-                          if grid_file else [])], notes)
-    return {**doc, "shards_written": written, "shards_kept": kept, "card": str(card),
-            "failed": failed}
+    return write_dataset_card(
+        out, folder / "README.md", "consolidate", command, counts,
+        [metas[s.key].get("metrics") or {} for s in chosen],
+        {"low quality": len(low), "failed": failed,
+         "low quality (included)": sum(s.low_quality for s in chosen)},
+        {"resolution": doc["resolution"], "num_vertices": doc["num_vertices"],
+         "hash": doc["grid_hash"], "source": doc["grid_source"]},
+        ["`splits.json`: splits, shard list, channels, grid hash",
+         "`<split>/<synset>/shard_<j>_<key>.npy`: (n, N, 7) "
+         f"{doc['dtype']}, channels {', '.join(CHANNELS)} (deform in grid steps h, "
+         "colour sRGB in [0, 1]); read with tetrapipe.pipeline.dataset.TetDataset",
+         *(["`grid.npz`: the grid file the records were fitted on"]
+           if doc["grid_file"] else [])], notes)
 
 
 def _remove_unlisted(folder: Path, listed: set[str]) -> None:

@@ -16,7 +16,6 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from tetrapipe.pipeline import dataset as ds
 from tetrapipe.pipeline import grid as G
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline import quartet as Q

@@ -815,31 +815,54 @@ def _chair_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
     armrests True | False (p 0.35 / 0.65), arm_height (above the seat top) [0.18, 0.34],
     arm_thickness [0.11, 0.14], arm_width [0.11, 0.15], arm_front_inset [-0.02, 0.15].
     """
-    u, pick = draw.u, draw.pick
-    H = 1.9
-    w, d = u("seat_width", 0.75, 1.3), u("seat_depth", 0.7, 1.15)
-    top, st = u("seat_height", 0.72, 1.1), u("seat_thickness", 0.12, 0.22)
-    tilt = np.radians(u("back_tilt_deg", 0.0, 20.0))
-    bt, bw = u("back_thickness", 0.11, 0.18), w * u("back_width_frac", 0.75, 1.0)
-    style = pick("back_style", ("solid", "vertical_slats", "horizontal_slats"), [0.4, 0.35, 0.25])
-    n_slats = pick("back_slats_drawn", (1, 2, 3, 4, 5))
-    pw, rh = u("back_post_width", 0.11, 0.15), u("back_rail_height", 0.12, 0.22)
-    sw = u("back_slat_width", 0.11, 0.15)
-    legs_kind = pick("leg_style", ("3", "4", "5", "pedestal"), [0.15, 0.55, 0.1, 0.2])
-    lt, inset = u("leg_thickness", 0.11, 0.18), u("leg_inset", 0.0, 0.08)
-    splay = np.radians(u("leg_splay_deg", 0.0, 6.0))
-    n_str = pick("stretchers", (0, 2, 4), [0.35, 0.35, 0.3])
-    hs, sth = u("stretcher_height_frac", 0.2, 0.5), u("stretcher_thickness", 0.11, 0.14)
-    rc, nf = u("pedestal_radius", 0.07, 0.11), pick("pedestal_feet", (4, 5))
-    fl, fh = u("pedestal_foot_length", 0.35, 0.6), u("pedestal_foot_height", 0.11, 0.14)
-    arms = pick("armrests", (True, False), [0.35, 0.65])
-    ah, at = u("arm_height", 0.18, 0.34), u("arm_thickness", 0.11, 0.14)
-    aw, af = u("arm_width", 0.11, 0.15), u("arm_front_inset", -0.02, 0.15)
+    for kind, name, *args in _CHAIR_DRAWS:   # every draw first, in the table's order
+        getattr(draw, kind)(name, *args)
+    p = draw.params
+    w, d, top, st = p["seat_width"], p["seat_depth"], p["seat_height"], p["seat_thickness"]
+    out = {"seat": _box([-w / 2, top - st, -d / 2], [w / 2, top, d / 2]),
+           "back": _chair_back(draw)}
+    out.update(_chair_legs(draw))
+    if p["armrests"]:
+        out["arms"] = _chair_arms(p)
+    return out
 
-    seat = _box([-w / 2, top - st, -d / 2], [w / 2, top, d / 2])
-    # Back, built upright then tilted about the seat top at the back's mid-plane; it starts
-    # 0.7 st down inside the seat so it stays embedded at any tilt.
-    bh = (H - top - bt / 2 * np.sin(tilt)) / np.cos(tilt)
+
+#: the chair's draws in the rng's order (which makes a member's identity): (draw.u, name, lo,
+#: hi) or (draw.pick, name, options[, probabilities])
+_CHAIR_DRAWS = (
+    ("u", "seat_width", 0.75, 1.3), ("u", "seat_depth", 0.7, 1.15),
+    ("u", "seat_height", 0.72, 1.1), ("u", "seat_thickness", 0.12, 0.22),
+    ("u", "back_tilt_deg", 0.0, 20.0),
+    ("u", "back_thickness", 0.11, 0.18), ("u", "back_width_frac", 0.75, 1.0),
+    ("pick", "back_style", ("solid", "vertical_slats", "horizontal_slats"), [0.4, 0.35, 0.25]),
+    ("pick", "back_slats_drawn", (1, 2, 3, 4, 5)),
+    ("u", "back_post_width", 0.11, 0.15), ("u", "back_rail_height", 0.12, 0.22),
+    ("u", "back_slat_width", 0.11, 0.15),
+    ("pick", "leg_style", ("3", "4", "5", "pedestal"), [0.15, 0.55, 0.1, 0.2]),
+    ("u", "leg_thickness", 0.11, 0.18), ("u", "leg_inset", 0.0, 0.08),
+    ("u", "leg_splay_deg", 0.0, 6.0),
+    ("pick", "stretchers", (0, 2, 4), [0.35, 0.35, 0.3]),
+    ("u", "stretcher_height_frac", 0.2, 0.5), ("u", "stretcher_thickness", 0.11, 0.14),
+    ("u", "pedestal_radius", 0.07, 0.11), ("pick", "pedestal_feet", (4, 5)),
+    ("u", "pedestal_foot_length", 0.35, 0.6), ("u", "pedestal_foot_height", 0.11, 0.14),
+    ("pick", "armrests", (True, False), [0.35, 0.65]),
+    ("u", "arm_height", 0.18, 0.34), ("u", "arm_thickness", 0.11, 0.14),
+    ("u", "arm_width", 0.11, 0.15), ("u", "arm_front_inset", -0.02, 0.15),
+)
+_CHAIR_HEIGHT = 1.9
+
+
+def _chair_back(draw: _Draw) -> trimesh.Trimesh:
+    """The back, built upright then tilted about the seat top at the back's mid-plane; it
+    starts 0.7 seat thicknesses down inside the seat so it stays embedded at any tilt.
+    Records back_height and back_slats in draw.params."""
+    p = draw.params
+    d, top, st = p["seat_depth"], p["seat_height"], p["seat_thickness"]
+    tilt = np.radians(p["back_tilt_deg"])
+    bt, bw = p["back_thickness"], p["seat_width"] * p["back_width_frac"]
+    style, n_slats = p["back_style"], p["back_slats_drawn"]
+    pw, rh, sw = p["back_post_width"], p["back_rail_height"], p["back_slat_width"]
+    bh = (_CHAIR_HEIGHT - top - bt / 2 * np.sin(tilt)) / np.cos(tilt)
     draw.params["back_height"] = float(bh)
     y0, y1, z0, z1 = top - 0.7 * st, top + bh, d / 2 - bt, d / 2
     interior = bw - 2 * pw
@@ -869,11 +892,20 @@ def _chair_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
     back = _cat(back_parts)
     back.apply_transform(trimesh.transformations.rotation_matrix(tilt, [1, 0, 0],
                                                                  [0, top, d / 2 - bt / 2]))
-    out = {"seat": seat, "back": back}
+    return back
 
+
+def _chair_legs(draw: _Draw) -> dict[str, trimesh.Trimesh]:
+    """{"legs"[, "stretchers"]}: a pedestal (column, hub, feet) or 3 / 4 / 5 splayed legs,
+    stretchers on four-legged chairs only. Records legs and stretchers in draw.params."""
+    p = draw.params
+    w, d, top, st = p["seat_width"], p["seat_depth"], p["seat_height"], p["seat_thickness"]
+    lt, inset = p["leg_thickness"], p["leg_inset"]
     ytop = top - st / 2                          # legs reach half-way into the seat
     rx, rz = w / 2 - inset - lt / 2, d / 2 - inset - lt / 2
-    if legs_kind == "pedestal":
+    if p["leg_style"] == "pedestal":
+        rc, nf = p["pedestal_radius"], p["pedestal_feet"]
+        fl, fh = p["pedestal_foot_length"], p["pedestal_foot_height"]
         feet = []
         for k in range(nf):
             f = _box([-fh / 2, 0.0, -fh / 2], [fh / 2, fh, fl])   # along +Z, turned
@@ -881,49 +913,56 @@ def _chair_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:
                 2 * np.pi * k / nf, [0, 1, 0])))
         column = _cylinder([0, 0.05, 0], [0, ytop, 0], rc)
         hub = _cylinder([0, 0.0, 0], [0, fh + 0.06, 0], 1.4 * rc)
-        out["legs"] = _cat([column, hub] + feet)
         draw.params["legs"] = 1
         draw.params["stretchers"] = 0
+        return {"legs": _cat([column, hub] + feet)}
+    nl = int(p["leg_style"])
+    if nl == 4:
+        c = np.array([[sx * rx, sz * rz] for sx in (-1, 1) for sz in (-1, 1)])
     else:
-        nl = int(legs_kind)
-        if nl == 4:
-            c = np.array([[sx * rx, sz * rz] for sx in (-1, 1) for sz in (-1, 1)])
-        else:
-            th = np.pi / 2 + 2 * np.pi * np.arange(nl) / nl   # one leg at the back centre
-            c = np.stack([rx * np.cos(th), rz * np.sin(th)], 1)
-            c[np.abs(c) < 1e-12] = 0.0
-        dirs = c / np.linalg.norm(c, axis=1, keepdims=True)
-        off = ytop * np.tan(splay) * dirs                     # foot displacement (x, z)
-        out["legs"] = _cat([_shear_bottom(_box([x - lt / 2, 0.0, z - lt / 2],
-                                               [x + lt / 2, ytop, z + lt / 2]),
-                                          ytop / 2, [ox, 0.0, oz])
-                            for (x, z), (ox, oz) in zip(c, off)])
-        draw.params["legs"] = nl
-        if nl != 4:
-            draw.params["stretchers"] = 0            # only four-legged chairs have them
-        elif n_str:
-            ys = hs * ytop
-            X = rx + abs(off[0, 0]) * (1 - ys / ytop)        # leg centres at ys
-            Z = rz + abs(off[0, 1]) * (1 - ys / ytop)
-            h2 = sth / 2
-            bars = [_box([sx * X - h2, ys - h2, -Z], [sx * X + h2, ys + h2, Z])
-                    for sx in (-1, 1)]
-            if n_str == 4:
-                bars += [_box([-X, ys - h2, sz * Z - h2], [X, ys + h2, sz * Z + h2])
-                         for sz in (-1, 1)]
-            out["stretchers"] = _cat(bars)
-    if arms:
-        ya = top + ah
-        zf = -d / 2 + af
-        zr = d / 2 - bt / 2 + (ya - at / 2 - top) * np.tan(tilt)   # into the back's mid-plane
-        pieces = []
-        for sx in (-1, 1):
-            x0, x1 = sorted((sx * (w / 2 - aw), sx * w / 2))
-            pieces += [_box([x0, ya - at, zf], [x1, ya, zr]),                  # rest
-                       _box([x0, top - st / 2, zf], [x1, ya - 0.02, zf + aw]),  # front post
-                       _box([x0, top - st / 2, d / 2 - bt - aw], [x1, ya - 0.02, d / 2 - bt])]
-        out["arms"] = _cat(pieces)
+        th = np.pi / 2 + 2 * np.pi * np.arange(nl) / nl   # one leg at the back centre
+        c = np.stack([rx * np.cos(th), rz * np.sin(th)], 1)
+        c[np.abs(c) < 1e-12] = 0.0
+    dirs = c / np.linalg.norm(c, axis=1, keepdims=True)
+    off = ytop * np.tan(np.radians(p["leg_splay_deg"])) * dirs   # foot displacement (x, z)
+    out = {"legs": _cat([_shear_bottom(_box([x - lt / 2, 0.0, z - lt / 2],
+                                            [x + lt / 2, ytop, z + lt / 2]),
+                                       ytop / 2, [ox, 0.0, oz])
+                         for (x, z), (ox, oz) in zip(c, off)])}
+    draw.params["legs"] = nl
+    n_str = p["stretchers"]
+    if nl != 4:
+        draw.params["stretchers"] = 0            # only four-legged chairs have them
+    elif n_str:
+        ys = p["stretcher_height_frac"] * ytop
+        X = rx + abs(off[0, 0]) * (1 - ys / ytop)        # leg centres at ys
+        Z = rz + abs(off[0, 1]) * (1 - ys / ytop)
+        h2 = p["stretcher_thickness"] / 2
+        bars = [_box([sx * X - h2, ys - h2, -Z], [sx * X + h2, ys + h2, Z])
+                for sx in (-1, 1)]
+        if n_str == 4:
+            bars += [_box([-X, ys - h2, sz * Z - h2], [X, ys + h2, sz * Z + h2])
+                     for sz in (-1, 1)]
+        out["stretchers"] = _cat(bars)
     return out
+
+
+def _chair_arms(p: dict) -> trimesh.Trimesh:
+    """Two armrests, each a rest from the front post into the back's mid-plane and two
+    posts down into the seat."""
+    w, d, top, st = p["seat_width"], p["seat_depth"], p["seat_height"], p["seat_thickness"]
+    tilt, bt = np.radians(p["back_tilt_deg"]), p["back_thickness"]
+    at, aw = p["arm_thickness"], p["arm_width"]
+    ya = top + p["arm_height"]
+    zf = -d / 2 + p["arm_front_inset"]
+    zr = d / 2 - bt / 2 + (ya - at / 2 - top) * np.tan(tilt)   # into the back's mid-plane
+    pieces = []
+    for sx in (-1, 1):
+        x0, x1 = sorted((sx * (w / 2 - aw), sx * w / 2))
+        pieces += [_box([x0, ya - at, zf], [x1, ya, zr]),                  # rest
+                   _box([x0, top - st / 2, zf], [x1, ya - 0.02, zf + aw]),  # front post
+                   _box([x0, top - st / 2, d / 2 - bt - aw], [x1, ya - 0.02, d / 2 - bt])]
+    return _cat(pieces)
 
 
 def _airplane_member(draw: _Draw) -> dict[str, trimesh.Trimesh]:

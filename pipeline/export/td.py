@@ -669,72 +669,18 @@ def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, m
     for done, (synset_td, model_td, path) in enumerate(samples):
         if progress is not None:
             progress(done, len(samples))
-        try:
-            synset, model_id = import_name(synset_td), import_name(model_td)
-        except TDError as exc:      # no folder to write a failure.json into: reported only
-            summary.failed += 1
-            summary.failures.append({"synset": mf.printable(synset_td),
-                                     "model_id": mf.printable(model_td), "reason": "bad_name",
-                                     "message": f"{path}: {exc}"})
+        names = _record_names(synset_td, model_td, path, seen, summary)
+        if names is None:
             continue
-        if (synset, model_id) in seen:      # <synset>/<model>/a/ and .../b/: the first wins
-            summary.failed += 1
-            summary.failures.append({"synset": synset, "model_id": model_id, "reason": "bad_name",
-                                     "message": f"{path}: names the record {synset}/{model_id} "
-                                                f"that {seen[(synset, model_id)]} made"})
-            continue
-        seen[(synset, model_id)] = str(path)
+        synset, model_id = names
         folder = mf.record_folder(out, synset, model_id)
         split = splits.get(model_td, "train")
         try:
-            real = os.path.realpath(path)
-            if os.path.commonpath([src_real, real]) != src_real:
-                err = TDError(f"{path}: a symlink to outside {src} (its real path is {real}); "
-                              f"not read")
-                err.reason = "outside_source"
-                raise err
-            try:
-                split = mf.check_split(split or "train", td=True)
-            except ValueError as exc:
-                err = TDError(f"{src / SPLITS_NAME}: {model_td}'s {exc}")
-                err.reason = "bad_name"
-                raise err from None
-            sha = mf.hash_file(path)
-            sdf_td, deform_td, color_td = read_sample(path, grid.num_vertices)
-            sdf, deform, color = from_td(sdf_td, deform_td, color_td)
-            mv, mfaces, mc = _mesh_of(grid, sdf, deform, color)
-            metrics: dict = {"status": "imported"}
-            mesh_src = sources.get((synset_td, model_td), sources.get((synset, model_id)))
-            if mesh_src is not None:
-                shape = load_shape(mesh_src)
-                metrics = surface_metrics(mv, mfaces, shape.vertices, shape.faces, grid.spacing,
-                                          n_samples=n_samples, path=mesh_src)
-                summary.scored += 1
-            hashes = {str(path.resolve()): sha}
-            imported = {"format": "td", "source": str(path.resolve()), "sha256": sha,
-                        "scored_against": None if mesh_src is None else str(mesh_src)}
-            if (synset_td, model_td) != (synset, model_id):
-                imported["td_names"] = {"synset": synset_td, "model_id": model_td}
-            meta = {"source": str(path.resolve()), "source_files": hashes, "grid": gdoc,
-                    "config": {"preset": "import-td"}, "config_hash": IMPORT_CONFIG_HASH,
-                    "key": store.record_key(hashes, IMPORT_CONFIG_HASH, ghash),
-                    "metrics": metrics, "metrics_version": METRICS_VERSION,
-                    "imported": imported,
-                    "warnings": [], "timings": {},
-                    "mesh": {"vertices": int(len(mv)), "faces": int(len(mfaces))}}
-            store.write_record(folder, sdf=sdf, deform=deform, color=color, meta=meta,
-                               mesh=(mv, mfaces, mc))
-            mf.clear_failure(folder)
-            summary.imported += 1
+            split = _check_sample(src, src_real, path, model_td, split)
+            _import_sample(folder, path, (synset_td, model_td), names, grid, ghash, gdoc,
+                           sources, n_samples, summary)
         except Exception as exc:  # noqa: BLE001 - one bad file never stops the import
-            reason = getattr(exc, "reason", "unreadable")
-            msg = str(exc) if isinstance(exc, (TDError, ValueError)) else type(exc).__name__
-            mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
-                             message=msg, source=str(path), config_hash=IMPORT_CONFIG_HASH,
-                             grid_hash=ghash)
-            summary.failed += 1
-            summary.failures.append({"synset": synset, "model_id": model_id, "reason": reason,
-                                     "message": msg})
+            reason = _import_failed(folder, names, path, ghash, exc, summary)
             split = "train" if reason == "bad_name" else split
         try:
             split = mf.check_split(split, td=True)
@@ -757,6 +703,94 @@ def _import_locked(src, out, grid_file, grid, ghash, samples, splits, sources, m
         "finished_at": mf.now_iso(), "summary": {k: v for k, v in summary.to_dict().items()
                                                  if k != "failures"}})
     return summary
+
+
+def _record_names(synset_td: str, model_td: str, path: Path, seen: dict,
+                  summary: ImportSummary) -> tuple[str, str] | None:
+    """(synset, model id) of the record a TD sample becomes, or None (counted as a failure
+    in `summary`) for a bad name or one an earlier sample already made."""
+    try:
+        synset, model_id = import_name(synset_td), import_name(model_td)
+    except TDError as exc:      # no folder to write a failure.json into: reported only
+        summary.failed += 1
+        summary.failures.append({"synset": mf.printable(synset_td),
+                                 "model_id": mf.printable(model_td), "reason": "bad_name",
+                                 "message": f"{path}: {exc}"})
+        return None
+    if (synset, model_id) in seen:      # <synset>/<model>/a/ and .../b/: the first wins
+        summary.failed += 1
+        summary.failures.append({"synset": synset, "model_id": model_id, "reason": "bad_name",
+                                 "message": f"{path}: names the record {synset}/{model_id} "
+                                            f"that {seen[(synset, model_id)]} made"})
+        return None
+    seen[(synset, model_id)] = str(path)
+    return synset, model_id
+
+
+def _check_sample(src: Path, src_real: str, path: Path, model_td: str, split) -> str:
+    """The sample's checked split; TDError (with `reason`) for a sample file outside SRC
+    (outside_source) or a split all.csv gives that is no valid name (bad_name)."""
+    real = os.path.realpath(path)
+    if os.path.commonpath([src_real, real]) != src_real:
+        err = TDError(f"{path}: a symlink to outside {src} (its real path is {real}); "
+                      f"not read")
+        err.reason = "outside_source"
+        raise err
+    try:
+        return mf.check_split(split or "train", td=True)
+    except ValueError as exc:
+        err = TDError(f"{src / SPLITS_NAME}: {model_td}'s {exc}")
+        err.reason = "bad_name"
+        raise err from None
+
+
+def _import_sample(folder: Path, path: Path, td_names: tuple[str, str], names: tuple[str, str],
+                   grid: TetGrid, ghash: str, gdoc: dict, sources: dict, n_samples: int,
+                   summary: ImportSummary) -> None:
+    """One TD sample -> a record in `folder` (sample.npz, mesh.ply, meta.json), scored
+    against its source mesh when `sources` has it."""
+    sha = mf.hash_file(path)
+    sdf_td, deform_td, color_td = read_sample(path, grid.num_vertices)
+    sdf, deform, color = from_td(sdf_td, deform_td, color_td)
+    mv, mfaces, mc = _mesh_of(grid, sdf, deform, color)
+    metrics: dict = {"status": "imported"}
+    mesh_src = sources.get(td_names, sources.get(names))
+    if mesh_src is not None:
+        shape = load_shape(mesh_src)
+        metrics = surface_metrics(mv, mfaces, shape.vertices, shape.faces, grid.spacing,
+                                  n_samples=n_samples, path=mesh_src)
+        summary.scored += 1
+    hashes = {str(path.resolve()): sha}
+    imported = {"format": "td", "source": str(path.resolve()), "sha256": sha,
+                "scored_against": None if mesh_src is None else str(mesh_src)}
+    if td_names != names:
+        imported["td_names"] = {"synset": td_names[0], "model_id": td_names[1]}
+    meta = {"source": str(path.resolve()), "source_files": hashes, "grid": gdoc,
+            "config": {"preset": "import-td"}, "config_hash": IMPORT_CONFIG_HASH,
+            "key": store.record_key(hashes, IMPORT_CONFIG_HASH, ghash),
+            "metrics": metrics, "metrics_version": METRICS_VERSION,
+            "imported": imported,
+            "warnings": [], "timings": {},
+            "mesh": {"vertices": int(len(mv)), "faces": int(len(mfaces))}}
+    store.write_record(folder, sdf=sdf, deform=deform, color=color, meta=meta,
+                       mesh=(mv, mfaces, mc))
+    mf.clear_failure(folder)
+    summary.imported += 1
+
+
+def _import_failed(folder: Path, names: tuple[str, str], path: Path, ghash: str,
+                   exc: Exception, summary: ImportSummary) -> str:
+    """Record a sample that could not be imported (failure.json, `summary`); its reason."""
+    synset, model_id = names
+    reason = getattr(exc, "reason", "unreadable")
+    msg = str(exc) if isinstance(exc, (TDError, ValueError)) else type(exc).__name__
+    mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
+                     message=msg, source=str(path), config_hash=IMPORT_CONFIG_HASH,
+                     grid_hash=ghash)
+    summary.failed += 1
+    summary.failures.append({"synset": synset, "model_id": model_id, "reason": reason,
+                             "message": msg})
+    return reason
 
 
 def _gate(scored: bool) -> mf.QualityGate:

@@ -155,7 +155,7 @@ _PENDING: set[str] = set()      # files exempt from the scan (none)
 
 def test_every_loader_refuses_pickles():
     bad = []
-    for sub in ("pipeline", "fitting", "flows", "bench"):
+    for sub in ("pipeline", "fitting", "flows", "toydata", "bench"):
         for path in sorted((ROOT / sub).rglob("*.py")):
             rel = path.relative_to(ROOT).as_posix()
             if rel in _PENDING:

@@ -137,6 +137,28 @@ def test_item2_sample_bomb_refused_before_decompressing(tmp_path):
     _refused_fast(lambda: td.read_sample(p, N16), "more than a sample")   # file size
 
 
+def test_item2_import_of_a_sample_bomb_never_loads_torch(tmp_path):
+    """`tetrapipe import` of a tree whose only sample.pth is a deflate bomb fails that shape
+    (exit 3, a failed manifest entry) from the zip directory alone: torch, trimesh and the
+    metric code are never loaded, so the whole command stays within numpy's start-up."""
+    import subprocess
+
+    p = tmp_path / "td" / "02691156" / "bomb" / "mesh_data" / "sample.pth"
+    p.parent.mkdir(parents=True)
+    H.sample_bomb(p, n=2_000_000)
+    grid = Path(__file__).parent / "data" / "td_grids" / "16_tets.npz"
+    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
+            f"sys.argv = ['tetrapipe', 'import', {str(tmp_path / 'td')!r}, {str(tmp_path / 'o')!r},"
+            f" '--grid', {str(grid)!r}, '--no-progress']\n"
+            "try:\n    main()\nexcept SystemExit as e:\n"
+            "    print(e.code, sorted(m for m in ('torch', 'trimesh', 'igl') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[-2] == "3 []", r.stdout + r.stderr
+    assert "imported 0, failed 1" in r.stderr
+    entry = json.loads((tmp_path / "o" / "manifest.jsonl").read_text().splitlines()[0])
+    assert (entry["model_id"], entry["status"]) == ("bomb", "failed")
+
+
 def test_item2_record_sample_bomb_refused(imported):
     folder = imported / "02691156" / "a"
     with __import__("zipfile").ZipFile(folder / store.SAMPLE_NAME, "w",

@@ -43,16 +43,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from tetrapipe.pipeline import atomic, store
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline.grid import TetGrid, copy_grid_file, grid_meta, load_grid
-from tetrapipe.pipeline.ingest import load_shape
 from tetrapipe.pipeline.lock import BuildLock, BuildLocked
-from tetrapipe.pipeline.marching import marching_tets
 from tetrapipe.pipeline.shapenet import discover, name_hash, safe_id
-from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, surface_metrics
 
 try:
     from numpy._core.multiarray import _reconstruct
@@ -127,6 +123,8 @@ def grid_path(dest: str | Path, resolution: int) -> Path:
 
 def write_sample(path: str | Path, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray) -> None:
     """``torch.save([sdf, deform, color])`` of float32 CPU tensors, atomically."""
+    import torch
+
     buf = io.BytesIO()
     torch.save([torch.from_numpy(np.ascontiguousarray(a, np.float32)) for a in (sdf, deform, color)],
                buf)
@@ -149,6 +147,8 @@ def read_sample(path: str | Path, num_vertices: int | None = None
     """
     path = Path(path)
     _check_sample_size(path, num_vertices)
+    import torch  # after the size check: a refused file never pays torch's start-up
+
     try:
         with torch.serialization.safe_globals(_numpy_globals()):
             obj = torch.load(path, map_location="cpu", weights_only=True)
@@ -556,6 +556,10 @@ def find_samples(src: str | Path) -> list[tuple[str, str, Path]]:
 def _mesh_of(grid: TetGrid, sdf: np.ndarray, deform: np.ndarray, color: np.ndarray):
     """The record's mesh as TD extracts it: marched on sign(sdf) at the deformed grid
     (vertices at the crossing edges' midpoints), colours interpolated alike."""
+    import torch
+
+    from tetrapipe.pipeline.marching import marching_tets
+
     v = torch.from_numpy(grid.vertices + deform * np.float32(grid.spacing))
     s = torch.from_numpy(np.where(sdf < 0, -1.0, 1.0).astype(np.float32))
     with torch.no_grad():
@@ -748,9 +752,14 @@ def _import_sample(folder: Path, path: Path, td_names: tuple[str, str], names: t
                    grid: TetGrid, ghash: str, gdoc: dict, sources: dict, n_samples: int,
                    summary: ImportSummary) -> None:
     """One TD sample -> a record in `folder` (sample.npz, mesh.ply, meta.json), scored
-    against its source mesh when `sources` has it."""
+    against its source mesh when `sources` has it. The mesh, metric and torch code load
+    here, once a sample is read: a tree of refused files (a deflate bomb) is done in the
+    start-up of a numpy process (issue 27's bound: 2 s, 300 MB)."""
     sha = mf.hash_file(path)
     sdf_td, deform_td, color_td = read_sample(path, grid.num_vertices)
+    from tetrapipe.pipeline.ingest import load_shape
+    from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, surface_metrics
+
     sdf, deform, color = from_td(sdf_td, deform_td, color_td)
     mv, mfaces, mc = _mesh_of(grid, sdf, deform, color)
     metrics: dict = {"status": "imported"}

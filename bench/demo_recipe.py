@@ -32,10 +32,11 @@ import numpy as np
 import torch
 from sample_components import folder_stats  # bench/sample_components.py
 
+from tetrapipe.diffusion.batches import load_training_set
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
 from tetrapipe.diffusion.process import alpha_sigma, logsnr_schedule
 from tetrapipe.diffusion.sample import LoadedRun, sample
-from tetrapipe.diffusion.train import load_training_set, train
+from tetrapipe.diffusion.train import train
 from tetrapipe.fitting.preview import preview_grid
 
 GROUPS = {"sdf": [0], "deform": [1, 2, 3], "colour": [4, 5, 6]}

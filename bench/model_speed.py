@@ -40,9 +40,10 @@ from pathlib import Path
 import torch
 from machine import cpu_name  # bench/machine.py (the script's folder is on sys.path)
 
+from tetrapipe.diffusion.batches import dataset_folder, load_training_set
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
 from tetrapipe.diffusion.extract import extract_mesh
-from tetrapipe.diffusion.train import Trainer, dataset_folder, load_training_set
+from tetrapipe.diffusion.train import Trainer
 from tetrapipe.pipeline.dataset import denormalize
 from tetrapipe.pipeline.grid import make_grid
 

@@ -28,8 +28,9 @@ import torch
 from machine import cpu_name  # bench/machine.py
 from torch.profiler import ProfilerActivity, profile
 
+from tetrapipe.diffusion.batches import load_training_set
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
-from tetrapipe.diffusion.train import Trainer, load_training_set
+from tetrapipe.diffusion.train import Trainer
 
 
 def make_variant(dataset: str, run_dir: Path, mcfg: ModelConfig, prune, batch: int,

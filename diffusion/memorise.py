@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from tetrapipe.diffusion.train import load_training_set
+from tetrapipe.diffusion.batches import load_training_set
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline import store
 from tetrapipe.pipeline.ingest import load_shape

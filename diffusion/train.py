@@ -18,161 +18,61 @@ Run folder (everything written atomically except the appended loss log):
   matches the weights.
 - `loss.png`: the loss curve (raw and moving average, log scale), drawn with Pillow.
 - `config.json`, `summary.json`: the configs and the last run's summary.
-The log and the plot are the `LossLog` and `LossPlot` callbacks; `progress` is `ProgressEvents`.
+The log and the plot are the `LossLog` and `LossPlot` callbacks; `progress` is `ProgressEvents`
+(`tetrapipe.diffusion.train_log`, which holds the writers); the split and its batches come from
+`tetrapipe.diffusion.batches`. Both modules' public names are re-exported here.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import io
 import json
 import math
 import time
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
-from PIL import Image, ImageDraw, ImageFont
 
-from tetrapipe.diffusion.config import AMP_MODES as AMP_MODES  # `X as X`: re-exported here
+from tetrapipe.diffusion.batches import STD_FLOOR as STD_FLOOR  # `X as X`: re-exported here
+from tetrapipe.diffusion.batches import BatchSource as BatchSource
+from tetrapipe.diffusion.batches import dataset_folder as dataset_folder
+from tetrapipe.diffusion.batches import load_training_set as load_training_set
+from tetrapipe.diffusion.batches import pick_split as pick_split
+from tetrapipe.diffusion.config import AMP_MODES as AMP_MODES
 from tetrapipe.diffusion.config import LR_SCHEDULES as LR_SCHEDULES
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
 from tetrapipe.diffusion.config import scaled_resolutions as scaled_resolutions
 from tetrapipe.diffusion.hierarchy import build_hierarchy
 from tetrapipe.diffusion.process import EMA, Diffusion, DiffusionConfig
 from tetrapipe.diffusion.prune import prune as prune_hierarchy
+from tetrapipe.diffusion.train_log import LOSS_COLUMNS as LOSS_COLUMNS
+from tetrapipe.diffusion.train_log import LOSS_CSV_NAME as LOSS_CSV_NAME
+from tetrapipe.diffusion.train_log import LOSS_PNG_NAME as LOSS_PNG_NAME
+from tetrapipe.diffusion.train_log import LossLog as LossLog
+from tetrapipe.diffusion.train_log import LossPlot as LossPlot
+from tetrapipe.diffusion.train_log import ProgressEvents as ProgressEvents
+from tetrapipe.diffusion.train_log import StepRow as StepRow
+from tetrapipe.diffusion.train_log import TrainerCallback as TrainerCallback
+from tetrapipe.diffusion.train_log import moving_average as moving_average
+from tetrapipe.diffusion.train_log import plot_loss_png as plot_loss_png
+from tetrapipe.diffusion.train_log import read_loss_log as read_loss_log
+from tetrapipe.diffusion.train_log import write_loss_png as write_loss_png
 from tetrapipe.diffusion.unet import TetUNet
 from tetrapipe.pipeline import atomic
-from tetrapipe.pipeline.dataset import (
-    CONSOLIDATED_DIR,
-    SPLITS_NAME,
-    TetDataset,
-    consolidate,
-    dataset_grid,
-    normalize,
-)
+from tetrapipe.pipeline.dataset import dataset_grid
 from tetrapipe.pipeline.devices import resolve_device
 from tetrapipe.pipeline.grid import copy_grid_file
 
 CHECKPOINT_NAME = "checkpoint.pt"
-LOSS_CSV_NAME = "loss.csv"
-LOSS_PNG_NAME = "loss.png"
 CONFIG_NAME = "config.json"
 SUMMARY_NAME = "summary.json"
-LOSS_COLUMNS = ("step", "loss", "grad_norm", "lr", "seconds")
 CHECKPOINT_FORMAT = 1
 
 
 #: TrainConfig.amp -> autocast dtype (None: float32 throughout)
 AMP_DTYPES = {None: None, "bf16": torch.bfloat16}
-
-
-# ---------------------------------------------------------------------------- data
-def dataset_folder(root: str | Path) -> Path:
-    """OUT/consolidated for a build output OUT (consolidating it first if needed), or
-    `root` itself when it already is a consolidated folder."""
-    root = Path(root)
-    if (root / SPLITS_NAME).is_file():
-        return root
-    folder = root / CONSOLIDATED_DIR
-    if not (folder / SPLITS_NAME).is_file():
-        consolidate(root)
-    return folder
-
-
-def pick_split(info: dict, split: str | None) -> str:
-    """The requested split, else "train" when present, else the only split."""
-    splits = list(info["splits"])
-    if split is not None:
-        return split
-    if "train" in splits:
-        return "train"
-    if len(splits) == 1:
-        return splits[0]
-    raise ValueError(f"several splits ({', '.join(splits)}) and no 'train': name one")
-
-
-def load_training_set(root: str | Path, split: str | None = None, sdf_band: int = 0):
-    """(TetDataset over the chosen split (normalised, non-surface masked, the sdf as a band of
-    `sdf_band` edges when > 0), consolidated folder)."""
-    folder = dataset_folder(root)
-    info = json.loads((folder / SPLITS_NAME).read_text())
-    ds = TetDataset(folder, pick_split(info, split), normalize=True, mask_non_surface=True,
-                    sdf_band=sdf_band)
-    if len(ds) == 0:
-        raise ValueError(f"{folder}: split {ds.split!r} is empty")
-    return ds, folder
-
-
-#: smallest per-channel std of the standardisation (a constant channel stays finite)
-STD_FLOOR = 0.02
-
-
-class BatchSource:
-    """Batches of normalised items, (B, N, 7) float32 (or (B, N_kept, 7) with `keep`).
-
-    A split of at most `preload_max_bytes` (in float32) is read once, through the
-    dataset's shards (`TetDataset.blocks`), and kept normalised in memory; a larger one is
-    read item by item (`dataset[i]`, a lookup in a memory-mapped shard) for each batch.
-
-    Shape indices of step s are a pure function of (seed, s): consecutive epochs are
-    independent permutations of the split, the batches walk through them in order.
-    """
-
-    def __init__(self, dataset, batch_size: int, seed: int, keep: np.ndarray | None = None,
-                 preload_max_bytes: int = 2 << 30):
-        self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
-        self.keep = None if keep is None else torch.as_tensor(keep, dtype=torch.long)
-        self.size = len(dataset)
-        n = int(dataset.info["num_vertices"])
-        self.items = None
-        if self.size * n * 7 * 4 <= preload_max_bytes:
-            # read through the dataset's shards block by block into one normalised array
-            x = np.empty((self.size, n, 7), np.float32)
-            for lo, block in dataset.blocks(max_rows=64):
-                x[lo:lo + len(block)] = normalize(block, dataset.deform_bound, dataset.edges,
-                                                  getattr(dataset, "sdf_band", 0),
-                                                  getattr(dataset, "adjacency", None))
-            self.items = self._select(torch.from_numpy(x))
-
-    def channel_stats(self, floor: float = STD_FLOOR) -> tuple[list[float], list[float]]:
-        """Per-channel mean and std (each a list of 7 floats, the std at least `floor`) of
-        the normalised split on the kept vertices, in float64 (streamed when not preloaded)."""
-        total = np.zeros(7)
-        total2 = np.zeros(7)
-        count = 0
-        chunks = ([self.items] if self.items is not None else
-                  (self._select(torch.stack([self.dataset[i] for i in range(lo, min(lo + 16, self.size))]))
-                   for lo in range(0, self.size, 16)))
-        for x in chunks:
-            x = x.double().reshape(-1, 7).numpy()
-            total += x.sum(0)
-            total2 += np.square(x).sum(0)
-            count += len(x)
-        mean = total / max(count, 1)
-        var = np.maximum(total2 / max(count, 1) - np.square(mean), 0.0)
-        return mean.tolist(), np.maximum(np.sqrt(var), floor).tolist()
-
-    def _select(self, x: torch.Tensor) -> torch.Tensor:
-        return x if self.keep is None else x.index_select(-2, self.keep).contiguous()
-
-    def indices(self, step: int) -> np.ndarray:
-        """(B,) int64 dataset indices of step `step`."""
-        pos = step * self.batch_size + np.arange(self.batch_size)
-        epoch, within = np.divmod(pos, self.size)
-        out = np.empty(self.batch_size, np.int64)
-        for e in np.unique(epoch):             # at most ceil(B / S) + 1 epochs per batch
-            perm = np.random.default_rng([self.seed, int(e)]).permutation(self.size)
-            sel = epoch == e
-            out[sel] = perm[within[sel]]
-        return out
-
-    def batch(self, step: int) -> torch.Tensor:
-        idx = self.indices(step)
-        if self.items is not None:
-            return self.items.index_select(0, torch.from_numpy(idx))
-        return self._select(torch.stack([self.dataset[int(i)] for i in idx]))
 
 
 # ---------------------------------------------------------------------------- model
@@ -336,198 +236,6 @@ def check_run_checkpoint(ck, path: str | Path, default_model: bool = True):
                   f"{MAX_MODEL_PARAMS:.3g} (tetrapipe.diffusion.train.MAX_MODEL_PARAMS)")
     return mcfg
 
-
-# ---------------------------------------------------------------------------- loss log
-def read_loss_log(path: str | Path) -> dict[str, np.ndarray]:
-    """loss.csv as columns {name: (rows,) float64} (empty arrays when missing)."""
-    path = Path(path)
-    cols = {c: [] for c in LOSS_COLUMNS}
-    if path.is_file():
-        with open(path, newline="") as fh:
-            for row in csv.DictReader(fh):
-                try:
-                    vals = {c: float(row[c]) for c in LOSS_COLUMNS}
-                except (KeyError, TypeError, ValueError):
-                    continue                   # a torn last line after a crash
-                for c in LOSS_COLUMNS:
-                    cols[c].append(vals[c])
-    return {c: np.asarray(v, np.float64) for c, v in cols.items()}
-
-
-def _truncate_loss_log(path: Path, last_step: int) -> None:
-    """Keep rows with step <= last_step (steps are 1-based: the number done)."""
-    log = read_loss_log(path)
-    keep = log["step"] <= last_step
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(LOSS_COLUMNS)
-    for i in np.nonzero(keep)[0]:
-        w.writerow([int(log["step"][i])] + [repr(float(log[c][i])) for c in LOSS_COLUMNS[1:]])
-    atomic.write_text(path, buf.getvalue())
-
-
-def _append_rows(path: Path, rows: list[tuple]) -> None:
-    new = not path.is_file()
-    with open(path, "a", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        if new:
-            w.writerow(LOSS_COLUMNS)
-        for r in rows:
-            w.writerow([int(r[0])] + [repr(float(v)) for v in r[1:]])
-
-
-def moving_average(y: np.ndarray, window: int) -> np.ndarray:
-    """(n,) trailing mean over up to `window` values (shorter at the start)."""
-    y = np.asarray(y, np.float64)
-    if len(y) == 0:
-        return y
-    c = np.concatenate([[0.0], np.cumsum(y)])
-    i = np.arange(1, len(y) + 1)
-    lo = np.maximum(i - window, 0)
-    return (c[i] - c[lo]) / (i - lo)
-
-
-def plot_loss_png(steps: np.ndarray, losses: np.ndarray, title: str = "training loss",
-                  size: tuple[int, int] = (720, 420)) -> bytes:
-    """PNG bytes of a loss curve: raw values (light) and a moving average (dark) against
-    the step, log10 y axis with decade grid lines and labelled axes (Pillow only)."""
-    w, h = size
-    img = Image.new("RGB", size, "white")
-    d = ImageDraw.Draw(img)
-    font = ImageFont.load_default()
-    left, right, top, bottom = 70, 20, 30, 45
-    d.text((left, 8), title, fill="black", font=font)
-    d.rectangle([left, top, w - right, h - bottom], outline="black")
-    steps = np.asarray(steps, np.float64)
-    y = np.asarray(losses, np.float64)
-    ok = np.isfinite(y) & (y > 0)
-    steps, y = steps[ok], y[ok]
-    if len(y) == 0:
-        d.text((left + 10, top + 10), "no data yet", fill="black", font=font)
-    else:
-        ly = np.log10(y)
-        lo, hi = math.floor(ly.min() * 4) / 4, math.ceil(ly.max() * 4) / 4
-        hi = hi if hi > lo else lo + 0.25
-        x0, x1 = float(steps.min()), float(steps.max())
-        x1 = x1 if x1 > x0 else x0 + 1.0
-
-        def px(s):
-            return left + (np.asarray(s) - x0) / (x1 - x0) * (w - left - right)
-
-        def py(v):
-            return h - bottom - (np.asarray(v) - lo) / (hi - lo) * (h - top - bottom)
-
-        for dec in np.arange(math.ceil(lo), math.floor(hi) + 1):
-            yy = float(py(dec))
-            d.line([left, yy, w - right, yy], fill=(220, 220, 220))
-            d.text((6, yy - 6), f"1e{int(dec)}", fill="black", font=font)
-        for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
-            s = x0 + frac * (x1 - x0)
-            xx = float(px(s))
-            d.line([xx, h - bottom, xx, h - bottom + 4], fill="black")
-            d.text((xx - 12, h - bottom + 8), f"{s:.0f}", fill="black", font=font)
-        d.text((w // 2 - 10, h - 16), "step", fill="black", font=font)
-        # keep the polyline a few thousand points long: sub-sample evenly
-        stride = max(1, len(y) // 4000)
-        pts = np.stack([px(steps[::stride]), py(ly[::stride])], 1)
-        if len(pts) > 1:
-            d.line(pts.ravel().tolist(), fill=(150, 180, 230), width=1)
-        avg = np.log10(moving_average(y, max(5, len(y) // 50)))
-        pts = np.stack([px(steps[::stride]), py(avg[::stride])], 1)
-        if len(pts) > 1:
-            d.line(pts.ravel().tolist(), fill=(20, 40, 140), width=2)
-        d.text((w - right - 200, top + 6), f"last avg {10 ** avg[-1]:.4g}", fill="black",
-               font=font)
-    buf = io.BytesIO()
-    img.save(buf, format="PNG")
-    return buf.getvalue()
-
-
-def write_loss_png(run_dir: str | Path) -> Path:
-    run_dir = Path(run_dir)
-    log = read_loss_log(run_dir / LOSS_CSV_NAME)
-    out = run_dir / LOSS_PNG_NAME
-    atomic.write_bytes(out, plot_loss_png(log["step"], log["loss"]))
-    return out
-
-
-# ---------------------------------------------------------------------------- callbacks
-class StepRow(NamedTuple):
-    """One optimiser step's loss-log row (the columns of LOSS_COLUMNS)."""
-
-    step: int               # steps done (1-based)
-    loss: float
-    grad_norm: float        # before clipping
-    lr: float
-    seconds: float          # training time of the run so far
-
-
-class TrainerCallback:
-    """Hooks of `Trainer.train` (nerfstudio's training callbacks, one method per place in
-    the loop); each default does nothing. The trainer calls them in its `callbacks` order."""
-
-    def on_start(self, trainer: "Trainer") -> None:
-        """After set-up and resume (trainer.step: the steps done), before the first step."""
-
-    def on_rows(self, trainer: "Trainer", rows: list[StepRow]) -> None:
-        """The rows of the steps since the last flush: at each log point, before each
-        checkpoint and at the time limit (never empty)."""
-
-    def on_log(self, trainer: "Trainer", loss: float) -> None:
-        """Every `log_every` steps, at the last step and at the time limit; loss: the mean
-        of the rows flushed just before."""
-
-    def on_checkpoint(self, trainer: "Trainer") -> None:
-        """After the loop wrote RUN/checkpoint.pt."""
-
-    def on_end(self, trainer: "Trainer", summary: dict) -> None:
-        """After RUN/summary.json; summary: what `Trainer.train` returns."""
-
-
-class LossLog(TrainerCallback):
-    """RUN/loss.csv: rows past the resumed step (written before a crash) are dropped at the
-    start, so the log matches the weights; each flush appends its rows."""
-
-    def on_start(self, trainer: "Trainer") -> None:
-        _truncate_loss_log(trainer.run_dir / LOSS_CSV_NAME, trainer.step)
-
-    def on_rows(self, trainer: "Trainer", rows: list[StepRow]) -> None:
-        _append_rows(trainer.run_dir / LOSS_CSV_NAME, rows)
-
-
-class LossPlot(TrainerCallback):
-    """RUN/loss.png, redrawn at every checkpoint and at the end of a call that ran no step
-    (a fresh steps=0 run, or a finished one called again)."""
-
-    def on_checkpoint(self, trainer: "Trainer") -> None:
-        write_loss_png(trainer.run_dir)
-
-    def on_end(self, trainer: "Trainer", summary: dict) -> None:
-        if summary["steps_done"] == 0:
-            write_loss_png(trainer.run_dir)
-
-
-class ProgressEvents(TrainerCallback):
-    """`train`'s `progress` hook: fn(event dict) with event "start" (step, steps,
-    parameters), "progress" (step, steps, loss: mean since the last flush, seconds),
-    "checkpoint" (step, steps) and "end" (the summary's keys)."""
-
-    def __init__(self, fn: Callable[[dict], None]):
-        self.fn = fn
-
-    def on_start(self, trainer: "Trainer") -> None:
-        self.fn({"event": "start", "step": trainer.step, "steps": trainer.config.steps,
-                 "parameters": trainer.num_parameters})
-
-    def on_log(self, trainer: "Trainer", loss: float) -> None:
-        self.fn({"event": "progress", "step": trainer.step, "steps": trainer.config.steps,
-                 "loss": loss, "seconds": trainer.train_seconds})
-
-    def on_checkpoint(self, trainer: "Trainer") -> None:
-        self.fn({"event": "checkpoint", "step": trainer.step, "steps": trainer.config.steps})
-
-    def on_end(self, trainer: "Trainer", summary: dict) -> None:
-        self.fn({"event": "end", **summary})
 
 
 # ---------------------------------------------------------------------------- training

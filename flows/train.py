@@ -23,16 +23,15 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from tetrapipe.diffusion.train import (
+from tetrapipe.diffusion.batches import dataset_folder, load_training_set
+from tetrapipe.diffusion.train import Trainer
+from tetrapipe.diffusion.train import train as _train
+from tetrapipe.diffusion.train_log import (
     LOSS_CSV_NAME,
-    Trainer,
     TrainerCallback,
-    dataset_folder,
-    load_training_set,
     moving_average,
     read_loss_log,
 )
-from tetrapipe.diffusion.train import train as _train
 from tetrapipe.flows.artifacts import safe_artifact
 from tetrapipe.flows.presets import TRAIN_PRESETS, train_configs
 

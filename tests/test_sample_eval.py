@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 from tetrapipe.diffusion import sample as sm
 from tetrapipe.diffusion import train as tr
+from tetrapipe.diffusion import train_log
 from tetrapipe.diffusion.extract import extract_mesh
 from tetrapipe.fitting.preview import preview_grid
 from tetrapipe.flows import demo
@@ -382,14 +383,14 @@ def test_demo_trains_then_samples_and_says_where(tmp_path, prefect_harness, monk
     run, samples = tmp_path / "d" / "run", tmp_path / "d" / "samples"
     summary = json.loads((run / tr.SUMMARY_NAME).read_text())
     assert summary["step"] == 3 and summary["shapes"] == 2 and summary["resolution"] == 16
-    assert (run / tr.CHECKPOINT_NAME).is_file() and (run / tr.LOSS_PNG_NAME).is_file()
+    assert (run / tr.CHECKPOINT_NAME).is_file() and (run / train_log.LOSS_PNG_NAME).is_file()
     doc = json.loads((samples / sm.SAMPLES_NAME).read_text())
     assert [e["seed"] for e in doc["samples"]] == [0, 1] and doc["steps"] == 2
     for e in doc["samples"]:
         assert (samples / f"{e['name']}.ply").is_file() and (samples / f"{e['name']}.glb").is_file()
         assert e["ply"] in text
     assert (samples / sm.PREVIEW_NAME).is_file()
-    assert str(run / tr.LOSS_PNG_NAME) in text and f"samples: {samples}" in text
+    assert str(run / train_log.LOSS_PNG_NAME) in text and f"samples: {samples}" in text
     run_cfg = json.loads((run / tr.CONFIG_NAME).read_text())
     assert run_cfg["data"]["folder"].endswith("category/consolidated")
     # the demo's preset (tetrapipe.flows.demo.DEMO_TRAIN_PRESET: x-prediction on standardised channels,

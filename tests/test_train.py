@@ -16,6 +16,7 @@ import torch
 from PIL import Image
 from torch import nn
 
+from tetrapipe.diffusion import batches, train_log
 from tetrapipe.diffusion import sample as sm
 from tetrapipe.diffusion import train as tr
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
@@ -107,12 +108,12 @@ def test_consolidates_trains_and_writes_the_run(tmp_path):
     assert ck["data"]["keys"] == ["s/m0", "s/m1", "s/m2"]
     # EMA differs from the raw weights after training, and tracks them
     assert not torch.equal(ck["ema"]["shadow"]["code"], ck["model"]["code"])
-    log = tr.read_loss_log(tmp_path / "run" / tr.LOSS_CSV_NAME)
+    log = train_log.read_loss_log(tmp_path / "run" / train_log.LOSS_CSV_NAME)
     np.testing.assert_array_equal(log["step"], np.arange(1, 13))
     assert np.all(log["grad_norm"] > 0) and np.all(np.diff(log["seconds"]) >= 0)
     # warm-up: lr rises linearly to 1e-2 over 3 steps, then stays
     np.testing.assert_allclose(log["lr"][:4], [1e-2 / 3, 2e-2 / 3, 1e-2, 1e-2])
-    png = Image.open(tmp_path / "run" / tr.LOSS_PNG_NAME)
+    png = Image.open(tmp_path / "run" / train_log.LOSS_PNG_NAME)
     assert png.format == "PNG" and png.size == (720, 420)
     saved = json.loads((tmp_path / "run" / tr.SUMMARY_NAME).read_text())
     assert saved["step"] == 12
@@ -126,7 +127,7 @@ def test_resume_is_bit_exact_and_the_log_stays_consistent(dataset, tmp_path):
     assert s1["step"] == 7
     # a crash after the log was appended but before the next checkpoint: rows 8..9 and a
     # torn line are on disk, the checkpoint says 7
-    with open(part / tr.LOSS_CSV_NAME, "a") as fh:
+    with open(part / train_log.LOSS_CSV_NAME, "a") as fh:
         fh.write("8,0.5,1.0,0.01,9.0\n9,0.5,1.0,0.01,9.5\n10,0.4")
     s2 = run(dataset, part)
     assert s2["resumed_from"] == 7 and s2["start_step"] == 7 and s2["steps_done"] == 5
@@ -137,8 +138,8 @@ def test_resume_is_bit_exact_and_the_log_stays_consistent(dataset, tmp_path):
     for k in a["ema"]["shadow"]:
         assert torch.equal(a["ema"]["shadow"][k], b["ema"]["shadow"][k]), k
     assert torch.equal(a["rng"]["generator"], b["rng"]["generator"])
-    la = tr.read_loss_log(full / tr.LOSS_CSV_NAME)
-    lb = tr.read_loss_log(part / tr.LOSS_CSV_NAME)
+    la = train_log.read_loss_log(full / train_log.LOSS_CSV_NAME)
+    lb = train_log.read_loss_log(part / train_log.LOSS_CSV_NAME)
     np.testing.assert_array_equal(lb["step"], np.arange(1, 13))
     np.testing.assert_array_equal(la["loss"], lb["loss"])
     np.testing.assert_array_equal(la["grad_norm"], lb["grad_norm"])
@@ -150,7 +151,7 @@ def test_finished_run_does_nothing_and_more_steps_extend_it(dataset, tmp_path):
     assert again["steps_done"] == 0 and again["step"] == 4
     more = run(dataset, tmp_path / "r", steps=6)
     assert more["steps_done"] == 2 and more["step"] == 6
-    np.testing.assert_array_equal(tr.read_loss_log(tmp_path / "r" / tr.LOSS_CSV_NAME)["step"],
+    np.testing.assert_array_equal(train_log.read_loss_log(tmp_path / "r" / train_log.LOSS_CSV_NAME)["step"],
                                   np.arange(1, 7))
 
 
@@ -177,7 +178,7 @@ def test_progress_events(dataset, tmp_path):
     assert ("checkpoint", 3) in kinds and ("checkpoint", 4) in kinds
 
 
-class Recorder(tr.TrainerCallback):
+class Recorder(train_log.TrainerCallback):
     """Every hook call as (hook, step, payload)."""
 
     def __init__(self):
@@ -214,7 +215,7 @@ def test_callbacks_see_each_row_once_in_loop_order(dataset, tmp_path):
     assert [st for st, _ in logs] == [3, 6, 7]
     # the loss log holds exactly the rows the callbacks saw; a log's loss is the mean of the
     # rows flushed since the previous flush (a checkpoint flushes too: step 6 is alone)
-    log = tr.read_loss_log(tmp_path / "r" / tr.LOSS_CSV_NAME)
+    log = train_log.read_loss_log(tmp_path / "r" / train_log.LOSS_CSV_NAME)
     np.testing.assert_array_equal(log["loss"], [r.loss for r in rec.rows])
     assert logs[0][1] == pytest.approx(log["loss"][:3].mean())
     assert logs[1][1] == pytest.approx(log["loss"][5])
@@ -229,7 +230,7 @@ def test_trainer_steps_alone_are_the_loops_steps(dataset, tmp_path):
     assert [r.step for r in rows] == [1, 2, 3, 4] and t.step == 4
     assert set(t.timings) >= {"data", "pruning", "model", "ema", "batches"}
     run(dataset, tmp_path / "b", steps=4)
-    log = tr.read_loss_log(tmp_path / "b" / tr.LOSS_CSV_NAME)
+    log = train_log.read_loss_log(tmp_path / "b" / train_log.LOSS_CSV_NAME)
     np.testing.assert_array_equal(log["loss"], [r.loss for r in rows])
     np.testing.assert_array_equal(log["grad_norm"], [r.grad_norm for r in rows])
     ck = tr.load_checkpoint(tmp_path / "b" / tr.CHECKPOINT_NAME)
@@ -252,28 +253,28 @@ def _fixed_loss(model, x0):
 def test_loss_falls_when_memorising(dataset, tmp_path):
     s = run(dataset, tmp_path / "r", steps=200, lr=1e-2, checkpoint_every=200, log_every=50)
     ck = tr.load_checkpoint(tmp_path / "r" / tr.CHECKPOINT_NAME)
-    ds, _ = tr.load_training_set(dataset)
-    x0 = tr.BatchSource(ds, 3, 0).items
+    ds, _ = batches.load_training_set(dataset)
+    x0 = batches.BatchSource(ds, 3, 0).items
     torch.manual_seed(3)                      # the run's seed: its initial weights
     before = _fixed_loss(tiny_factory(TinyConfig(), R), x0)
     trained = tiny_factory(TinyConfig(), R)
     trained.load_state_dict(ck["model"])
     after = _fixed_loss(trained, x0)
     assert after < 0.5 * before
-    loss = tr.read_loss_log(tmp_path / "r" / tr.LOSS_CSV_NAME)["loss"]
+    loss = train_log.read_loss_log(tmp_path / "r" / train_log.LOSS_CSV_NAME)["loss"]
     assert s["final_loss"] == pytest.approx(loss[-100:].mean())
 
 
 def test_batches_cover_each_epoch_once(dataset):
     ds = TetDataset(dataset / "consolidated" if (dataset / "consolidated").exists()
-                    else tr.dataset_folder(dataset), "train")
-    src = tr.BatchSource(ds, batch_size=2, seed=5)
+                    else batches.dataset_folder(dataset), "train")
+    src = batches.BatchSource(ds, batch_size=2, seed=5)
     seq = np.concatenate([src.indices(s) for s in range(6)])     # 12 draws = 4 epochs of 3
     for e in range(4):
         assert sorted(seq[3 * e: 3 * e + 3]) == [0, 1, 2]
-    np.testing.assert_array_equal(src.indices(4), tr.BatchSource(ds, 2, 5).indices(4))
+    np.testing.assert_array_equal(src.indices(4), batches.BatchSource(ds, 2, 5).indices(4))
     # the in-memory and the memory-mapped paths give the same normalised batch
-    lazy = tr.BatchSource(ds, batch_size=2, seed=5, preload_max_bytes=0)
+    lazy = batches.BatchSource(ds, batch_size=2, seed=5, preload_max_bytes=0)
     assert lazy.items is None
     assert torch.equal(src.batch(3), lazy.batch(3))
     x = src.batch(0)
@@ -281,24 +282,24 @@ def test_batches_cover_each_epoch_once(dataset):
 
 
 def test_split_choice():
-    assert tr.pick_split({"splits": {"train": [], "val": []}}, None) == "train"
-    assert tr.pick_split({"splits": {"all": []}}, None) == "all"
-    assert tr.pick_split({"splits": {"val": [], "test": []}}, "val") == "val"
+    assert batches.pick_split({"splits": {"train": [], "val": []}}, None) == "train"
+    assert batches.pick_split({"splits": {"all": []}}, None) == "all"
+    assert batches.pick_split({"splits": {"val": [], "test": []}}, "val") == "val"
     with pytest.raises(ValueError, match="several splits"):
-        tr.pick_split({"splits": {"val": [], "test": []}}, None)
+        batches.pick_split({"splits": {"val": [], "test": []}}, None)
 
 
 def test_loss_plot_and_moving_average():
-    np.testing.assert_allclose(tr.moving_average([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
+    np.testing.assert_allclose(train_log.moving_average([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
     steps = np.arange(1, 501)
-    png = tr.plot_loss_png(steps, 1.0 / steps)
+    png = train_log.plot_loss_png(steps, 1.0 / steps)
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
     assert img.shape == (420, 720, 3)
     dark = (img[..., 2] > 100) & (img[..., 0] < 60)              # the average's dark blue
     rows, cols = np.nonzero(dark[30:-45, 70:-20])
     # a falling curve: its left end is drawn higher (smaller row) than its right end
     assert rows[cols < 50].mean() < rows[cols > 550].mean()
-    empty = Image.open(io.BytesIO(tr.plot_loss_png([], [])))
+    empty = Image.open(io.BytesIO(train_log.plot_loss_png([], [])))
     assert empty.size == (720, 420)
 
 
@@ -371,7 +372,7 @@ def test_bf16_autocast_trains_the_tetunet_close_to_float32(tmp_path):
     runs = {}
     for amp in (None, "bf16"):
         tr.train(out, tmp_path / f"run_{amp}", cfg(steps=4, batch_size=2, amp=amp), mcfg)
-        runs[amp] = tr.read_loss_log(tmp_path / f"run_{amp}" / tr.LOSS_CSV_NAME)["loss"]
+        runs[amp] = train_log.read_loss_log(tmp_path / f"run_{amp}" / train_log.LOSS_CSV_NAME)["loss"]
         ck = tr.load_checkpoint(tmp_path / f"run_{amp}" / tr.CHECKPOINT_NAME)
         assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
         assert ck["train_config"]["amp"] == amp
@@ -392,7 +393,7 @@ def test_cosine_schedule_reaches_its_floor_at_the_planned_step_and_the_log_recor
     with pytest.raises(ValueError, match="lr_schedule"):
         cfg(lr_schedule="linear")
     run(dataset, tmp_path / "run", lr_schedule="cosine", lr_min_ratio=0.1)
-    with open(tmp_path / "run" / tr.LOSS_CSV_NAME) as f:
+    with open(tmp_path / "run" / train_log.LOSS_CSV_NAME) as f:
         rows = list(csv.DictReader(f))
     assert [float(r["lr"]) for r in rows] == pytest.approx([c.lr_at(i) for i in range(12)])
 
@@ -402,9 +403,9 @@ def test_sdf_band_is_the_training_target(dataset, tmp_path):
     dataset's signs (same signs, magnitudes 1/(w+1) .. 1), the other channels unchanged."""
     from tetrapipe.pipeline.dataset import dataset_grid, sdf_band
 
-    plain_ds, folder = tr.load_training_set(dataset)
-    band_ds, _ = tr.load_training_set(dataset, sdf_band=2)
-    plain, band = tr.BatchSource(plain_ds, 3, 0).items, tr.BatchSource(band_ds, 3, 0).items
+    plain_ds, folder = batches.load_training_set(dataset)
+    band_ds, _ = batches.load_training_set(dataset, sdf_band=2)
+    plain, band = batches.BatchSource(plain_ds, 3, 0).items, batches.BatchSource(band_ds, 3, 0).items
     edges = dataset_grid(folder).edges
     raw = np.stack([plain_ds.raw(i) for i in range(len(plain_ds))]).astype(np.float32)
     np.testing.assert_array_equal(band[..., 0].numpy(), sdf_band(raw[..., 0], edges, 2))
@@ -426,14 +427,14 @@ def test_standardize_uses_the_splits_channel_stats_and_resume_keeps_them(dataset
     checkpoint; a resumed run keeps them; sampling returns data units."""
     s = run(dataset, tmp_path / "r", steps=4, standardize=True)
     assert s["step"] == 4
-    ds, _ = tr.load_training_set(dataset)
-    x = tr.BatchSource(ds, 2, 0).items.double().reshape(-1, 7).numpy()
-    mean, std = x.mean(0), np.maximum(x.std(0), tr.STD_FLOOR)
+    ds, _ = batches.load_training_set(dataset)
+    x = batches.BatchSource(ds, 2, 0).items.double().reshape(-1, 7).numpy()
+    mean, std = x.mean(0), np.maximum(x.std(0), batches.STD_FLOOR)
     saved = json.loads((tmp_path / "r" / tr.CONFIG_NAME).read_text())["diffusion"]
     np.testing.assert_allclose(saved["channel_means"], mean, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(saved["channel_stds"], std, rtol=1e-9)
     assert 0 < std[0] < 1 and std[1] < 0.7          # not the identity
-    streamed = tr.BatchSource(ds, 2, 0, preload_max_bytes=0)      # read item by item
+    streamed = batches.BatchSource(ds, 2, 0, preload_max_bytes=0)      # read item by item
     assert streamed.items is None
     np.testing.assert_allclose(streamed.channel_stats(), (mean, std), rtol=1e-9, atol=1e-12)
     ck = tr.load_checkpoint(tmp_path / "r" / tr.CHECKPOINT_NAME)

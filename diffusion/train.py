@@ -239,9 +239,42 @@ def check_run_checkpoint(ck, path: str | Path, default_model: bool = True):
 
 
 # ---------------------------------------------------------------------------- training
-def _same_model(saved: dict, now: dict) -> bool:
-    return json.dumps(saved, sort_keys=True, default=str) == json.dumps(now, sort_keys=True,
-                                                                      default=str)
+def _json(value) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def _field_defaults(cfg) -> dict:
+    """{field: default} of a dataclass config (default or default_factory()); {} otherwise."""
+    if not dataclasses.is_dataclass(cfg):
+        return {}
+    out = {}
+    for f in dataclasses.fields(cfg):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
+def model_config_changes(saved: dict, model_config) -> list[str]:
+    """Why a run checkpointed with model config `saved` (a dict) cannot resume with
+    `model_config` (a dataclass or a dict): one line per field that differs; [] = the same
+    network. A field the checkpoint lacks (added to the config class since) counts as
+    unchanged while its current value is its default, so older runs keep resuming."""
+    now, defaults = config_to_dict(model_config), _field_defaults(model_config)
+    changes = []
+    for name in sorted(set(saved) | set(now)):
+        if name not in now:
+            changes.append(f"{name}: {saved[name]!r} in the checkpoint, not a field now")
+        elif name in saved:
+            if _json(saved[name]) != _json(now[name]):
+                changes.append(f"{name}: {saved[name]!r} in the checkpoint, {now[name]!r} now")
+        elif name not in defaults:
+            changes.append(f"{name}: not in the checkpoint, and the field has no default")
+        elif _json(now[name]) != _json(defaults[name]):
+            changes.append(f"{name}: not in the checkpoint (a field added since), {now[name]!r}"
+                           f" now, not its default {defaults[name]!r}")
+    return changes
 
 
 class Trainer:
@@ -341,8 +374,10 @@ class Trainer:
             return None
         ckpt = load_checkpoint(path)
         check_run_checkpoint(ckpt, path, default_model=self.model_factory is None)
-        if not _same_model(ckpt["model_config"], config_to_dict(self.model_config)):
-            raise ValueError(f"{path}: trained with another model config; use a new run folder")
+        changes = model_config_changes(ckpt["model_config"], self.model_config)
+        if changes:
+            raise ValueError(f"{path}: trained with another model config ({'; '.join(changes)});"
+                             f" use a new run folder")
         if ckpt["data"]["grid_hash"] != self.data_facts["grid_hash"]:
             raise ValueError(f"{path}: trained on another grid; use a new run folder")
         mode = (ckpt.get("pruning") or {}).get("mode")

@@ -162,6 +162,51 @@ def test_other_model_config_in_the_run_folder_is_refused(dataset, tmp_path):
                  model_factory=tiny_factory)
 
 
+@dataclasses.dataclass
+class TinyConfigWithGate(TinyConfig):
+    """TinyConfig after a release that added a field with a default."""
+
+    gate: float = 0.0
+
+
+def test_a_model_config_field_added_with_its_default_resumes_older_runs(dataset, tmp_path):
+    """A checkpoint written before `gate` existed (TinyConfig) resumes under the class that
+    has it while it holds its default; another value is refused, naming the field."""
+    run(dataset, tmp_path / "r", steps=2)
+    assert "gate" not in tr.load_checkpoint(tmp_path / "r" / tr.CHECKPOINT_NAME)["model_config"]
+    with pytest.raises(ValueError, match=r"another model config \(gate: not in the checkpoint"
+                                         r" \(a field added since\), 0.5 now, not its default 0.0"):
+        tr.train(dataset, tmp_path / "r", cfg(steps=3), TinyConfigWithGate(gate=0.5),
+                 model_factory=tiny_factory)
+    s = tr.train(dataset, tmp_path / "r", cfg(steps=3), TinyConfigWithGate(),
+                 model_factory=tiny_factory)
+    assert s["resumed_from"] == 2 and s["step"] == 3 and s["steps_done"] == 1
+    # the resumed run's checkpoint now holds the field; a changed old field is still refused
+    ck = tr.load_checkpoint(tmp_path / "r" / tr.CHECKPOINT_NAME)
+    assert ck["model_config"] == {"hidden": 16, "dropout": 0.1, "gate": 0.0}
+    with pytest.raises(ValueError, match=r"dropout: 0.1 in the checkpoint, 0.2 now"):
+        tr.train(dataset, tmp_path / "r", cfg(steps=4), TinyConfigWithGate(dropout=0.2),
+                 model_factory=tiny_factory)
+
+
+def test_model_config_changes_of_a_tetunet_checkpoint_dict():
+    """ModelConfig's own dict with a field removed (a checkpoint older than that field)."""
+    now = ModelConfig.toy()
+    saved = now.to_dict()
+    assert tr.model_config_changes(saved, now) == []
+    del saved["logsnr_scale"]
+    assert tr.model_config_changes(saved, now) == []
+    assert tr.model_config_changes(saved, ModelConfig(logsnr_scale=10.0)) == [
+        "logsnr_scale: not in the checkpoint (a field added since), 10.0 now, not its default 20.0"]
+    assert tr.model_config_changes({**saved, "old": 1}, now) == [
+        "old: 1 in the checkpoint, not a field now"]
+    assert tr.model_config_changes(saved, ModelConfig(channels=[32, 64, 128])) == [
+        "channels: [32, 64, 64] in the checkpoint, [32, 64, 128] now"]
+    # a plain-dict config has no defaults: a key it adds is a change
+    assert tr.model_config_changes({"hidden": 16}, {"hidden": 16, "gate": 0.0}) == [
+        "gate: not in the checkpoint, and the field has no default"]
+
+
 def test_time_limit_stops_with_a_checkpoint(dataset, tmp_path):
     s = run(dataset, tmp_path / "r", steps=1000, max_seconds=0.0)
     assert s["stopped_early"] and s["step"] == 1

@@ -50,6 +50,9 @@ class ModelConfig:
     fourier_dim       learned sinusoidal logSNR features; time_dim: the embedding (None: 4 x channels[0])
     logsnr_scale      logSNR is divided by it before the Fourier features
     checkpoint        per level: torch.utils.checkpoint around resblocks (saves GPU memory)
+    level_blocks      None, or per level the name of a registered level block run after each
+                      resblock (`tetrapipe.diffusion.unet.LEVEL_BLOCKS`; None at a level: its
+                      attention / linear_attention flag picks "self" / "linear" or nothing)
     """
 
     resolutions: list[int] = field(default_factory=lambda: [32, 24, 16])
@@ -71,6 +74,7 @@ class ModelConfig:
     time_dim: int | None = None
     logsnr_scale: float = 20.0
     checkpoint: list[bool] = field(default_factory=lambda: [False, False, False])
+    level_blocks: list[str | None] | None = None
 
     def __post_init__(self):
         n = len(self.resolutions)
@@ -87,6 +91,8 @@ class ModelConfig:
         self.dropout = [float(c) for c in _per_level("dropout", self.dropout, n)]
         self.checkpoint = [bool(c) for c in _per_level("checkpoint", self.checkpoint, n)]
         self.knn = [int(k) for k in _per_level("knn", self.knn, n - 1)]
+        if self.level_blocks is not None:
+            self._check_level_blocks(n)
         if any(b < 1 for b in self.num_blocks):
             raise ValueError("num_blocks must be >= 1 per level")
         if any(c % self.group_norm_groups for c in self.channels):
@@ -96,6 +102,18 @@ class ModelConfig:
             raise ValueError(f"vit_head_dim={self.vit_head_dim} must divide {self.channels[-1]}")
         if self.fourier_dim % 2:
             raise ValueError("fourier_dim must be even")
+
+    def _check_level_blocks(self, n: int) -> None:
+        self.level_blocks = _per_level("level_blocks", self.level_blocks, n)
+        for l, name in enumerate(self.level_blocks):
+            if name is None:
+                continue
+            if not isinstance(name, str):
+                raise ValueError(f"ModelConfig.level_blocks[{l}] must be a block name or None, "
+                                 f"got {name!r}")
+            if self.attention[l] or self.linear_attention[l]:
+                raise ValueError(f"level {l} names the block {name!r} and sets attention / "
+                                 f"linear_attention: keep one")
 
     @property
     def num_levels(self) -> int:
@@ -147,6 +165,8 @@ class ModelConfig:
                      "checkpoint"):
             d[name] = d[name][:n]
         d["knn"] = d["knn"][:n - 1]
+        if d["level_blocks"] is not None:
+            d["level_blocks"] = d["level_blocks"][:n]
         d["resolutions"] = res
         return ModelConfig.from_dict(d)
 

@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import connected_components
 
 from tetrapipe.diffusion.config import ModelConfig
 from tetrapipe.diffusion.hierarchy import Hierarchy
+from tetrapipe.diffusion.reach import require_reach
 from tetrapipe.diffusion.unet import TetUNet
 from tetrapipe.pipeline.dataset import surface_mask
 from tetrapipe.pipeline.grid import TetGrid, build_edges
@@ -224,6 +225,8 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
         reference = hierarchy.with_core(core)
         with torch.device("meta"):           # structure only: no weights are allocated
             net = TetUNet(config, reference)
+        for block in net.blocks():           # each must say what it reads (TypeError naming it)
+            require_reach(block)
         kept = [u | c for u, c in zip(net.reach(core0), core)]
     else:
         if rings < 0:

@@ -20,14 +20,20 @@ torch's scaled_dot_product_attention.
 
 Global operations (GroupNorm statistics, attention keys and values) read the level's `core`
 vertices (`Level.core`; all vertices when None). The pruned network relies on this: see
-`tetrapipe.diffusion.prune`. Every module that mixes vertices has `reach(needed) -> needed_in`,
-and `TetUNet.reach` walks the same graph as `forward` backwards to find which vertices of
-every level the outputs at given vertices depend on.
+`tetrapipe.diffusion.prune`. Every module that mixes vertices implements the reach protocol
+(`tetrapipe.diffusion.reach.Reach`: `reach(needed) -> needed_in`), and `TetUNet.reach` walks
+the same graph as `forward` backwards to find which vertices of every level the outputs at
+given vertices depend on.
+
+Level blocks (what runs after each resblock of a level) are a registry, `LEVEL_BLOCKS`: a new
+one is a class with `from_config(config, level, Level)`, `forward(x (B, N_l, C_l))` of that
+shape and `reach`, plus `@register_level_block(name)`; `ModelConfig.level_blocks` names it.
 """
 from __future__ import annotations
 
 import abc
 import math
+from typing import Callable
 
 import numpy as np
 import torch
@@ -36,8 +42,35 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from tetrapipe.diffusion.config import ModelConfig
-from tetrapipe.diffusion.hierarchy import Hierarchy
+from tetrapipe.diffusion.hierarchy import Hierarchy, Level
+from tetrapipe.diffusion.reach import require_reach
 from tetrapipe.diffusion.tetraconv import TetraConv
+
+#: name -> level block class (see the module docstring); "linear" and "self" are the
+#: attentions that ModelConfig's linear_attention / attention flags pick.
+LEVEL_BLOCKS: dict[str, type[nn.Module]] = {}
+
+
+def register_level_block(name: str) -> Callable[[type], type]:
+    """Class decorator: LEVEL_BLOCKS[name] = the class, refused (TypeError naming it) without
+    the reach protocol or a `from_config` constructor."""
+    def register(cls: type) -> type:
+        require_reach(cls, where=f"level block {name!r}")
+        if not callable(getattr(cls, "from_config", None)):
+            raise TypeError(f"level block {name!r}: {cls.__name__} has no "
+                            f"from_config(config, level, Level) constructor")
+        LEVEL_BLOCKS[name] = cls
+        return cls
+    return register
+
+
+def level_block_name(config: ModelConfig, level: int) -> str | None:
+    """The registered block after each resblock of `level` (None: none)."""
+    if config.level_blocks is not None and config.level_blocks[level] is not None:
+        return config.level_blocks[level]
+    if config.attention[level]:
+        return "self"
+    return "linear" if config.linear_attention[level] else None
 
 
 def _core_buffers(module: nn.Module, core: np.ndarray | None) -> None:
@@ -151,6 +184,11 @@ class _HeadAttention(nn.Module, abc.ABC):
         self.out = nn.Linear(heads * head_dim, channels)
         _core_buffers(self, core)
 
+    @classmethod
+    def from_config(cls, config: ModelConfig, level: int, lv: Level) -> "_HeadAttention":
+        return cls(config.channels[level], config.attention_heads, config.attention_head_dim,
+                   config.group_norm_groups, lv.core)
+
     @abc.abstractmethod
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """(B, H, N, D) queries, (B, H, M, D) core keys / values -> (B, H, N, D)."""
@@ -166,6 +204,7 @@ class _HeadAttention(nn.Module, abc.ABC):
         return _reach_global(self, needed)
 
 
+@register_level_block("linear")
 class LinearAttention(_HeadAttention):
     """Linear attention: q softmax over the head dim, k softmax over the (core) vertices;
     context (H, D, D) = sum over core vertices of k v^T."""
@@ -175,6 +214,7 @@ class LinearAttention(_HeadAttention):
         return q @ (k.softmax(dim=2).transpose(2, 3) @ v)
 
 
+@register_level_block("self")
 class SelfAttention(_HeadAttention):
     """Softmax self-attention over the (core) vertices."""
 
@@ -208,7 +248,8 @@ class TransformerBlock(nn.Module):
 
 
 class LevelBlock(nn.Module):
-    """One step of a level: a ResBlock, then the level's attention if it has one."""
+    """One step of a level: a ResBlock, then the level's block (an attention or another
+    `LEVEL_BLOCKS` entry) if it has one."""
 
     uses_time = True
 
@@ -300,11 +341,13 @@ class TetUNet(nn.Module):
         self.inp = TetraConv(cfg.in_channels, ch[0], lv[0].neighbors)
 
         def attn(l: int) -> nn.Module | None:
-            if cfg.attention[l]:
-                return SelfAttention(ch[l], cfg.attention_heads, cfg.attention_head_dim, g, lv[l].core)
-            if cfg.linear_attention[l]:
-                return LinearAttention(ch[l], cfg.attention_heads, cfg.attention_head_dim, g, lv[l].core)
-            return None
+            name = level_block_name(cfg, l)
+            if name is None:
+                return None
+            if name not in LEVEL_BLOCKS:
+                raise ValueError(f"level {l}: no level block {name!r} (registered: "
+                                 f"{', '.join(sorted(LEVEL_BLOCKS))})")
+            return LEVEL_BLOCKS[name].from_config(cfg, l, lv[l])
 
         def block(l: int, cin: int) -> LevelBlock:
             res = ResBlock(cin, ch[l], lv[l].neighbors, td, g, cfg.dropout[l], lv[l].core)
@@ -359,6 +402,15 @@ class TetUNet(nn.Module):
             raise ValueError(f"logsnr has {logsnr.shape[0]} values for a batch of {x.shape[0]}")
         return self._graph(x, _Run(self.time(logsnr).to(x.dtype)))
 
+    def blocks(self) -> list[nn.Module]:
+        """The blocks whose `reach` pruning calls: the graph's nodes (convolutions,
+        LevelBlocks, transformer blocks, the head) and the level blocks inside LevelBlocks."""
+        tr = _Trace()
+        self._graph(0, tr)
+        nodes = [m for _, m, _ in tr.nodes if m is not None]
+        inner = [b for m in nodes if isinstance(m, LevelBlock) for b in (m.res, m.attn)]
+        return nodes + [b for b in inner if b is not None]
+
     def reach(self, needed: np.ndarray) -> list[np.ndarray]:
         """Per level, (N_l,) bool: the vertices whose features (at any layer) the outputs at
         `needed` (N_0,) bool depend on, including what the global operations read."""
@@ -392,7 +444,8 @@ class TetUNet(nn.Module):
         lines.append(f"  time embedding {count(self.time):,}; in conv {count(self.inp):,}; "
                      f"out head {count(self.out):,}")
         for l in range(cfg.num_levels):
-            att = "self-attn" if cfg.attention[l] else "linear-attn" if cfg.linear_attention[l] else "-"
+            name = level_block_name(cfg, l)
+            att = {"self": "self-attn", "linear": "linear-attn", None: "-"}.get(name, name)
             extra = ""
             if l < cfg.num_levels - 1:
                 extra = f", down {count(self.downs[l]):,}, up {count(self.ups[l]):,}"
@@ -404,5 +457,6 @@ class TetUNet(nn.Module):
         return "\n".join(lines)
 
 
-__all__ = ["GroupNorm", "LevelBlock", "LinearAttention", "LogSNREmbedding", "OutHead", "ResBlock",
-           "SelfAttention", "TetUNet", "TransformerBlock"]
+__all__ = ["LEVEL_BLOCKS", "GroupNorm", "LevelBlock", "LinearAttention", "LogSNREmbedding", "OutHead", "ResBlock",
+           "SelfAttention", "TetUNet", "TransformerBlock", "level_block_name",
+           "register_level_block"]

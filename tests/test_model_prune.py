@@ -5,9 +5,12 @@ import numpy as np
 import pytest
 import torch
 
+from tetrapipe.diffusion import unet
 from tetrapipe.diffusion.config import ModelConfig
 from tetrapipe.diffusion.hierarchy import build_hierarchy
 from tetrapipe.diffusion.prune import dilate, prune, push_down, surface_vertices
+from tetrapipe.diffusion.reach import Reach
+from tetrapipe.diffusion.tetraconv import TetraConv
 from tetrapipe.diffusion.unet import TetUNet
 from tetrapipe.pipeline.dataset import normalize, surface_mask
 from tetrapipe.pipeline.marching import marching_tets
@@ -152,3 +155,107 @@ def test_prune_rejects_bad_input(setup):
         prune(h, cfg, sdf[:, :10])
     with pytest.raises(ValueError, match="already pruned"):
         prune(p.hierarchy, cfg, sdf)
+
+
+# ----------------------------------------------------------------- the reach protocol
+class NeighbourMix(torch.nn.Module):
+    """A level block for the registry test: x + TetraConv over the level's neighbours."""
+
+    def __init__(self, channels: int, neighbors: np.ndarray):
+        super().__init__()
+        self.conv = TetraConv(channels, channels, neighbors)
+
+    @classmethod
+    def from_config(cls, config, level, lv):
+        return cls(config.channels[level], lv.neighbors)
+
+    def forward(self, x):
+        return x + self.conv(x)
+
+    def reach(self, needed):
+        return self.conv.reach(needed) | needed
+
+
+class BlindMix(NeighbourMix):
+    """NeighbourMix with a wrong reach (as if it read no neighbour)."""
+
+    def reach(self, needed):
+        return np.asarray(needed, bool).copy()
+
+
+class NoReach(torch.nn.Module):
+    """A level block that mixes vertices (a mean over them) and cannot say which."""
+
+    @classmethod
+    def from_config(cls, config, level, lv):
+        return cls()
+
+    def forward(self, x):
+        return x + x.mean(dim=1, keepdim=True)
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    """LEVEL_BLOCKS as a copy the test may extend (the module's entries untouched)."""
+    monkeypatch.setattr(unet, "LEVEL_BLOCKS", dict(unet.LEVEL_BLOCKS))
+    return unet.LEVEL_BLOCKS
+
+
+def test_every_block_implements_the_reach_protocol(setup):
+    cfg, h, sdf, p = setup
+    net = TetUNet(cfg, p.reference)
+    kinds = {type(b) for b in net.blocks()}
+    assert kinds >= {TetraConv, unet.LevelBlock, unet.ResBlock, unet.LinearAttention,
+                     unet.SelfAttention, unet.TransformerBlock, unet.OutHead}
+    assert all(isinstance(b, Reach) for b in net.blocks())
+    assert set(unet.LEVEL_BLOCKS) == {"linear", "self"}
+    assert not isinstance(torch.nn.Linear(2, 2), Reach)
+
+
+def test_a_new_level_block_is_one_class_and_one_registration(setup, registry):
+    """Registered under a name and named by ModelConfig.level_blocks, the block is built
+    into the network and the exact pruning follows its reach: the pruned network still
+    equals the unpruned one on the core."""
+    _, h, sdf, _ = setup
+    unet.register_level_block("neighbour-mix")(NeighbourMix)
+    cfg = ModelConfig(**{**SMALL, "linear_attention": [False, False],
+                         "level_blocks": ["neighbour-mix", None]})
+    p = prune(h, cfg, sdf)
+    net = TetUNet(cfg, p.reference)
+    assert isinstance(net.encoder[0][0].attn, NeighbourMix)
+    assert "neighbour-mix" in net.describe()
+    torch.manual_seed(0)
+    ref = _randomised(net, seed=1)
+    pruned = TetUNet(cfg, p.hierarchy).eval()
+    pruned.load_state_dict(ref.state_dict())
+    x = torch.from_numpy(_masked_input(h, sdf, seed=2))
+    logsnr = torch.tensor([-2.0, 5.0])
+    core_full = torch.as_tensor(np.flatnonzero(p.core[0]))
+    with torch.no_grad():
+        y = ref(x, logsnr)[:, core_full]
+        yp = pruned(p.gather(x), logsnr)[:, torch.as_tensor(p.core_index)]
+    assert torch.allclose(yp, y, atol=1e-5, rtol=1e-5)
+    # the block's reach counts: the same block claiming to read only `needed` keeps fewer
+    unet.register_level_block("blind-mix")(BlindMix)
+    blind = ModelConfig(**{**SMALL, "linear_attention": [False, False],
+                           "level_blocks": ["blind-mix", None]})
+    assert prune(h, blind, sdf).kept[0].sum() < p.kept[0].sum()
+
+
+def test_a_block_without_reach_is_refused_by_name(setup, registry):
+    _, h, sdf, _ = setup
+    with pytest.raises(TypeError, match=r"level block 'mean': block NoReach has no reach"):
+        unet.register_level_block("mean")(NoReach)
+    assert "mean" not in registry
+    registry["mean"] = NoReach                      # slipped in without the registration
+    cfg = ModelConfig(**{**SMALL, "linear_attention": [False, False],
+                         "level_blocks": ["mean", None]})
+    with pytest.raises(TypeError, match=r"pruning: block NoReach has no reach\(needed\)"):
+        prune(h, cfg, sdf)
+    # the ring pruning reads no reach, so it still works
+    assert not prune(h, cfg, sdf, rings=1).exact
+    with pytest.raises(ValueError, match=r"no level block 'nothing' \(registered: linear, mean"):
+        TetUNet(ModelConfig(**{**SMALL, "linear_attention": [False, False],
+                               "level_blocks": ["nothing", None]}), h)
+    with pytest.raises(ValueError, match="keep one"):
+        ModelConfig(**{**SMALL, "level_blocks": ["mean", None]})

@@ -208,32 +208,14 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
     lv0 = hierarchy.levels[0]
     shapes = None
     if core0 is None:
-        if sdf is None:
-            raise ValueError("pass the training sdf (S, N) or a core mask")
-        if _is_array(sdf):
-            sdf = np.asarray(sdf)
-            if sdf.shape[-1] != lv0.num_vertices:
-                raise ValueError(f"sdf has {sdf.shape[-1]} vertices, level 0 has {lv0.num_vertices}")
-        else:
-            sdf = _checked_blocks(sdf, lv0.num_vertices)
-        core0, shapes = _surface_union(sdf, lv0.grid.edges)
+        core0, shapes = _core_from_sdf(sdf, lv0)
+    elif sdf is not None and _is_array(sdf):
+        shapes = int(1 if np.ndim(sdf) == 1 else np.shape(sdf)[0])
     core0 = np.asarray(core0, bool)
     if core0.shape != (lv0.num_vertices,) or not core0.any():
         raise ValueError("the level-0 core is empty: no training shape has a surface on this grid")
     core = push_down(hierarchy, core0)
-    if rings is None:
-        reference = hierarchy.with_core(core)
-        with torch.device("meta"):           # structure only: no weights are allocated
-            net = TetUNet(config, reference)
-        for block in net.blocks():           # each must say what it reads (TypeError naming it)
-            require_reach(block)
-        kept = [u | c for u, c in zip(net.reach(core0), core)]
-    else:
-        if rings < 0:
-            raise ValueError(f"rings must be >= 0, got {rings}")
-        reference = hierarchy
-        kept = push_down(hierarchy, dilate(core0, lv0.grid.edges, rings))
-
+    reference, kept = _kept(hierarchy, config, core0, core, rings)
     new_ids = []
     for k in kept:
         nid = np.full(len(k), -1, np.int64)
@@ -246,16 +228,7 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
                               index=rows, core=c[rows] if rings is None else None))
     down = [_remap(d, np.flatnonzero(kept[l + 1]), new_ids[l]) for l, d in enumerate(hierarchy.down)]
     up = [_remap(u, np.flatnonzero(kept[l]), new_ids[l + 1]) for l, u in enumerate(hierarchy.up)]
-    stats = {"levels": [{"resolution": lv.resolution, "vertices": lv.num_vertices,
-                         "core": int(c.sum()), "kept": int(k.sum()),
-                         "kept_fraction": float(k.mean()), "core_fraction": float(c.mean())}
-                        for lv, k, c in zip(hierarchy.levels, kept, core)]}
-    stats["kept_fraction"] = float(sum(int(k.sum()) for k in kept) / sum(len(k) for k in kept))
-    stats["mode"] = "receptive-field" if rings is None else f"{int(rings)} rings"
-    if shapes is None and sdf is not None and _is_array(sdf):
-        shapes = int(1 if np.ndim(sdf) == 1 else np.shape(sdf)[0])
-    if shapes is not None:
-        stats["shapes"] = shapes
+    stats = _stats(hierarchy, kept, core, rings, shapes)
     pruned = Hierarchy(levels=levels, down=down, up=up,
                        stats={**hierarchy.stats, "pruning": stats})
     pruned.validate()
@@ -263,6 +236,51 @@ def prune(hierarchy: Hierarchy, config: ModelConfig, sdf=None,
     comp, fill_edges, ncomp = _dropped_regions(lv0.grid.edges, kept[0], new_ids[0])
     return Pruning(hierarchy=pruned, reference=reference, kept=kept, core=core, stats=stats,
                    exact=rings is None, _fill_component=comp, _fill_edges=fill_edges, _num_components=ncomp)
+
+
+def _core_from_sdf(sdf, lv0) -> tuple[np.ndarray, int]:
+    """(level-0 core (N_0,) bool, number of shapes) of the training sdf (array or blocks)."""
+    if sdf is None:
+        raise ValueError("pass the training sdf (S, N) or a core mask")
+    if _is_array(sdf):
+        sdf = np.asarray(sdf)
+        if sdf.shape[-1] != lv0.num_vertices:
+            raise ValueError(f"sdf has {sdf.shape[-1]} vertices, level 0 has {lv0.num_vertices}")
+    else:
+        sdf = _checked_blocks(sdf, lv0.num_vertices)
+    return _surface_union(sdf, lv0.grid.edges)
+
+
+def _kept(hierarchy: Hierarchy, config: ModelConfig, core0: np.ndarray, core: list[np.ndarray],
+          rings: int | None) -> tuple[Hierarchy, list[np.ndarray]]:
+    """(reference hierarchy, kept (N_l,) bool per level): the TetUNet's exact reach of the
+    core (every block must implement the reach protocol), or the core dilated by `rings`."""
+    lv0 = hierarchy.levels[0]
+    if rings is None:
+        reference = hierarchy.with_core(core)
+        with torch.device("meta"):           # structure only: no weights are allocated
+            net = TetUNet(config, reference)
+        for block in net.blocks():           # each must say what it reads (TypeError naming it)
+            require_reach(block)
+        return reference, [u | c for u, c in zip(net.reach(core0), core)]
+    if rings < 0:
+        raise ValueError(f"rings must be >= 0, got {rings}")
+    return hierarchy, push_down(hierarchy, dilate(core0, lv0.grid.edges, rings))
+
+
+def _stats(hierarchy: Hierarchy, kept: list[np.ndarray], core: list[np.ndarray],
+           rings: int | None, shapes: int | None) -> dict:
+    """Pruning.stats: per level counts and fractions, the overall kept fraction, the mode
+    and (when known) the number of training shapes."""
+    stats = {"levels": [{"resolution": lv.resolution, "vertices": lv.num_vertices,
+                         "core": int(c.sum()), "kept": int(k.sum()),
+                         "kept_fraction": float(k.mean()), "core_fraction": float(c.mean())}
+                        for lv, k, c in zip(hierarchy.levels, kept, core)]}
+    stats["kept_fraction"] = float(sum(int(k.sum()) for k in kept) / sum(len(k) for k in kept))
+    stats["mode"] = "receptive-field" if rings is None else f"{int(rings)} rings"
+    if shapes is not None:
+        stats["shapes"] = shapes
+    return stats
 
 
 def _checked_blocks(blocks, n: int):

@@ -187,6 +187,72 @@ class LoadedRun:
         return GuideRun(guidance, self.guide_context(), log=log)
 
 
+def _check_sample_args(steps: int, eta: float, guide, preview) -> None:
+    """`sample`'s argument checks that need no run (ValueError / TypeError)."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if not 0.0 <= eta <= 1.0:
+        raise ValueError(f"eta must be in [0, 1], got {eta}")
+    if guide is not None and not isinstance(guide, Guidance):
+        raise TypeError(f"guide must be None or a tetrapipe.diffusion.guidance.Guidance, got "
+                        f"{type(guide).__name__}")
+    if preview is True or (preview not in (None, False) and not callable(preview)):
+        raise TypeError(f"preview must be None, False or a preview function such as "
+                        f"tetrapipe.fitting.preview.preview_grid, got {preview!r}: tetrapipe.diffusion.sample "
+                        f"does not render")
+
+
+def _jobs(shape: tuple[int, int], count: int, seed: int, interpolate: tuple[int, int] | None,
+          frames: int) -> list[tuple[str, dict, torch.Tensor, torch.Generator]]:
+    """(name, tag, initial noise (N, 7), step-noise generator) per sample: seeds seed..
+    seed+count-1, or `frames` slerp frames between the two seeds of `interpolate`, all
+    drawing seed A's step noise."""
+    if interpolate is not None:
+        if frames < 2:
+            raise ValueError(f"interpolation needs frames >= 2, got {frames}")
+        a, b = (int(s) for s in interpolate)
+        za, gen_a = seed_noise(a, shape)
+        zb, _ = seed_noise(b, shape)
+        state = gen_a.get_state()
+        ts = np.linspace(0.0, 1.0, frames)
+        jobs = []
+        for k, t in enumerate(ts):
+            g = torch.Generator()
+            g.set_state(state)                  # every frame: seed A's step noise
+            jobs.append((f"frame_{k:03d}", {"t": float(t)}, slerp(za, zb, float(t)), g))
+        return jobs
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    jobs = []
+    for k in range(count):
+        z, g = seed_noise(seed + k, shape)
+        jobs.append((f"sample_{k:03d}", {"seed": seed + k}, z, g))
+    return jobs
+
+
+def _sample_one(run: LoadedRun, stem: Path, z: torch.Tensor, g: torch.Generator, steps: int,
+                eta: float, guide: Guidance | None, emit: Callable[[dict], None]):
+    """Generate one sample and write stem.ply / .glb / .npz: (its samples.json entry without
+    name and tag, (verts, faces, colours) for the preview)."""
+    name = stem.name
+    t0 = time.perf_counter()
+    gr = run.guide_run(guide, log=lambda rec: emit({"event": "guide", "name": name, **rec}))
+    raw = run.generate(z, g, steps, eta=eta, guide=gr)
+    if not np.isfinite(raw).all():       # nothing written for a diverged sample
+        raise ValueError(f"{run.run_dir}: sample {name} has non-finite values (a diverged "
+                         f"model or a bad checkpoint); nothing written for it")
+    v, f, c = extract_mesh(raw, run.grid)
+    seconds = time.perf_counter() - t0
+    paths = write_mesh(stem, v, f, c)
+    atomic.save_npz(stem.with_suffix(".npz"), sdf=raw[:, 0].copy(), deform=raw[:, 1:4].copy(),
+                    color=np.clip(raw[:, 4:7], 0, 1))
+    entry = {**paths, "npz": str(stem.with_suffix(".npz")), "vertices": int(len(v)),
+             "faces": int(len(f)), "seconds": seconds, "measures": mesh_measures(v, f, c)}
+    if gr is not None:
+        entry["guidance"] = gr.summary()
+    return entry, (v, f, c)
+
+
 def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int = 32,
            seed: int = 0, interpolate: tuple[int, int] | None = None, frames: int = 8, *,
            ema: bool = True, preview: PreviewFn | None = None, preview_tile: int = 128,
@@ -211,66 +277,20 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
     "samples": [{"name", "seed" | "t", "ply", "glb", "npz", "vertices", "faces",
     "seconds"}], "preview", "seconds_per_sample"}.
     """
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    if not 0.0 <= eta <= 1.0:
-        raise ValueError(f"eta must be in [0, 1], got {eta}")
-    if guide is not None and not isinstance(guide, Guidance):
-        raise TypeError(f"guide must be None or a tetrapipe.diffusion.guidance.Guidance, got "
-                        f"{type(guide).__name__}")
-    if preview is True or (preview not in (None, False) and not callable(preview)):
-        raise TypeError(f"preview must be None, False or a preview function such as "
-                        f"tetrapipe.fitting.preview.preview_grid, got {preview!r}: tetrapipe.diffusion.sample "
-                        f"does not render")
+    _check_sample_args(steps, eta, guide, preview)
     run = LoadedRun(run_dir, ema=ema, model_factory=model_factory, device=device)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     emit = progress or (lambda _e: None)
-    shape = (run.model_vertices, 7)
-    if interpolate is not None:
-        if frames < 2:
-            raise ValueError(f"interpolation needs frames >= 2, got {frames}")
-        a, b = (int(s) for s in interpolate)
-        za, gen_a = seed_noise(a, shape)
-        zb, _ = seed_noise(b, shape)
-        state = gen_a.get_state()
-        ts = np.linspace(0.0, 1.0, frames)
-        jobs = []
-        for k, t in enumerate(ts):
-            g = torch.Generator()
-            g.set_state(state)                  # every frame: seed A's step noise
-            jobs.append((f"frame_{k:03d}", {"t": float(t)}, slerp(za, zb, float(t)), g))
-    else:
-        if count < 1:
-            raise ValueError(f"count must be >= 1, got {count}")
-        jobs = []
-        for k in range(count):
-            z, g = seed_noise(seed + k, shape)
-            jobs.append((f"sample_{k:03d}", {"seed": seed + k}, z, g))
+    jobs = _jobs((run.model_vertices, 7), count, seed, interpolate, frames)
     entries, meshes = [], []
     t_all = time.perf_counter()
     for k, (name, tag, z, g) in enumerate(jobs):
-        t0 = time.perf_counter()
-        gr = run.guide_run(guide, log=lambda rec, _n=name: emit({"event": "guide", "name": _n,
-                                                                 **rec}))
-        raw = run.generate(z, g, steps, eta=eta, guide=gr)
-        if not np.isfinite(raw).all():       # nothing written for a diverged sample
-            raise ValueError(f"{run.run_dir}: sample {name} has non-finite values (a diverged "
-                             f"model or a bad checkpoint); nothing written for it")
-        v, f, c = extract_mesh(raw, run.grid)
-        seconds = time.perf_counter() - t0
-        stem = out_dir / name
-        paths = write_mesh(stem, v, f, c)
-        atomic.save_npz(stem.with_suffix(".npz"), sdf=raw[:, 0].copy(), deform=raw[:, 1:4].copy(),
-                        color=np.clip(raw[:, 4:7], 0, 1))
-        entries.append({"name": name, **tag, **paths, "npz": str(stem.with_suffix(".npz")),
-                        "vertices": int(len(v)), "faces": int(len(f)), "seconds": seconds,
-                        "measures": mesh_measures(v, f, c)})
-        if gr is not None:
-            entries[-1]["guidance"] = gr.summary()
-        meshes.append((v, f, c))
+        entry, mesh = _sample_one(run, out_dir / name, z, g, steps, eta, guide, emit)
+        entries.append({"name": name, **tag, **entry})
+        meshes.append(mesh)
         emit({"event": "sample", "done": k + 1, "total": len(jobs), "name": name,
-              "faces": int(len(f))})
+              "faces": entry["faces"]})
     elapsed = time.perf_counter() - t_all
     doc = {"run_dir": str(run.run_dir), "step": run.step, "steps": steps, "seed": seed,
            "eta": eta,

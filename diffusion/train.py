@@ -190,8 +190,6 @@ def check_run_checkpoint(ck, path: str | Path, default_model: bool = True):
     R, at most MAX_MODEL_PARAMS parameters by `estimate_parameters`) and a finite, positive
     deform_bound. `default_model=False` (a run of a custom `model_factory`, whose config is
     its own): the model config is not read. Returns the ModelConfig (or None)."""
-    from tetrapipe.pipeline.grid import MAX_GRID_VERTICES, check_doc_resolution
-
     def bad(why: str) -> ValueError:
         return ValueError(f"{path}: not a usable run checkpoint: {why}")
 
@@ -203,7 +201,27 @@ def check_run_checkpoint(ck, path: str | Path, default_model: bool = True):
             raise bad(f"'{k}' missing or not a {kind.__name__}")
     if not isinstance(ck.get("step"), int) or isinstance(ck.get("step"), bool) or ck["step"] < 0:
         raise bad(f"step {ck.get('step')!r}")
-    data = ck["data"]
+    r = _check_run_data(ck["data"], bad)
+    if not default_model:
+        return None
+    try:
+        mcfg = model_config_from_dict(ck["model_config"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise bad(f"model_config: {exc}") from None
+    if mcfg.resolutions[0] != r:
+        raise bad(f"model level 0 is R={mcfg.resolutions[0]}, the data R={r}")
+    n = estimate_parameters(mcfg)
+    if n > MAX_MODEL_PARAMS:
+        raise bad(f"its model config asks for at least {n:.3g} parameters, more than "
+                  f"{MAX_MODEL_PARAMS:.3g} (tetrapipe.diffusion.train.MAX_MODEL_PARAMS)")
+    return mcfg
+
+
+
+def _check_run_data(data: dict, bad: Callable[[str], ValueError]) -> int:
+    """`check_run_checkpoint`'s checks of the checkpoint's "data" facts; returns its R."""
+    from tetrapipe.pipeline.grid import MAX_GRID_VERTICES, check_doc_resolution
+
     try:
         r = check_doc_resolution(data.get("resolution"), "data.resolution")
     except ValueError as exc:
@@ -222,20 +240,7 @@ def check_run_checkpoint(ck, path: str | Path, default_model: bool = True):
     if not isinstance(bound, (int, float)) or isinstance(bound, bool) \
             or not math.isfinite(bound) or not 0 < bound <= 1e3:
         raise bad(f"data.deform_bound {bound!r} (a finite number in (0, 1000])")
-    if not default_model:
-        return None
-    try:
-        mcfg = model_config_from_dict(ck["model_config"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise bad(f"model_config: {exc}") from None
-    if mcfg.resolutions[0] != r:
-        raise bad(f"model level 0 is R={mcfg.resolutions[0]}, the data R={r}")
-    n = estimate_parameters(mcfg)
-    if n > MAX_MODEL_PARAMS:
-        raise bad(f"its model config asks for at least {n:.3g} parameters, more than "
-                  f"{MAX_MODEL_PARAMS:.3g} (tetrapipe.diffusion.train.MAX_MODEL_PARAMS)")
-    return mcfg
-
+    return r
 
 
 # ---------------------------------------------------------------------------- training

@@ -820,7 +820,19 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    guide_image_size: int = typer.Option(64, "--guide-image-size", help="pixels (square) an image term's target is resized to and rendered at"),
                    as_json: bool = _flag(False, "--json", help="print samples.json (with each sample's guidance trace) on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
-    from tetrapipe.diffusion.train import CHECKPOINT_NAME, check_run_checkpoint, load_checkpoint
+    from tetrapipe.diffusion.checkpoint import (
+        CHECKPOINT_NAME,
+        check_run_checkpoint,
+        peek_checkpoint,
+    )
+
+    ckpt = run / CHECKPOINT_NAME
+    if ckpt.is_file():   # its values checked before torch, a flow, a model or a grid start
+        try:
+            check_run_checkpoint(peek_checkpoint(ckpt), ckpt)
+        except ValueError as exc:
+            _err(f"error: {exc}")
+            raise typer.Exit(2)
     from tetrapipe.flows.sample import make_guidance
 
     try:      # every --guide value checked (and image files read) before anything starts
@@ -828,14 +840,6 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
     except ValueError as exc:
         _err(f"error: --guide: {exc}")
         raise typer.Exit(2)
-
-    ckpt = run / CHECKPOINT_NAME
-    if ckpt.is_file():   # its values checked before a flow, a model or a grid is started
-        try:
-            check_run_checkpoint(load_checkpoint(ckpt), ckpt)
-        except ValueError as exc:
-            _err(f"error: {exc}")
-            raise typer.Exit(2)
     from tetrapipe.flows.sample import sample as sample_flow
 
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 import warnings
@@ -193,6 +194,23 @@ def test_item4_checkpoint_values_checked_before_building(tmp_path, kw, match):
     _refused_fast(lambda: LoadedRun(run), match)
     r = cli.invoke(app, ["sample", str(run), str(tmp_path / "s")])
     assert r.exit_code == 2 and not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("kw, match", [({"resolution": 384}, "above the cap"),
+                                       ({"resolution": 32, "channels": 16384}, "parameters")])
+def test_item4_sample_refuses_a_hostile_checkpoint_before_torch(tmp_path, kw, match):
+    """`tetrapipe sample` reads the checkpoint's facts without torch (pipeline.torchfile):
+    the refusal costs the CLI's start-up only, torch and Prefect are never loaded."""
+    import subprocess
+
+    run = H.hostile_run(tmp_path / "run", **kw)
+    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
+            f"sys.argv = ['tetrapipe', 'sample', {str(run)!r}, {str(tmp_path / 's')!r}]\n"
+            "try:\n    main()\nexcept SystemExit as e:\n"
+            "    print(e.code, sorted(m for m in ('torch', 'prefect') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[-2] == "2 []", r.stdout + r.stderr
+    assert re.search(match, r.stderr) and not (tmp_path / "s").exists()
 
 
 def test_item4_rescore_refuses_a_record_on_another_grid(imported):

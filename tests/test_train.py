@@ -106,6 +106,31 @@ def test_consolidates_trains_and_writes_the_run(tmp_path):
                        "diffusion_config", "data"}
     assert ck["model_config"] == {"hidden": 16, "dropout": 0.1}
     assert ck["data"]["keys"] == ["s/m0", "s/m1", "s/m2"]
+    # read without torch (what `tetrapipe sample` checks first): the same facts, every tensor
+    # of the real checkpoint (weights, EMA, optimiser, RNG states) with its shape and dtype
+    from tetrapipe.diffusion.checkpoint import check_run_checkpoint, peek_checkpoint
+    from tetrapipe.pipeline.torchfile import TensorInfo, tensors
+    path = tmp_path / "run" / tr.CHECKPOINT_NAME
+    peeked = peek_checkpoint(path)
+    assert check_run_checkpoint(peeked, path, default_model=False) is None
+    assert {k: peeked[k] for k in ("step", "data", "model_config", "train_config")} == \
+        {k: ck[k] for k in ("step", "data", "model_config", "train_config")}
+
+    def torch_tensors(o, name=""):
+        if isinstance(o, torch.Tensor):
+            return [(name, TensorInfo(str(o.dtype).removeprefix("torch."), tuple(o.shape),
+                                      "", 0, o.element_size()))]
+        items = o.items() if isinstance(o, dict) else enumerate(o) \
+            if isinstance(o, (list, tuple)) else ()
+        fmt = (lambda k: f"{name}.{k}" if name else str(k)) if isinstance(o, dict) \
+            else (lambda k: f"{name}[{k}]")
+        return [t for k, v in items for t in torch_tensors(v, fmt(k))]
+
+    def key(t):
+        return t.dtype, t.shape, t.itemsize
+
+    want = sorted((n, key(t)) for n, t in torch_tensors(ck))
+    assert len(want) > 10 and [(n, key(t)) for n, t in tensors(peeked)] == want
     # EMA differs from the raw weights after training, and tracks them
     assert not torch.equal(ck["ema"]["shadow"]["code"], ck["model"]["code"])
     log = train_log.read_loss_log(tmp_path / "run" / train_log.LOSS_CSV_NAME)

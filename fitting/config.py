@@ -25,6 +25,42 @@ from dataclasses import dataclass, field
 #: RenderConfig.backend values (tetrapipe.fitting.render implements them)
 BACKENDS = ("torch", "drjit")
 
+#: field metadata keys of the hash rule (`config_hash`)
+INTRODUCED = "hash_introduced_as"
+NOT_HASHED = "hash_never"
+
+
+def added(default, introduced=None):
+    """A dataclass field added after records existed: it enters `FitConfig.hash()` only while
+    its value differs from `introduced` (default: `default`), the value it was introduced with,
+    the one that leaves a fit as it was. So a new field (a loss weight, say) leaves every
+    existing record key as it is, whatever its default."""
+    return field(default=default, metadata={INTRODUCED: default if introduced is None
+                                            else introduced})
+
+
+def not_hashed(default):
+    """A field that says where a fit runs, not what it computes: never in the hash."""
+    return field(default=default, metadata={NOT_HASHED: True})
+
+
+def config_hash(cfg) -> str:
+    """16 hex digits of sha256 over the JSON of dataclass `cfg` (nested dataclasses as
+    objects, keys sorted) less what the field metadata leaves out (`added`, `not_hashed`)."""
+    d = dataclasses.asdict(cfg)
+    _leave_out(cfg, d)
+    blob = json.dumps(d, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _leave_out(obj, d: dict) -> None:
+    """Drop from `d` (asdict of dataclass `obj`, in place) the fields the hash rule skips."""
+    for f in dataclasses.fields(obj):
+        if f.metadata.get(NOT_HASHED) or (INTRODUCED in f.metadata
+                                          and d[f.name] == f.metadata[INTRODUCED]):
+            del d[f.name]
+        elif dataclasses.is_dataclass(getattr(obj, f.name)):
+            _leave_out(getattr(obj, f.name), d[f.name])
 
 
 @dataclass(frozen=True)
@@ -56,7 +92,8 @@ class CameraConfig:
 
 @dataclass
 class LossWeights:
-    """Loss weights (the paper's values by default)."""
+    """Loss weights (the paper's values by default); fitting/terms.py names each term's.
+    A weight added later is declared with `added(default)` (see FitConfig.hash)."""
 
     image: float = 10.0          # colour L1, both layers
     normal_l1: float = 10.0      # smooth + flat normals, layer 1
@@ -68,7 +105,7 @@ class LossWeights:
     sdf_reg_end: float = 0.01
     laplace_start: float = 1.0   # stage 2 umbrella Laplacian (in h^2 units), attenuated
     laplace_end: float = 0.05
-    surface: float = 0.0         # exact point-to-surface distance, both ways (fast preset)
+    surface: float = added(0.0)  # exact point-to-surface distance, both ways (fast preset)
 
 
 @dataclass(frozen=True)
@@ -129,18 +166,17 @@ class FitConfig:
     max_rollbacks: int = 2
     seed: int = 0
     # the fast preset's pieces (fitting/presolve.py); at these defaults they are off, and they
-    # are left out of `hash()` so that records of the other presets stay current
-    parity: bool = False                 # inside = odd winding number (enclosed parts kept)
-    open_band: float = 0.0               # inside band (half-width in h) around open GT sheets
-    presolve: bool = False               # stage 2 starts from the deformation projected onto the GT
-    presolve_rounds: int = 4
-    presolve_trim: float = 1.5           # in h: pairs farther apart are left to the regulariser
-    color_samples: int = 0               # GT samples for the colour least squares (0: off)
-    surface_points: int = 0              # GT samples per iteration for weights.surface's loss
-    lr_final: float = 1.0                # each stage's learning rates decay (cosine) to this fraction
-    keep_best: bool = False              # end on the better (exact chamfer) of pre-solve and refinement
-    device: str = "cpu"                  # torch device of the fit: "auto" | "cpu" | "cuda[:k]";
-                                         # where it runs, not what it computes: not hashed
+    # are left out of `hash()` (`added`) so that records of the other presets stay current
+    parity: bool = added(False)          # inside = odd winding number (enclosed parts kept)
+    open_band: float = added(0.0)        # inside band (half-width in h) around open GT sheets
+    presolve: bool = added(False)        # stage 2 starts from the deformation projected onto the GT
+    presolve_rounds: int = added(4)
+    presolve_trim: float = added(1.5)    # in h: pairs farther apart are left to the regulariser
+    color_samples: int = added(0)        # GT samples for the colour least squares (0: off)
+    surface_points: int = added(0)       # GT samples per iteration for weights.surface's loss
+    lr_final: float = added(1.0)         # each stage's learning rates decay (cosine) to this fraction
+    keep_best: bool = added(False)       # end on the better (exact chamfer) of pre-solve and refinement
+    device: str = not_hashed("cpu")      # torch device of the fit: "auto" | "cpu" | "cuda[:k]"
 
     @property
     def iterations(self) -> int:
@@ -193,19 +229,8 @@ class FitConfig:
         return dataclasses.asdict(self)
 
     def hash(self) -> str:
-        """Stable hash of everything that changes the fitted record (fields added later are
-        left out while at their off defaults, so older records keep their key)."""
-        d = self.to_dict()
-        d.pop("device", None)
-        for k, off in _ADDED_OFF.items():
-            if d.get(k) == off:
-                del d[k]
-        if d["weights"].get("surface") == 0.0:
-            del d["weights"]["surface"]
-        blob = json.dumps(d, sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
-
-
-#: fields added after records existed, with the values that leave a fit as it was
-_ADDED_OFF = {"parity": False, "open_band": 0.0, "presolve": False, "presolve_rounds": 4, "presolve_trim": 1.5,
-              "color_samples": 0, "surface_points": 0, "lr_final": 1.0, "keep_best": False}
+        """Stable hash of everything that changes the fitted record. The one rule for fields
+        added later (here and in LossWeights): a field declared with `added(v)` is left out
+        while it equals `v`, so records built before it keep their key; `device` never
+        counts (`not_hashed`). See `config_hash`."""
+        return config_hash(self)

@@ -49,11 +49,6 @@ PINNED_SMOKE_FIELDS = [
 ]
 
 
-def preset_hashes() -> dict[tuple[str, tuple], str]:
-    """(preset, overrides) -> today's FitConfig.hash() for every PINNED entry."""
-    return {(name, kw): getattr(FitConfig, name)(**dict(kw)).hash()
-            for name, table in PINNED.items() for kw in table}
-
 
 @pytest.mark.parametrize("name", sorted(PINNED))
 def test_preset_hashes_are_pinned(name):

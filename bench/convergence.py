@@ -70,6 +70,7 @@ class _Stop(Exception):
 
 def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: int,
          minutes: float, out_dir: str) -> None:
+    from tetrapipe.fitting.callbacks import FitCallback
     from tetrapipe.fitting.fit import ShapeFitter
     from tetrapipe.flows.presets import fit_config
     from tetrapipe.pipeline.grid import make_grid
@@ -107,25 +108,23 @@ def _one(name: str, path: str, preset: str, resolution: int, iters: int, every: 
         if time.perf_counter() > deadline:
             raise _Stop
 
-    first = [True]
+    class Monitor(FitCallback):
+        """Scores iteration 0 (the initialisation, with the oracle once, for the ratios) and
+        every `every` iterations after it."""
 
-    # iteration 0: the initialisation, and the oracle once, for the ratios
-    orig_step = fitter._step
+        def on_start(self, f, st):
+            if st.it == 0:
+                import torch
 
-    def step_with_start(st, prof):
-        if first[0] and st.it == 0:
-            import torch
+                from tetrapipe.fitting.oracle import oracle_mesh
+                ov, of, oc = oracle_mesh(f.shape, f.grid, f.oracle_sdf)
+                score(f, st, oracle=f.evaluate(ov, of, torch.from_numpy(oc), torch.from_numpy(ov)))
 
-            from tetrapipe.fitting.oracle import oracle_mesh
-            ov, of, oc = oracle_mesh(fitter.shape, fitter.grid, fitter.oracle_sdf)
-            oracle = fitter.evaluate(ov, of, torch.from_numpy(oc), torch.from_numpy(ov))
-            first[0] = False
-            score(fitter, st, oracle=oracle)
-        return orig_step(st, prof)
+        def on_iteration(self, f, st, loss):
+            if st.it % every == 0:
+                score(f, st)
 
-    fitter._step = step_with_start
-    fitter.monitor = score
-    fitter.monitor_every = every
+    fitter.callbacks.append(Monitor())
     try:
         fitter.run()
     except _Stop:

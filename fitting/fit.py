@@ -25,6 +25,7 @@ import json
 import math
 import pickle
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,18 +35,11 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import ConvexHull, cKDTree
 
-from tetrapipe.fitting import presolve
+from tetrapipe.fitting import presolve, terms
+from tetrapipe.fitting.callbacks import FitCallback
 from tetrapipe.fitting.camera import fixed_cameras, sample_cameras
 from tetrapipe.fitting.config import FitConfig
-from tetrapipe.fitting.losses import (
-    chamfer_loss,
-    image_losses,
-    sample_mesh_points,
-    sdf_reg_loss,
-    surface_loss,
-    umbrella_laplacian,
-    weighted_sum,
-)
+from tetrapipe.fitting.losses import weighted_sum
 from tetrapipe.fitting.oracle import gt_at_grid, oracle_mesh, use_marcher
 from tetrapipe.fitting.render import Renderer, RenderOutput, setup_mitsuba
 from tetrapipe.fitting.targets import TargetViews, load_or_render_targets
@@ -55,7 +49,7 @@ from tetrapipe.pipeline.errors import ShapeError
 from tetrapipe.pipeline.grid import TetGrid
 from tetrapipe.pipeline.marching import MarchingTets
 from tetrapipe.pipeline.sdf import AUTO as WINDING_AUTO
-from tetrapipe.pipeline.surface_metrics import TriangleIndex, image_metrics, surface_metrics
+from tetrapipe.pipeline.surface_metrics import image_metrics, surface_metrics
 
 CKPT_NAME = "checkpoint.pt"
 
@@ -272,10 +266,12 @@ def _finite(*ts: torch.Tensor) -> bool:
 
 # ---------------------------------------------------------------------- the fit
 class ShapeFitter:
-    """One shape, one grid, one config. `run()` returns a FitResult; resumable via workdir."""
+    """One shape, one grid, one config. `run()` returns a FitResult; resumable via workdir.
+    callbacks: FitCallback instances, called in order at each place of the loop."""
 
     def __init__(self, shape, grid: TetGrid, config: FitConfig, workdir: str | Path | None = None,
-                 log=None, source_hash: str | None = None):
+                 log=None, source_hash: str | None = None,
+                 callbacks: Sequence[FitCallback] = ()):
         if grid.resolution != config.resolution:
             config = FitConfig(**{**config.__dict__, "resolution": grid.resolution})
         self.shape, self.grid, self.cfg = shape, grid, config
@@ -290,10 +286,7 @@ class ShapeFitter:
         self.warnings: list[str] = list(getattr(shape, "warnings", []))
         # what the work folder's checkpoint and target views belong to (shape_source_hash)
         self.source_hash = source_hash if source_hash is not None else shape_source_hash(shape)
-        self.loss_hook = None   # tests may inject failures: f(it, loss) -> loss
-        # benchmarks watch convergence: f(fitter, state) after every `monitor_every` iterations
-        self.monitor = None
-        self.monitor_every = 100
+        self.callbacks: list[FitCallback] = list(callbacks)
 
     # -- set-up shared by fresh and resumed fits
     def _prepare(self) -> None:
@@ -477,59 +470,13 @@ class ShapeFitter:
 
     # -- one iteration
     def _step(self, st: _State, prof: dict) -> float:
-        cfg, w = self.cfg, self.cfg.weights
-        t = time.perf_counter
-        t0 = t()
-        v, f, c = self.mesh(st)
-        t1 = t()
-        prof["marching"] += t1 - t0
-        if f.shape[0] == 0:
-            raise _EmptyMesh()
-        idx = torch.randperm(len(self.targets.cameras), generator=st.gen)[:cfg.views_per_iter]
-        cams = [self.targets.cameras[i] for i in idx.tolist()]
-        pred = self.renderer.render(v, f, c, cams, timings=prof)
-        tgt = self.targets.select(idx)
-        dirs = torch.stack([self.targets.dirs[i] for i in idx.tolist()])
-        t2 = t()
-        terms = image_losses(pred, tgt, dirs, w)
-        pts = sample_mesh_points(v, f, cfg.chamfer_points, generator=st.gen)
-        # a fresh GT subset each iteration: both directions on chamfer_points points
-        gsel = torch.randint(len(self.gt_points), (cfg.chamfer_points,), generator=st.gen).numpy()
-        terms["chamfer"] = chamfer_loss(pts, self.gt_points[gsel], self.gt_tree)
-        frac = self._stage_progress(st)
-        weights = {"image": w.image, "mask": w.mask, "depth": w.depth,
-                   "normal_l1": w.normal_l1, "normal_l2": w.normal_l2, "chamfer": w.chamfer}
-        if st.stage == 1:
-            terms["sdf_reg"] = sdf_reg_loss(st.sdf, self.edges)
-            weights["sdf_reg"] = w.sdf_reg_start + (w.sdf_reg_end - w.sdf_reg_start) * frac
-        else:
-            terms["laplace"] = umbrella_laplacian(v, f) / self.h ** 2
-            weights["laplace"] = w.laplace_start + (w.laplace_end - w.laplace_start) * frac
-            if cfg.surface_points > 0 and w.surface > 0:
-                sel = torch.randint(len(self.gt_points), (cfg.surface_points,), generator=st.gen)
-                if getattr(self, "gt_index", None) is None:   # the GT's tree, once per fit
-                    self.gt_index = TriangleIndex(self.shape.vertices, self.shape.faces)
-                terms["surface"] = surface_loss(v, f, self.shape.vertices, self.shape.faces,
-                                                self.gt_points[sel.numpy()],
-                                                trim=cfg.presolve_trim * self.h,
-                                                gt_index=self.gt_index)
-                weights["surface"] = w.surface
-        if cfg.lr_final != 1.0:
-            # cosine decay over the stage: Adam's step size, not the gradient, sets how finely
-            # the end state can sit (a fixed lr jitters vertices by ~lr * bound)
-            scale = cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
-            for g in st.opt.param_groups:
-                g["lr"] = g["base_lr"] * scale
-        loss = weighted_sum(terms, weights)
-        if self.loss_hook is not None:
-            loss = self.loss_hook(st.it, loss)
-        t3 = t()
-        prof["losses"] += t3 - t2
+        loss = self._loss(st, prof)
+        t3 = time.perf_counter()
         if not _finite(loss):
             raise _NonFinite("non-finite loss")
         st.opt.zero_grad(set_to_none=True)
         loss.backward()
-        t4 = t()
+        t4 = time.perf_counter()
         prof["backward"] += t4 - t3
         st.opt.step()
         with torch.no_grad():
@@ -537,10 +484,44 @@ class ShapeFitter:
             if st.stage == 1:
                 # GT convex hull: outside stays outside, every iteration (not once)
                 st.sdf[self.outside] = st.sdf[self.outside].clamp(min=1e-3)
-        prof["optimizer"] += t() - t4
+        prof["optimizer"] += time.perf_counter() - t4
         if not _finite(st.sdf, st.raw_deform, st.color):
             raise _NonFinite("non-finite parameters")
         return float(loss.detach())
+
+    def _loss(self, st: _State, prof: dict) -> torch.Tensor:
+        """The iteration's weighted loss (fitting/terms.py) on `views_per_iter` random views,
+        as the callbacks leave it; sets the stage's decayed learning rates."""
+        t = time.perf_counter
+        t0 = t()
+        v, f, c = self.mesh(st)
+        t1 = t()
+        prof["marching"] += t1 - t0
+        if f.shape[0] == 0:
+            raise _EmptyMesh()
+        idx = torch.randperm(len(self.targets.cameras), generator=st.gen)[:self.cfg.views_per_iter]
+        cams = [self.targets.cameras[i] for i in idx.tolist()]
+        pred = self.renderer.render(v, f, c, cams, timings=prof)
+        tgt = self.targets.select(idx)
+        dirs = torch.stack([self.targets.dirs[i] for i in idx.tolist()])
+        t2 = t()
+        step = terms.Step(self, st, v, f, c, pred, tgt, dirs, self._stage_progress(st))
+        values, weights = terms.compute(step)
+        self._decay_lr(st, step.frac)
+        loss = weighted_sum(values, weights)
+        for cb in self.callbacks:
+            loss = cb.on_loss(self, st, loss, values)
+        prof["losses"] += t() - t2
+        return loss
+
+    def _decay_lr(self, st: _State, frac: float) -> None:
+        lr_final = self.cfg.lr_final
+        if lr_final != 1.0:
+            # cosine decay over the stage: Adam's step size, not the gradient, sets how finely
+            # the end state can sit (a fixed lr jitters vertices by ~lr * bound)
+            scale = lr_final + (1 - lr_final) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+            for g in st.opt.param_groups:
+                g["lr"] = g["base_lr"] * scale
 
     def _keep_best(self, st: _State) -> None:
         """End on the pre-solved geometry where the rendered refinement made it worse (exact
@@ -579,11 +560,27 @@ class ShapeFitter:
             self.log(f"resumed at iteration {st.it} (stage {st.stage})")
         del fresh
         self._rollbacks = st.rollbacks
+        st = self._optimise(st)
+        self._save(st)
+        t0 = time.perf_counter()
+        result = self._finish(st, resumed_from)
+        self.timings["metrics_s"] = time.perf_counter() - t0
+        self.timings["total_s"] = time.perf_counter() - t_start
+        result.timings = dict(self.timings)
+        result.iterations = st.it
+        return result
+
+    def _optimise(self, st: _State) -> _State:
+        """The optimisation loop from `st` to cfg.iterations (stage switch, rollbacks,
+        checkpoints, callbacks) and keep-best; the state it ends on (a rollback replaces it)."""
+        cfg = self.cfg
         prof = {k: 0.0 for k in ("marching", "raycast", "shading", "antialias", "losses",
                                  "backward", "optimizer")}
         last_loss = float("nan")
         t_fit = time.perf_counter()
         it_start = st.it
+        for cb in self.callbacks:
+            cb.on_start(self, st)
         while st.it < cfg.iterations:
             if st.stage == 1 and st.it >= cfg.iters_stage1:
                 self._enter_stage2(st)
@@ -597,8 +594,8 @@ class ShapeFitter:
                 raise ShapeError("diverged", getattr(self.shape, "path", None),
                                  f"empty surface at iteration {st.it}") from None
             st.it += 1
-            if self.monitor is not None and st.it % self.monitor_every == 0:
-                self.monitor(self, st)
+            for cb in self.callbacks:
+                cb.on_iteration(self, st, last_loss)
             if st.it % cfg.checkpoint_every == 0 or st.it == cfg.iters_stage1:
                 self._save(st)
                 self.log(f"it {st.it}/{cfg.iterations} loss {last_loss:.4f}")
@@ -609,14 +606,7 @@ class ShapeFitter:
         n_it = st.it - it_start
         self.timings["fit_s"] = time.perf_counter() - t_fit
         self.timings["per_iteration_ms"] = {k: 1e3 * v / max(1, n_it) for k, v in prof.items()}
-        self._save(st)
-        t0 = time.perf_counter()
-        result = self._finish(st, resumed_from)
-        self.timings["metrics_s"] = time.perf_counter() - t0
-        self.timings["total_s"] = time.perf_counter() - t_start
-        result.timings = dict(self.timings)
-        result.iterations = st.it
-        return result
+        return st
 
     def _finish(self, st: _State, resumed_from) -> FitResult:
         with torch.no_grad():
@@ -671,14 +661,16 @@ class _EmptyMesh(Exception):
 
 def fit_shape(shape, grid: TetGrid, config: FitConfig | None = None,
               workdir: str | Path | None = None, log=None,
-              source_hash: str | None = None) -> FitResult:
+              source_hash: str | None = None,
+              callbacks: Sequence[FitCallback] = ()) -> FitResult:
     """Fit `shape` (an ingested, normalised Shape) onto `grid`.
 
     With a `workdir`, target views and checkpoints live there and an existing checkpoint of the
     same config, grid and source (`source_hash`; by default `shape_source_hash(shape)`: the
     source files' sha256 and the geometry) is resumed; any other checkpoint is replaced, with a
     warning. Raises ShapeError('diverged') when NaN/inf persists after
-    `config.max_rollbacks` rollbacks (each halves the learning rate).
+    `config.max_rollbacks` rollbacks (each halves the learning rate). callbacks: FitCallback
+    instances (tetrapipe.fitting.callbacks), called in order.
     """
     return ShapeFitter(shape, grid, config or FitConfig.toy(), workdir, log=log,
-                       source_hash=source_hash).run()
+                       source_hash=source_hash, callbacks=callbacks).run()

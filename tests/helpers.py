@@ -7,7 +7,19 @@ import pytest
 
 
 class Interrupt(Exception):
-    """What a test's loss hook raises to stop a fit as a kill would."""
+    """What a test's loss callback raises to stop a fit as a kill would."""
+
+
+def loss_callback(replace):
+    """A FitCallback whose on_loss returns `replace(it, loss)`: the tests' failure injection
+    (a NaN loss, an exception at some iteration)."""
+    from tetrapipe.fitting.callbacks import FitCallback
+
+    class _Replace(FitCallback):
+        def on_loss(self, fitter, st, loss, terms):
+            return replace(st.it, loss)
+
+    return _Replace()
 
 
 def interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
@@ -19,8 +31,7 @@ def interrupt_at(shape, grid, cfg, workdir, stop_at: int) -> None:
             raise Interrupt()
         return loss
 
-    f = ShapeFitter(shape, grid, cfg, workdir=workdir)
-    f.loss_hook = hook
+    f = ShapeFitter(shape, grid, cfg, workdir=workdir, callbacks=[loss_callback(hook)])
     with pytest.raises(Interrupt):
         f.run()
 

@@ -48,18 +48,14 @@ PINNED_SMOKE_FIELDS = [
     ({"weights": LossWeights(chamfer=2.0)}, "5594ee083a92f773"),
 ]
 
-
-
 @pytest.mark.parametrize("name", sorted(PINNED))
 def test_preset_hashes_are_pinned(name):
     got = {kw: getattr(FitConfig, name)(**dict(kw)).hash() for kw in PINNED[name]}
     assert got == PINNED[name]
 
-
 @pytest.mark.parametrize(("kw", "want"), PINNED_SMOKE_FIELDS)
 def test_later_fields_enter_the_hash_only_away_from_their_first_value(kw, want):
     assert FitConfig.smoke(**kw).hash() == want
-
 
 def test_record_key_of_a_preset_is_pinned():
     key = store.record_key({"model.obj": "ab" * 32}, FitConfig.fast().hash(), "g" * 16)

@@ -3,6 +3,7 @@ oracle, determinism, resume from a checkpoint, divergence handling, target-view 
 import numpy as np
 import pytest
 from helpers import interrupt_at as _interrupt_at
+from helpers import loss_callback
 
 from tetrapipe.fitting import fit as fit_mod
 from tetrapipe.fitting.config import FitConfig
@@ -106,14 +107,12 @@ def test_nan_rolls_back_with_lower_lr_then_diverges(chair, grid):
             return loss * float("nan")
         return loss
 
-    f = ShapeFitter(chair, grid, cfg)
-    f.loss_hook = once
-    res = f.run()
+    res = ShapeFitter(chair, grid, cfg, callbacks=[loss_callback(once)]).run()
     assert res.rollbacks == 1 and any("rolled back to iteration 5" in w for w in res.warnings)
     assert np.isfinite(res.deform).all()
 
-    f = ShapeFitter(chair, grid, cfg)
-    f.loss_hook = lambda it, loss: loss * float("nan") if it >= 7 else loss
+    f = ShapeFitter(chair, grid, cfg, callbacks=[
+        loss_callback(lambda it, loss: loss * float("nan") if it >= 7 else loss)])
     with pytest.raises(ShapeError) as exc:
         f.run()
     assert exc.value.reason == "diverged"

@@ -227,6 +227,31 @@ def _jit_module():
     return dr.cuda if (mi.variant() or "").startswith("cuda") else dr.llvm
 
 
+def _edge(ax, ay, bx, by, cx, cy):
+    """Twice the signed area of triangle (a, b, c): > 0 when c lies left of a -> b."""
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+def _far_crossing(m, q, px, py, sx, sy):
+    """(alpha, k) of the far crossing: the largest alpha at which the segment p + alpha s
+    crosses an edge k of the triangle with projected corners q ((x, y) Dr.Jit pairs, edge k
+    from q[k] to q[k+1]); alpha -inf where it meets none."""
+    best = m.Float(-float("inf"))
+    kk = m.Int32(0)
+    for e in range(3):
+        (ax, ay), (bx, by) = q[e], q[(e + 1) % 3]
+        fS = _edge(ax, ay, bx, by, px, py)
+        fO = _edge(ax, ay, bx, by, px + sx, py + sy)
+        g0 = _edge(px, py, px + sx, py + sy, ax, ay)
+        g1 = _edge(px, py, px + sx, py + sy, bx, by)
+        meet = (g0 * g1 < 0) & (fS != fO)
+        al = dr.select(meet, fS / dr.select(meet, fS - fO, 1.0), -float("inf"))
+        better = al > best
+        best = dr.select(better, al, best)
+        kk = dr.select(better, e, kk)
+    return best, kk
+
+
 def walk_to_silhouette(base: torch.Tensor, start: torch.Tensor, seg: torch.Tensor,
                        tri: torch.Tensor, horizontal: torch.Tensor, pix: torch.Tensor,
                        faces: torch.Tensor, adj: Adjacency, max_walk: int = 64):
@@ -270,28 +295,13 @@ def walk_to_silhouette(base: torch.Tensor, start: torch.Tensor, seg: torch.Tenso
         i = b + vid * 2
         return dr.gather(m.Float, P, i), dr.gather(m.Float, P, i + 1)
 
-    def efn(ax, ay, bx, by, cx, cy):
-        return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-
     def cond(cur, prev, step, k_out, t_out, active):
         return active
 
     def body(cur, prev, step, k_out, t_out, active):
         v = [dr.gather(m.Int32, Fa, cur * 3 + e) for e in range(3)]
         q = [corner(x) for x in v]
-        best = m.Float(-float("inf"))
-        kk = m.Int32(0)
-        for e in range(3):
-            (ax, ay), (bx, by) = q[e], q[(e + 1) % 3]
-            fS = efn(ax, ay, bx, by, px, py)
-            fO = efn(ax, ay, bx, by, px + sx, py + sy)
-            g0 = efn(px, py, px + sx, py + sy, ax, ay)
-            g1 = efn(px, py, px + sx, py + sy, bx, by)
-            meet = (g0 * g1 < 0) & (fS != fO)
-            al = dr.select(meet, fS / dr.select(meet, fS - fO, 1.0), -float("inf"))
-            better = al > best
-            best = dr.select(better, al, best)
-            kk = dr.select(better, e, kk)
+        best, kk = _far_crossing(m, q, px, py, sx, sy)
         moving = (best > prev) & (best > 0) & (best < 1)
         nb = dr.gather(m.Int32, Nb, cur * 3 + kk)
         ov = dr.gather(m.Int32, Op, cur * 3 + kk)
@@ -301,7 +311,7 @@ def walk_to_silhouette(base: torch.Tensor, start: torch.Tensor, seg: torch.Tenso
         bx, by = corner(dr.gather(m.Int32, Fa, cur * 3 + k1))
         rx, ry = corner(dr.gather(m.Int32, Fa, cur * 3 + k2))
         ox, oy = corner(dr.maximum(ov, 0))
-        fold = efn(ax, ay, bx, by, rx, ry) * efn(ax, ay, bx, by, ox, oy) >= 0
+        fold = _edge(ax, ay, bx, by, rx, ry) * _edge(ax, ay, bx, by, ox, oy) >= 0
         sil = moving & ((nb < 0) | fold)
         ex, ey = dr.abs(bx - ax), dr.abs(by - ay)
         orient = dr.select(hor, ey >= ex, ex > ey)

@@ -136,7 +136,7 @@ def image_losses(pred, target, dirs: torch.Tensor, w: LossWeights) -> dict[str, 
 
     pred/target: objects with `color` (B,2,H,W,C), `normal`/`flat_normal` (B,2,H,W,3),
     `depth` (B,2,H,W,1), `mask` (B,2,H,W,1). dirs (B,H,W,3): ray directions (to orient normals).
-    Returns unweighted terms; `total_image_loss` applies the weights.
+    Returns unweighted terms (fitting/terms.py registers each; `weighted_sum` weights them).
     """
     out = {}
     m_p, m_t = pred.mask, target.mask

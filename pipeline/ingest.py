@@ -33,6 +33,7 @@ vertex colours carry the colour).
 from __future__ import annotations
 
 import errno
+import importlib
 import math
 import os
 import stat
@@ -40,7 +41,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from tetrapipe.pipeline.errors import ShapeError
 from tetrapipe.pipeline.formats import MESH_SUFFIXES
@@ -56,9 +56,6 @@ from tetrapipe.pipeline.readers.base import (
     model_root,
 )
 from tetrapipe.pipeline.readers.counts import count_elements, gltf_json
-from tetrapipe.pipeline.readers.obj import read_obj
-from tetrapipe.pipeline.readers.off import read_off
-from tetrapipe.pipeline.readers.trimesh_formats import read_trimesh
 from tetrapipe.pipeline.shapenet import ShapeRecord, mesh_refusal
 from tetrapipe.pipeline.store import NotRegularFile, file_kind, hash_source_file, read_regular
 from tetrapipe.pipeline.texture import (
@@ -70,14 +67,25 @@ from tetrapipe.pipeline.texture import (
     sample_bilinear,
 )
 
-#: the reader of each suffix (pipeline/readers/, one module per format); every reader is
+#: the reader of each suffix (pipeline/readers/, one module per format), "module:function",
+#: imported on first use (reader_for): trimesh's import costs ~0.7 s, which an OBJ, or a file
+#: refused by its counts, never pays. Every reader is
 #: ``read(path, data, assets, cfg, warnings) -> RawMesh``
-READERS = {".obj": read_obj, ".off": read_off, ".glb": read_trimesh, ".gltf": read_trimesh,
-           ".ply": read_trimesh, ".stl": read_trimesh}
+_TRIMESH_READER = "tetrapipe.pipeline.readers.trimesh_formats:read_trimesh"
+READERS = {".obj": "tetrapipe.pipeline.readers.obj:read_obj",
+           ".off": "tetrapipe.pipeline.readers.off:read_off",
+           ".glb": _TRIMESH_READER, ".gltf": _TRIMESH_READER, ".ply": _TRIMESH_READER,
+           ".stl": _TRIMESH_READER}
+
+
+def reader_for(suffix: str):
+    """The reader function of a mesh suffix (READERS; KeyError for an unknown one)."""
+    module, name = READERS[suffix].split(":")
+    return getattr(importlib.import_module(module), name)
 
 # the names this module has always offered, wherever they live now
 __all__ = ["AssetResolver", "CleanMesh", "IngestConfig", "IngestLimits", "Material", "READERS",
-           "RawMesh", "Shape", "clean_mesh", "count_elements", "decode_textures", "load_record",
+           "RawMesh", "reader_for", "Shape", "clean_mesh", "count_elements", "decode_textures", "load_record",
            "load_shape", "model_root", "normalise_transform"]
 
 
@@ -106,6 +114,8 @@ class Shape:
     @property
     def mesh(self):
         """trimesh.Trimesh of the normalised geometry (no processing, no colour)."""
+        import trimesh
+
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
     @property
@@ -430,7 +440,7 @@ def _build(path: Path, data: bytes, suffix: str, limits: IngestLimits,
                   "counted before reading")
     if tree is not None:
         check_gltf_buffers(path, tree, assets)
-    reader = READERS[suffix]
+    reader = reader_for(suffix)
     raw = reader(path, data, assets, cfg, warnings)
     if len(raw.faces) > limits.max_faces:
         raise ShapeError("too_large", path, f"{len(raw.faces)} faces > {limits.max_faces}")

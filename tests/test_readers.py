@@ -16,9 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_every_suffix_has_its_reader():
     assert set(ingest.READERS) == set(MESH_SUFFIXES)
-    assert ingest.READERS[".obj"] is obj.read_obj
-    assert ingest.READERS[".off"] is off.read_off
-    assert {ingest.READERS[s] for s in (".glb", ".gltf", ".ply", ".stl")} == \
+    assert ingest.reader_for(".obj") is obj.read_obj
+    assert ingest.reader_for(".off") is off.read_off
+    assert {ingest.reader_for(s) for s in (".glb", ".gltf", ".ply", ".stl")} == \
         {trimesh_formats.read_trimesh}
 
 
@@ -56,3 +56,23 @@ def test_no_reader_imports_ingest():
                        cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+def test_readers_load_on_first_use(tmp_path):
+    """An OBJ loads, and a polygon bomb is refused by its counts, without trimesh's import
+    (~0.7 s of `tetrapipe inspect`'s start-up): the trimesh formats' reader loads with them."""
+    import subprocess
+    import sys
+
+    (tmp_path / "tri.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n"
+                                      "f 1 3 4\nf 2 3 4\n")
+    (tmp_path / "poly.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf" + " 1 2 3" * 40 + "\n")
+    code = ("import sys\nfrom tetrapipe.pipeline.errors import ShapeError\n"
+            "from tetrapipe.pipeline.ingest import IngestLimits, load_shape\n"
+            f"s = load_shape({str(tmp_path / 'tri.obj')!r})\n"
+            "try:\n"
+            f"    load_shape({str(tmp_path / 'poly.obj')!r}, limits=IngestLimits(max_faces=50))\n"
+            "except ShapeError as e:\n    print(e.reason)\n"
+            "print(len(s.faces), 'trimesh' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split() == ["too_large", "4", "False"], r.stdout + r.stderr

@@ -50,6 +50,13 @@ class ModelConfig:
     fourier_dim       learned sinusoidal logSNR features; time_dim: the embedding (None: 4 x channels[0])
     logsnr_scale      logSNR is divided by it before the Fourier features
     checkpoint        per level: torch.utils.checkpoint around resblocks (saves GPU memory)
+    condition         None (unconditional), "label" (a class index < num_labels) or
+                      "embedding" (a vector of embedding_dim per shape): tetrapipe.diffusion.condition
+    condition_mode    "film" (added to the time embedding), "cross_attention" (in every level
+                      block, added to its attention's output) or "film+cross_attention"
+    condition_tokens  context tokens the condition is projected to for cross-attention
+    The condition fields' defaults build no condition modules: an unconditional model has
+    the parameters and state-dict keys it had before they existed.
     """
 
     resolutions: list[int] = field(default_factory=lambda: [32, 24, 16])
@@ -71,6 +78,11 @@ class ModelConfig:
     time_dim: int | None = None
     logsnr_scale: float = 20.0
     checkpoint: list[bool] = field(default_factory=lambda: [False, False, False])
+    condition: str | None = None
+    num_labels: int = 0
+    embedding_dim: int = 0
+    condition_mode: str = "film"
+    condition_tokens: int = 4
 
     def __post_init__(self):
         n = len(self.resolutions)
@@ -96,6 +108,7 @@ class ModelConfig:
             raise ValueError(f"vit_head_dim={self.vit_head_dim} must divide {self.channels[-1]}")
         if self.fourier_dim % 2:
             raise ValueError("fourier_dim must be even")
+        _check_condition(self)
 
     @property
     def num_levels(self) -> int:
@@ -149,6 +162,27 @@ class ModelConfig:
         d["knn"] = d["knn"][:n - 1]
         d["resolutions"] = res
         return ModelConfig.from_dict(d)
+
+
+#: ModelConfig.condition / condition_mode values
+CONDITIONS = (None, "label", "embedding")
+CONDITION_MODES = ("film", "cross_attention", "film+cross_attention")
+
+
+def _check_condition(cfg: ModelConfig) -> None:
+    if cfg.condition not in CONDITIONS:
+        raise ValueError(f"condition must be None, 'label' or 'embedding', got {cfg.condition!r}")
+    if cfg.condition_mode not in CONDITION_MODES:
+        raise ValueError(f"condition_mode must be one of {CONDITION_MODES}, got "
+                         f"{cfg.condition_mode!r}")
+    cfg.num_labels, cfg.embedding_dim = int(cfg.num_labels), int(cfg.embedding_dim)
+    cfg.condition_tokens = int(cfg.condition_tokens)
+    if cfg.condition == "label" and cfg.num_labels < 1:
+        raise ValueError("condition 'label' needs num_labels >= 1")
+    if cfg.condition == "embedding" and cfg.embedding_dim < 1:
+        raise ValueError("condition 'embedding' needs embedding_dim >= 1")
+    if cfg.condition_tokens < 1:
+        raise ValueError(f"condition_tokens must be >= 1, got {cfg.condition_tokens}")
 
 
 def scaled_resolutions(resolutions: list[int], resolution: int) -> list[int]:
@@ -214,7 +248,10 @@ class TrainConfig:
     amp: None (float32) or "bf16": the forward pass and loss under a bfloat16 autocast
     (TetraConv, Linear and attention in bfloat16; GroupNorm statistics, the gradient
     accumulation of TetraConv, the weights and the optimiser stay float32): 1.2-1.4x the
-    shapes per second on this CPU (bench/train_step.py).
+    shapes per second on this CPU (bench/train_step.py);
+    cond_dropout: a conditional model's (ModelConfig.condition) fraction of training items
+    whose condition is replaced by the learned null condition (classifier-free guidance
+    needs the unconditional model too); unused by an unconditional model.
     """
 
     steps: int = 100_000
@@ -240,6 +277,7 @@ class TrainConfig:
     lr_min_ratio: float = 0.01
     sdf_band: int = 0
     standardize: bool = False
+    cond_dropout: float = 0.1
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
@@ -256,6 +294,8 @@ class TrainConfig:
                              f"<= 1, got {self.lr_schedule!r}, {self.lr_min_ratio!r}")
         if not isinstance(self.sdf_band, int) or self.sdf_band < 0:
             raise ValueError(f"sdf_band must be an int >= 0, got {self.sdf_band!r}")
+        if not 0.0 <= self.cond_dropout <= 1.0:
+            raise ValueError(f"cond_dropout must be in [0, 1], got {self.cond_dropout!r}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {[m for m in AMP_MODES if m]} or None, "
                              f"got {self.amp!r}")
@@ -337,4 +377,5 @@ class TrainConfig:
         return self.lr * (r + (1.0 - r) * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
-__all__ = ["ModelConfig", "TrainConfig", "LR_SCHEDULES", "AMP_MODES", "scaled_resolutions"]
+__all__ = ["ModelConfig", "TrainConfig", "LR_SCHEDULES", "AMP_MODES", "CONDITIONS",
+           "CONDITION_MODES", "scaled_resolutions"]

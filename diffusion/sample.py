@@ -28,6 +28,12 @@ document "guide" (the spec) and "guide_skipped" (the total). A guidance that can
 anything (weight 0) installs no guide: the samples are bit-identical to unguided ones.
 Every entry has "measures" (volume, extent, area, mean colour of its written mesh).
 
+Conditions (a conditional run, tetrapipe.diffusion.condition): `label=` (a synset of the
+run) or `image=` (a picture, embedded as the run's training renders were), with classifier-
+free guidance `cfg_scale` (1: the plain conditional model); the document then has
+"condition": {"label", "image", "cfg_scale"}. No condition on a conditional run samples its
+unconditional (null-condition) model.
+
 Mesh extraction, mesh files and the memorisation metrics live in tetrapipe.diffusion.extract,
 tetrapipe.pipeline.meshio and diffusion.memorise.
 """
@@ -40,6 +46,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from tetrapipe.diffusion.condition import condition_input, sampler_model
 from tetrapipe.diffusion.extract import extract_mesh
 from tetrapipe.diffusion.guidance import Guidance, GuideContext, GuideRun, mesh_measures
 from tetrapipe.diffusion.process import EMA, Diffusion, DiffusionConfig
@@ -161,16 +168,32 @@ class LoadedRun:
 
     @torch.no_grad()
     def generate(self, noise: torch.Tensor, generator: torch.Generator, steps: int,
-                 eta: float = 1.0, guide: GuideRun | None = None) -> np.ndarray:
+                 eta: float = 1.0, guide: GuideRun | None = None, net=None) -> np.ndarray:
         """Raw channels (N, 7) float32 of one sample (on the full grid) from its initial
         noise (model_vertices, 7); eta: `Diffusion.sample`'s (1 ancestral, 0 DDIM); guide:
-        its test-time guidance (`guide_run`) or None."""
-        x = self.diffusion.sample(self.model, (1, *noise.shape), steps, generator=generator,
+        its test-time guidance (`guide_run`) or None; net: what the sampler calls instead
+        of the model (a conditional model with its condition, `sampler_model`)."""
+        x = self.diffusion.sample(net or self.model, (1, *noise.shape), steps, generator=generator,
                                   noise=noise[None].to(self.device), eta=eta,
                                   guide=guide)[0].cpu()
         if self.pruning is not None:
             x = self.pruning.unprune(x)       # dropped vertices: sdf sign of their region
         return denormalize(x.numpy(), self.deform_bound)
+
+    def sampler_net(self, label: str | None = None, image=None, cfg_scale: float = 1.0):
+        """(what the sampler calls: None for the model itself, or a conditional model with
+        its condition, `sampler_model`; the samples.json entries of the condition: {} or
+        {"condition": {"label", "image", "cfg_scale"}}). ValueError for a condition this run
+        does not take, or a cfg_scale other than 1 without one."""
+        state = self.checkpoint.get("condition")
+        cond = condition_input(state, self.run_dir, label, image)
+        if cond is None and float(cfg_scale) != 1.0:
+            raise ValueError("cfg_scale needs a condition (label or image)")
+        if state is None:
+            return None, {}
+        net = sampler_model(self.model, None if cond is None else cond.to(self.device), cfg_scale)
+        return net, {"condition": {"label": label, "image": None if image is None else str(image),
+                                   "cfg_scale": float(cfg_scale)}}
 
     def guide_context(self) -> GuideContext:
         """The map from this run's sampler space to meshes, for guidance (built once)."""
@@ -192,8 +215,12 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
            ema: bool = True, preview: PreviewFn | None = None, preview_tile: int = 128,
            model_factory: Callable | None = None,
            progress: Callable[[dict], None] | None = None, device: str = "cpu",
-           eta: float = 1.0, guide: Guidance | None = None) -> dict:
+           eta: float = 1.0, guide: Guidance | None = None, label: str | None = None,
+           image: str | Path | None = None, cfg_scale: float = 1.0) -> dict:
     """Write `count` sampled meshes (or `frames` interpolation frames) into out_dir.
+
+    label / image / cfg_scale: a conditional run's condition and classifier-free guidance
+    scale (module docstring); ValueError for a condition the run does not take.
 
     eta: the sampler's noise scale (`Diffusion.sample`: 1 ancestral, 0 deterministic DDIM).
     guide: None or a `tetrapipe.diffusion.guidance.Guidance` (module docstring); progress
@@ -223,6 +250,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
                         f"tetrapipe.fitting.preview.preview_grid, got {preview!r}: tetrapipe.diffusion.sample "
                         f"does not render")
     run = LoadedRun(run_dir, ema=ema, model_factory=model_factory, device=device)
+    net, cond_doc = run.sampler_net(label, image, cfg_scale)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     emit = progress or (lambda _e: None)
@@ -253,7 +281,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
         t0 = time.perf_counter()
         gr = run.guide_run(guide, log=lambda rec, _n=name: emit({"event": "guide", "name": _n,
                                                                  **rec}))
-        raw = run.generate(z, g, steps, eta=eta, guide=gr)
+        raw = run.generate(z, g, steps, eta=eta, guide=gr, net=net)
         if not np.isfinite(raw).all():       # nothing written for a diverged sample
             raise ValueError(f"{run.run_dir}: sample {name} has non-finite values (a diverged "
                              f"model or a bad checkpoint); nothing written for it")
@@ -281,6 +309,7 @@ def sample(run_dir: str | Path, out_dir: str | Path, count: int = 4, steps: int 
            "seconds": elapsed, "preview": None,
            "guide": guide.to_dict() if guide is not None else None,
            "guide_skipped": sum(e.get("guidance", {}).get("skipped", 0) for e in entries)}
+    doc.update(cond_doc)
     if preview not in (None, False):
         labels = ([f"t={e['t']:.2f}" for e in entries] if interpolate is not None
                   else [str(e["seed"]) for e in entries])

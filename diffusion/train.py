@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw, ImageFont
 
+from tetrapipe.diffusion.condition import Conditioned, trainer_batches
 from tetrapipe.diffusion.config import AMP_MODES as AMP_MODES  # `X as X`: re-exported here
 from tetrapipe.diffusion.config import LR_SCHEDULES as LR_SCHEDULES
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
@@ -555,8 +556,9 @@ class Trainer:
                  config: TrainConfig | None = None, model_config=None, *,
                  model_factory: Callable | None = None,
                  callbacks: Sequence[TrainerCallback] = (),
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, condition=None):
         self.dataset_root = dataset_root
+        self.condition = condition             # a conditional model's RunCondition
         self.run_dir = Path(run_dir)
         self.config = config or TrainConfig.toy()
         self.model_config = ModelConfig.toy() if model_config is None else model_config
@@ -584,6 +586,7 @@ class Trainer:
         self._timed("data", self.setup_data)
         self.setup_diffusion()
         saved = self.read_checkpoint()       # refuse another run's folder before the work
+        self.cond_batches = trainer_batches(self, saved)
         self._timed("pruning", self.setup_pruning)
         self._timed("model", self.setup_model)
         self.setup_optimizer()
@@ -727,7 +730,8 @@ class Trainer:
             "train_config": self.config.to_dict(),
             "model_config": config_to_dict(self.model_config),
             "diffusion_config": config_to_dict(self.diffusion_config), "data": self.data_facts,
-            "parameters": self.num_parameters, "pruning": self.pruning_state()}
+            "parameters": self.num_parameters, "pruning": self.pruning_state(),
+            **({} if self.condition is None else {"condition": self.condition.state()})}
 
     def save_checkpoint(self) -> None:
         save_checkpoint(self.checkpoint_path, self.checkpoint_state())
@@ -756,10 +760,14 @@ class Trainer:
         for g in self.optimizer.param_groups:
             g["lr"] = lr
         x0 = self.batches.batch(self.step).to(self.device, non_blocking=True)
+        net = self.model
+        if self.cond_batches is not None:      # the step's conditions, some dropped
+            net = Conditioned(self.model, *self.cond_batches.batch(
+                self.batches.indices(self.step), self.step, self.device))
         amp_dtype = AMP_DTYPES[c.amp]
         with torch.autocast(self.device.type, dtype=amp_dtype or torch.bfloat16,
                             enabled=amp_dtype is not None):
-            loss = self.diffusion.loss(self.model, x0, generator=self.generator).float()
+            loss = self.diffusion.loss(net, x0, generator=self.generator).float()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
@@ -847,7 +855,7 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
           model_config=None, *, model_factory: Callable | None = None,
           progress: Callable[[dict], None] | None = None,
           log: Callable[[str], None] | None = None,
-          callbacks: Sequence[TrainerCallback] = ()) -> dict:
+          callbacks: Sequence[TrainerCallback] = (), condition=None) -> dict:
     """Train (or resume) a run; returns the summary (also written to RUN/summary.json).
 
     dataset_root: a build output OUT (consolidated first when OUT/consolidated is missing)
@@ -857,8 +865,10 @@ def train(dataset_root: str | Path, run_dir: str | Path, config: TrainConfig | N
     `default_model_factory` (TetUNet). progress(event dict) is called every `log_every`
     steps, at every checkpoint and at the end (`ProgressEvents`); callbacks: more
     `TrainerCallback`s. A run folder holding a checkpoint of a different model config or
-    dataset raises ValueError (use a new folder).
+    dataset raises ValueError (use a new folder). condition: a conditional model's
+    `tetrapipe.diffusion.condition.RunCondition` (labels or per-record embeddings; the
+    checkpoint keeps its `state()` as "condition"), None for an unconditional one.
     """
     extra = [*callbacks, *([ProgressEvents(progress)] if progress is not None else [])]
     return Trainer(dataset_root, run_dir, config, model_config, model_factory=model_factory,
-                   callbacks=extra, log=log).train()
+                   callbacks=extra, log=log, condition=condition).train()

@@ -23,6 +23,10 @@ vertices (`Level.core`; all vertices when None). The pruned network relies on th
 `tetrapipe.diffusion.prune`. Every module that mixes vertices has `reach(needed) -> needed_in`,
 and `TetUNet.reach` walks the same graph as `forward` backwards to find which vertices of
 every level the outputs at given vertices depend on.
+
+Conditional models (`ModelConfig.condition`, tetrapipe.diffusion.condition): forward also
+takes `cond` / `drop`; the condition enters by FiLM (added to the logSNR embedding) and / or
+by a cross-attention per level block, added to the block's attention output.
 """
 from __future__ import annotations
 
@@ -35,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from tetrapipe.diffusion.condition import ConditionEncoder, cross_attention
 from tetrapipe.diffusion.config import ModelConfig
 from tetrapipe.diffusion.hierarchy import Hierarchy
 from tetrapipe.diffusion.tetraconv import TetraConv
@@ -212,18 +217,24 @@ class LevelBlock(nn.Module):
 
     uses_time = True
 
-    def __init__(self, res: ResBlock, attn: nn.Module | None, checkpointed: bool = False):
+    def __init__(self, res: ResBlock, attn: nn.Module | None, checkpointed: bool = False,
+                 cross: nn.Module | None = None):
         super().__init__()
         self.res, self.attn = res, attn
         self.checkpointed = checkpointed
+        self.cross = cross                     # a conditional model's cross-attention
 
-    def forward(self, x: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, temb: torch.Tensor,
+                context: torch.Tensor | None = None) -> torch.Tensor:
         h = self.res(x, temb)
-        return h if self.attn is None else self.attn(h)
+        a = h if self.attn is None else self.attn(h)
+        return a if self.cross is None else a + self.cross(h, context)
 
     def reach(self, needed: np.ndarray) -> np.ndarray:
         if self.attn is not None:
             needed = self.attn.reach(needed)
+        if self.cross is not None:
+            needed = self.cross.reach(needed)
         return self.res.reach(needed)
 
 
@@ -249,15 +260,16 @@ class OutHead(nn.Module):
 class _Run:
     """Executes the graph on tensors."""
 
-    def __init__(self, temb: torch.Tensor):
-        self.temb = temb
+    def __init__(self, temb: torch.Tensor, context: torch.Tensor | None = None):
+        self.temb, self.context = temb, context
 
     def __call__(self, module: nn.Module, h: torch.Tensor, level: int) -> torch.Tensor:
         if not getattr(module, "uses_time", False):
             return module(h)
+        args = (h, self.temb) if self.context is None else (h, self.temb, self.context)
         if getattr(module, "checkpointed", False) and torch.is_grad_enabled():
-            return checkpoint(module, h, self.temb, use_reentrant=False)
-        return module(h, self.temb)
+            return checkpoint(module, *args, use_reentrant=False)
+        return module(*args)
 
     @staticmethod
     def cat(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -298,6 +310,8 @@ class TetUNet(nn.Module):
         self.num_vertices = [x.num_vertices for x in lv]
         self.time = LogSNREmbedding(cfg.fourier_dim, td, cfg.logsnr_scale)
         self.inp = TetraConv(cfg.in_channels, ch[0], lv[0].neighbors)
+        # None for an unconditional config: no parameters, no state-dict keys
+        self.condition = ConditionEncoder(cfg) if cfg.condition is not None else None
 
         def attn(l: int) -> nn.Module | None:
             if cfg.attention[l]:
@@ -308,7 +322,7 @@ class TetUNet(nn.Module):
 
         def block(l: int, cin: int) -> LevelBlock:
             res = ResBlock(cin, ch[l], lv[l].neighbors, td, g, cfg.dropout[l], lv[l].core)
-            return LevelBlock(res, attn(l), cfg.checkpoint[l])
+            return LevelBlock(res, attn(l), cfg.checkpoint[l], cross_attention(cfg, l))
 
         L = cfg.num_levels
         self.encoder = nn.ModuleList(
@@ -347,8 +361,11 @@ class TetUNet(nn.Module):
                 h = ex(self.ups[l - 1], h, l - 1)
         return ex(self.out, h, 0)
 
-    def forward(self, x: torch.Tensor, logsnr: torch.Tensor) -> torch.Tensor:
-        """x (B, N_0, in_channels), logsnr (B,) -> (B, N_0, out_channels)."""
+    def forward(self, x: torch.Tensor, logsnr: torch.Tensor, cond: torch.Tensor | None = None,
+                drop: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, N_0, in_channels), logsnr (B,) -> (B, N_0, out_channels). A conditional
+        model's cond: (B,) labels or (B, E) embeddings (None: the null condition, the
+        unconditional path); drop (B,) bool: those samples get the null condition."""
         if x.ndim != 3 or x.shape[1] != self.num_vertices[0] or x.shape[2] != self.config.in_channels:
             raise ValueError(f"TetUNet expects x of shape (B, {self.num_vertices[0]}, "
                              f"{self.config.in_channels}), got {tuple(x.shape)}")
@@ -357,7 +374,13 @@ class TetUNet(nn.Module):
             logsnr = logsnr.expand(x.shape[0])
         if logsnr.shape[0] != x.shape[0]:
             raise ValueError(f"logsnr has {logsnr.shape[0]} values for a batch of {x.shape[0]}")
-        return self._graph(x, _Run(self.time(logsnr).to(x.dtype)))
+        temb = self.time(logsnr).to(x.dtype)
+        if self.condition is None:
+            if cond is not None:
+                raise ValueError("this TetUNet is unconditional: no cond")
+            return self._graph(x, _Run(temb))
+        film, tokens = self.condition(cond, drop, x.shape[0], x.device, x.dtype)
+        return self._graph(x, _Run(temb if film is None else temb + film, tokens))
 
     def reach(self, needed: np.ndarray) -> list[np.ndarray]:
         """Per level, (N_l,) bool: the vertices whose features (at any layer) the outputs at

@@ -751,6 +751,8 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
                   device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default: the preset's, cpu)"),
                   amp: Optional[str] = typer.Option(None, help="bf16: bfloat16 autocast (1.2-1.4x faster on CPUs with AVX-512 BF16 / AMX; default float32)"),
                   threads: Optional[int] = typer.Option(None, help="torch threads (default: the preset's, 1; give the cores when nothing else runs)"),
+                  condition: Optional[str] = typer.Option(None, "--condition", metavar="label|image[:ENCODER]",
+                                                          help="a conditional model: on each record's synset (label), or on embeddings of renders of each shape (image: the built-in PCA, stored in RUN; image:module.path:callable: your encoder of an RGBA image)"),
                   as_json: bool = _flag(False, "--json", help="print the summary as JSON on stdout")):
     """Train (or resume) the TetraDiffusion model on a dataset: the Prefect flow train."""
     for name, value in (("--threads", threads), ("--steps", steps), ("--batch", batch)):
@@ -760,12 +762,19 @@ def train_command(dataset: Path = typer.Argument(..., help="build output (consol
     if max_minutes is not None and not max_minutes > 0:
         _err(f"error: --max-minutes must be > 0, got {max_minutes}")
         raise typer.Exit(2)
+    from tetrapipe.flows.train import parse_condition
     from tetrapipe.flows.train import train as train_flow
+
+    try:
+        parse_condition(condition)
+    except ValueError as exc:
+        _err(f"error: {exc}")
+        raise typer.Exit(2)
 
     try:
         s = train_flow(dataset=str(dataset), run=str(run), preset=preset, steps=steps, batch=batch,
                        max_seconds=None if max_minutes is None else 60.0 * max_minutes, seed=seed,
-                       device=device, amp=amp, threads=threads)
+                       device=device, amp=amp, threads=threads, condition=condition)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)
@@ -798,6 +807,9 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                    guide_tmin: float = typer.Option(0.0, "--guide-tmin", help="guide only at t >= T"),
                    guide_ramp: GuideRamp = typer.Option("constant", "--guide-ramp", help="strength over [tmin, tmax]: constant, or linear from 0 at tmax to 1 at tmin"),
                    guide_image_size: int = typer.Option(64, "--guide-image-size", help="pixels (square) an image term's target is resized to and rendered at"),
+                   label: Optional[str] = typer.Option(None, "--label", metavar="SYNSET", help="a label-conditioned run: sample this synset (id or name)"),
+                   image: Optional[Path] = typer.Option(None, "--image", metavar="FILE", help="an image-conditioned run: sample from the embedding of this picture (a render of a shape: RGBA, or RGB on white)"),
+                   cfg_scale: float = typer.Option(1.0, "--cfg-scale", help="classifier-free guidance scale with --label / --image (1: the conditional model, 0: unconditional, > 1: stronger)"),
                    as_json: bool = _flag(False, "--json", help="print samples.json (with each sample's guidance trace) on stdout")):
     """Sample coloured meshes from a trained run (EMA weights): the Prefect flow sample."""
     from tetrapipe.diffusion.train import CHECKPOINT_NAME, check_run_checkpoint, load_checkpoint
@@ -809,10 +821,17 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
         _err(f"error: --guide: {exc}")
         raise typer.Exit(2)
 
+    if cfg_scale != 1.0 and label is None and image is None:
+        _err("error: --cfg-scale needs --label or --image")
+        raise typer.Exit(2)
     ckpt = run / CHECKPOINT_NAME
     if ckpt.is_file():   # its values checked before a flow, a model or a grid is started
         try:
-            check_run_checkpoint(load_checkpoint(ckpt), ckpt)
+            ck = load_checkpoint(ckpt)
+            check_run_checkpoint(ck, ckpt)
+            from tetrapipe.diffusion.condition import condition_input
+
+            condition_input(ck.get("condition"), run, label, image)   # the label / image
         except ValueError as exc:
             _err(f"error: {exc}")
             raise typer.Exit(2)
@@ -823,7 +842,8 @@ def sample_command(run: Path = typer.Argument(..., help="training run folder"),
                           interpolate=list(interpolate) if interpolate else None, frames=frames,
                           device=device, eta=eta, guide=guide or None, guide_weight=guide_weight,
                           guide_tmax=guide_tmax, guide_tmin=guide_tmin, guide_ramp=guide_ramp,
-                          guide_image_size=guide_image_size)
+                          guide_image_size=guide_image_size, label=label,
+                          image=None if image is None else str(image), cfg_scale=cfg_scale)
     except (FileNotFoundError, ValueError) as exc:
         _err(f"error: {exc}")
         raise typer.Exit(2)

@@ -84,13 +84,15 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
            interpolate: list[int] | None = None, frames: int = 8, device: str = "cpu",
            eta: float = 1.0, guide: list[str] | None = None, guide_weight: float = 1.0,
            guide_tmax: float = 1.0, guide_tmin: float = 0.0, guide_ramp: str = "constant",
-           guide_image_size: int = IMAGE_SIZE) -> dict:
+           guide_image_size: int = IMAGE_SIZE, label: str | None = None,
+           image: str | None = None, cfg_scale: float = 1.0) -> dict:
     """Sample `count` meshes (or `frames` slerp frames between the two `interpolate` seeds)
     from the EMA weights of `run` into `out`, with preview.png (tetrapipe.fitting.preview.preview_grid);
     eta: the sampler's noise (1 ancestral, 0 deterministic DDIM); guide: test-time guidance
     terms (`TERM=VALUE[@WEIGHT]`, tetrapipe.diffusion.guidance) scaled by guide_weight, on
-    the schedule guide_tmin <= t <= guide_tmax (ramp constant | linear); returns the
-    samples.json document."""
+    the schedule guide_tmin <= t <= guide_tmax (ramp constant | linear); label / image /
+    cfg_scale: a conditional run's condition and classifier-free guidance scale
+    (tetrapipe.diffusion.condition); returns the samples.json document."""
     log = get_run_logger()
     guidance = make_guidance(guide, guide_weight, guide_tmax, guide_tmin, guide_ramp,
                              guide_image_size)
@@ -115,7 +117,7 @@ def sample(run: str, out: str, count: int = 4, steps: int = 32, seed: int = 0,
     doc = _sample(run, out, count, steps=steps, seed=seed,
                   interpolate=tuple(interpolate) if interpolate else None, frames=frames,
                   preview=preview_grid, progress=on_event, device=device, eta=eta,
-                  guide=guidance)
+                  guide=guidance, label=label, image=image, cfg_scale=cfg_scale)
     if guidance is not None:
         log.info(f"guidance: {sum(e.get('guidance', {}).get('applied', 0) for e in doc['samples'])}"
                  f" steps guided, {doc['guide_skipped']} skipped (no surface / non-finite)")

@@ -6,15 +6,25 @@ build output (consolidated first when it is not yet) or a consolidated folder; R
 folder (checkpoint.pt, loss.csv, loss.png, summary.json). A second call with the same RUN
 resumes from its last checkpoint.
 
+Conditional runs (`--condition label|image[:ENCODER]`, tetrapipe.diffusion.condition): "label"
+conditions on each record's synset; "image" on embeddings of renders of each training
+shape (its mesh extracted from the consolidated channels as samples are, rendered by the
+project's renderer from `embedding.VIEWS`): the built-in PCA of the renders
+(tetrapipe.diffusion.embedding, fitted on the training split, RUN/condition_pca.npz), or
+ENCODER = `module.path:callable` given each view's RGBA image; the embeddings are cached per
+record key in RUN/condition_embeddings.npz.
+
 Artifacts: "train-progress" (progress, updated every log interval), "train-loss" (table of
 the loss log, evenly thinned to at most LOSS_TABLE_ROWS rows) and "train-summary"
 (markdown: steps, speed, final loss, files).
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
+import torch
 from prefect import flow, get_run_logger
 from prefect.artifacts import (
     create_markdown_artifact,
@@ -23,6 +33,9 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
+from tetrapipe.diffusion import embedding as emb
+from tetrapipe.diffusion.condition import RunCondition, label_names
+from tetrapipe.diffusion.extract import extract_mesh
 from tetrapipe.diffusion.train import (
     LOSS_CSV_NAME,
     Trainer,
@@ -110,14 +123,116 @@ class TrainArtifacts(TrainerCallback):
                       description=f"training summary of {self.run}")
 
 
+# ---------------------------------------------------------------------------- conditions
+def parse_condition(text: str | None) -> tuple[str, str | None] | None:
+    """'label' | 'image' | 'image:module.path:callable' -> (kind, encoder or None); None for
+    None; ValueError otherwise."""
+    if text is None:
+        return None
+    kind, _, enc = text.partition(":")
+    if kind == "label" and not enc:
+        return "label", None
+    if kind == "image":
+        if enc and (":" not in enc or not all(enc.split(":", 1))):
+            raise ValueError(f"--condition image:ENCODER needs ENCODER = module.path:callable, "
+                             f"got {enc!r}")
+        return "image", enc or None
+    raise ValueError(f"--condition must be label, image or image:module.path:callable, "
+                     f"got {text!r}")
+
+
+def view_renderer(views=emb.VIEWS, size: int = emb.IMAGE_SIZE):
+    """render(verts (V, 3), faces (F, 3), colours (V, 3)) -> [(colour (H, W, 3), mask (H, W))
+    float64 numpy, one per view of `views`]: the project's renderer (first layer), the
+    cameras of `guide_renderer`."""
+    from tetrapipe.diffusion.guidance import parse_camera
+    from tetrapipe.flows.sample import guide_renderer
+
+    fns = [guide_renderer(parse_camera(v), size) for v in views]
+
+    def render(v, f, c):
+        args = (torch.as_tensor(v, dtype=torch.float32), torch.as_tensor(f, dtype=torch.int64),
+                torch.as_tensor(c, dtype=torch.float32))
+        with torch.no_grad():
+            return [tuple(t.double().numpy() for t in fn(*args)) for fn in fns]
+
+    return render
+
+
+def dataset_renders(ds, keys=None, views=emb.VIEWS, size: int = emb.IMAGE_SIZE) -> dict:
+    """{record key: [(colour, mask) per view]} of a TetDataset's records (`keys`: only these),
+    each mesh extracted from its raw channels (`extract_mesh`, as samples are)."""
+    from tetrapipe.pipeline.dataset import dataset_grid
+
+    grid, render, want = dataset_grid(ds.folder), view_renderer(views, size), keys
+    out = {}
+    for i, key in enumerate(ds.keys):
+        if want is None or key in want:
+            out[key] = render(*extract_mesh(np.asarray(ds.raw(i), np.float32), grid))
+    return out
+
+
+def image_condition(ds, run: str | Path, encoder: str | None = None, views=emb.VIEWS,
+                    size: int = emb.IMAGE_SIZE, dim: int = emb.PCA_DIM) -> RunCondition:
+    """The image condition of the training split `ds` (module docstring): per record key
+    (V, E) embeddings, cached in RUN; the PCA (no encoder) fitted on all views' renders."""
+    run = Path(run)
+    run.mkdir(parents=True, exist_ok=True)
+    tag = f"{encoder or 'pca'}|{','.join(views)}|{size}|{dim}"
+    cache = emb.EmbeddingCache(run / emb.CACHE_NAME, tag)
+    keys = list(ds.keys)
+    have_pca = encoder is not None or (run / emb.PCA_NAME).is_file()
+    todo = [k for k in keys if k not in cache.items] if have_pca else keys
+    renders = dataset_renders(ds, set(todo), views, size) if todo else {}
+    if encoder is not None:
+        fn = emb.load_encoder(encoder)
+        for k in todo:
+            cache.items[k] = np.stack([emb.encode(fn, emb.rgba(c, m)) for c, m in renders[k]])
+    elif todo:
+        feats = {k: np.stack([emb.image_features(c, m) for c, m in renders[k]]) for k in todo}
+        if not have_pca:
+            emb.ImagePCA.fit(np.concatenate([feats[k] for k in keys]), dim, size).save(
+                run / emb.PCA_NAME)
+        pca = emb.ImagePCA.load(run / emb.PCA_NAME)
+        for k in todo:
+            cache.items[k] = pca.embed(feats[k])
+    if todo:
+        cache.save()
+    meta = {"encoder": encoder, "views": list(views), "size": int(size),
+            "cache": emb.CACHE_NAME, **({} if encoder else {"pca": emb.PCA_NAME})}
+    return RunCondition("image", embeddings={k: cache.items[k] for k in keys}, meta=meta)
+
+
+def conditional_configs(condition: str | None, ds, run, mcfg, mode: str = "film+cross_attention"):
+    """(RunCondition or None, the ModelConfig for it) of `--condition` on the split `ds`."""
+    parsed = parse_condition(condition)
+    if parsed is None:
+        return None, mcfg
+    kind, encoder = parsed
+    if kind == "label":
+        labels = label_names(ds.keys)
+        return (RunCondition("label", labels=labels),
+                dataclasses.replace(mcfg, condition="label", num_labels=len(labels),
+                                    condition_mode=mode))
+    cond = image_condition(ds, run, encoder)
+    e = next(iter(cond.embeddings.values())).shape[-1]
+    return cond, dataclasses.replace(mcfg, condition="embedding", embedding_dim=int(e),
+                                     condition_mode=mode)
+
+
 @flow(name=FLOW_NAME, log_prints=True)
 def train(dataset: str, run: str, preset: str = "toy", steps: int | None = None,
           batch: int | None = None, max_seconds: float | None = None,
           seed: int | None = None, device: str | None = None, amp: str | None = None,
-          threads: int | None = None) -> dict:
+          threads: int | None = None, condition: str | None = None,
+          condition_mode: str = "film+cross_attention") -> dict:
     """Train (or resume) the model of `preset` on `dataset` into `run`; returns the summary
-    of diffusion.train.train. threads: torch threads (default: the preset's, 1)."""
+    of diffusion.train.train. threads: torch threads (default: the preset's, 1);
+    condition: None, "label", "image" or "image:module.path:callable" (module docstring),
+    fed by condition_mode (ModelConfig.condition_mode)."""
     ds, _ = load_training_set(dataset_folder(dataset))
     cfg, mcfg = configs(preset, steps, batch, max_seconds, seed, int(ds.info["resolution"]),
                         device, amp, threads)
-    return _train(dataset, run, cfg, mcfg, callbacks=[TrainArtifacts(run, get_run_logger())])
+    cond, mcfg = conditional_configs(condition, ds, run, mcfg, condition_mode)
+    return _train(dataset, run, cfg, mcfg, callbacks=[TrainArtifacts(run, get_run_logger())],
+                  condition=cond)

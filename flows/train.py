@@ -177,6 +177,7 @@ def image_condition(ds, run: str | Path, encoder: str | None = None, views=emb.V
     """The image condition of the training split `ds` (module docstring): per record key
     (V, E) embeddings, cached in RUN; the PCA (no encoder) fitted on all views' renders."""
     run = Path(run)
+    fn = None if encoder is None else emb.load_encoder(encoder)    # fails before any render
     run.mkdir(parents=True, exist_ok=True)
     tag = f"{encoder or 'pca'}|{','.join(views)}|{size}|{dim}"
     cache = emb.EmbeddingCache(run / emb.CACHE_NAME, tag)
@@ -184,8 +185,7 @@ def image_condition(ds, run: str | Path, encoder: str | None = None, views=emb.V
     have_pca = encoder is not None or (run / emb.PCA_NAME).is_file()
     todo = [k for k in keys if k not in cache.items] if have_pca else keys
     renders = dataset_renders(ds, set(todo), views, size) if todo else {}
-    if encoder is not None:
-        fn = emb.load_encoder(encoder)
+    if fn is not None:
         for k in todo:
             cache.items[k] = np.stack([emb.encode(fn, emb.rgba(c, m)) for c, m in renders[k]])
     elif todo:

@@ -220,6 +220,42 @@ def test_pca_embedding_round_trips_through_a_picture(two_classes, tmp_path):
     np.testing.assert_array_equal(again.embeddings[keys[1]], cond.embeddings[keys[1]])
 
 
+CALLS = []
+
+
+def colour_encoder(image):
+    """A user encoder for the tests: mean colour inside the alpha mask, and the mask's area."""
+    CALLS.append(image.shape)
+    a = image[..., 3]
+    return np.r_[(image[..., :3] * a[..., None]).sum((0, 1)) / max(a.sum(), 1e-9), a.mean()]
+
+
+def test_encoder_embeddings_are_cached_per_record(two_classes, tmp_path):
+    from tetrapipe.flows.train import image_condition
+    from tetrapipe.pipeline.dataset import TetDataset
+
+    ds = TetDataset(two_classes, "train")
+    CALLS.clear()
+    cond = image_condition(ds, tmp_path / "run", encoder="test_conditional:colour_encoder")
+    assert len(CALLS) == len(ds) * len(emb.VIEWS) and CALLS[0] == (emb.IMAGE_SIZE,) * 2 + (4,)
+    assert (tmp_path / "run" / emb.CACHE_NAME).is_file()
+    assert not (tmp_path / "run" / emb.PCA_NAME).exists()
+    red = cond.embeddings["small/m0"][0]          # the spheres are red, the boxes blue
+    blue = cond.embeddings["big/m0"][0]
+    assert red[0] > 0.8 and red[2] < 0.2 and blue[2] > 0.8 and blue[0] < 0.2
+    assert cond.embeddings["big/m0"][0, 3] > cond.embeddings["small/m0"][0, 3]   # bigger
+    CALLS.clear()
+    again = image_condition(ds, tmp_path / "run", encoder="test_conditional:colour_encoder")
+    assert CALLS == []                            # every record from the cache
+    np.testing.assert_array_equal(again.embeddings["big/m1"], cond.embeddings["big/m1"])
+    # a picture is embedded by the same encoder at sampling
+    Image.new("RGB", (20, 20), (0, 0, 255)).save(tmp_path / "blue.png")
+    e = emb.embed_picture(cond.state(), tmp_path / "run", tmp_path / "blue.png")
+    np.testing.assert_allclose(e[:3], [0, 0, 1], atol=1e-6)
+    with pytest.raises(ValueError, match="cannot be imported"):
+        image_condition(ds, tmp_path / "r2", encoder="no_such_module:f")
+
+
 def _ok(res):
     assert res.exit_code == 0, res.output
     return res

@@ -48,15 +48,9 @@ from tetrapipe.pipeline.toy import make_category
 def write_source(src: Path, categories: list[str], count: int) -> Path:
     """Both categories under src (one synset folder each) and src/split.csv of both."""
     lines = []
-    for c in categories:
-        part = src.parent / f"source-{c}"
-        make_category(part, c, count, seed=0, textured=False)
-        for syn in (p for p in part.iterdir() if p.is_dir()):
-            dst = src / syn.name
-            if not dst.exists():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                dst.symlink_to(syn.resolve())
-        rows = (part / "split.csv").read_text().splitlines()
+    for c in categories:        # each call writes its own split.csv: keep each one's rows
+        make_category(src, c, count, seed=0, textured=False)
+        rows = (src / "split.csv").read_text().splitlines()
         lines += rows if not lines else rows[1:]
     atomic.write_text(src / "split.csv", "\n".join(lines) + "\n")
     return src / "split.csv"

@@ -220,6 +220,30 @@ def test_pca_embedding_round_trips_through_a_picture(two_classes, tmp_path):
     np.testing.assert_array_equal(again.embeddings[keys[1]], cond.embeddings[keys[1]])
 
 
+def test_a_conditional_run_resumes_bit_for_bit(two_classes, tmp_path):
+    """Conditions and their dropout are a pure function of (seed, step): 2 + 2 steps are
+    the 4-step run; the checkpoint keeps the labels, and another label set is refused."""
+    from test_train import cfg
+
+    mcfg = ModelConfig(**{**ModelConfig.toy().at_resolution(R).to_dict(), "condition": "label",
+                          "num_labels": 2, "condition_mode": "film+cross_attention"})
+    cond = cd.RunCondition("label", labels=["big", "small"])
+    c = dict(batch_size=2, checkpoint_every=2, cond_dropout=0.5)
+    tr.train(two_classes, tmp_path / "whole", cfg(steps=4, **c), mcfg, condition=cond)
+    tr.train(two_classes, tmp_path / "split", cfg(steps=2, **c), mcfg, condition=cond)
+    tr.train(two_classes, tmp_path / "split", cfg(steps=4, **c), mcfg, condition=cond)
+    a = tr.load_checkpoint(tmp_path / "whole" / tr.CHECKPOINT_NAME)
+    b = tr.load_checkpoint(tmp_path / "split" / tr.CHECKPOINT_NAME)
+    assert a["condition"] == b["condition"] == {"kind": "label", "labels": ["big", "small"]}
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    with pytest.raises(ValueError, match="another condition"):
+        tr.train(two_classes, tmp_path / "split", cfg(steps=5, **c), mcfg,
+                 condition=cd.RunCondition("label", labels=["small", "big"]))
+    with pytest.raises(ValueError, match="needs a condition"):
+        tr.train(two_classes, tmp_path / "new", cfg(steps=1), mcfg)
+
+
 CALLS = []
 
 

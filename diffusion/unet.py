@@ -423,6 +423,9 @@ class TetUNet(nn.Module):
                          f"{cfg.num_blocks[l]}x blocks ({att}): encoder {count(self.encoder[l]):,}, "
                          f"decoder {count(self.decoder[l]):,}{extra}")
         lines.append(f"  bottleneck {cfg.vit_depth}x transformer: {count(self.bottleneck):,}")
+        if self.condition is not None:
+            lines.append(f"  condition ({cfg.condition}, {cfg.condition_mode}): encoder "
+                         f"{count(self.condition):,}; cross-attention in the level blocks")
         lines.append(f"  total {self.num_parameters():,} parameters")
         return "\n".join(lines)
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/conditional.py OUT [--categories chair car] [--count 48]
         [--minutes 12] [--steps 1300] [--samples 8] [--sample-steps 32]
-        [--cfg-scales 1 3] [--points 2048] [--threads 1] [--workers 1]
+        [--cfg-scales 0 1 3] [--points 2048] [--threads 1] [--workers 1]
 
 1. Data: `count` members of each category in solid part colours (`make_category(...,
    textured=False)`, seed 0, as `tetrapipe toy --category C --count N --plain`), in one
@@ -11,7 +11,9 @@
 2. Training: the `demo` preset (x-prediction on standardised channels, ModelConfig.demo)
    with `--condition label` (FiLM + cross-attention, 10% condition dropout), at most
    `minutes` of training or `steps` steps, `threads` torch threads: OUT/run.
-3. Sampling: for each label and each cfg scale, seeds 0..samples-1 (OUT/samples/...).
+3. Sampling: for each label and each cfg scale, seeds 0..samples-1 (OUT/samples/...);
+   scale 0 is the unconditional model (the same samples for both labels): the control,
+   near 50% when the two categories are equally likely.
 4. Score: each sample's exact chamfer distance (PointFlow's CD, `samples` x `points`
    area-weighted points, the records' frame) to every test member of both categories; a
    sample is "right" when its nearest test member (1-NN) is of its own label's category,
@@ -42,6 +44,7 @@ from tetrapipe.pipeline import atomic
 from tetrapipe.pipeline.dataset import select_records
 from tetrapipe.pipeline.meshio import read_mesh
 from tetrapipe.pipeline.metrics import chamfer_distance, sample_point_cloud
+from tetrapipe.pipeline.shapenet import synset_id
 from tetrapipe.pipeline.toy import make_category
 
 
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1300)
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--sample-steps", type=int, default=32)
-    p.add_argument("--cfg-scales", type=float, nargs="+", default=[1.0, 3.0])
+    p.add_argument("--cfg-scales", type=float, nargs="+", default=[0.0, 1.0, 3.0])
     p.add_argument("--points", type=int, default=2048)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--workers", type=int, default=1)
@@ -146,10 +149,11 @@ def main(argv=None) -> int:
           f"{doc['test_members']}; {s['step']} steps ({s['train_seconds']:.0f} s, final loss "
           f"{s['final_loss']:.4f}); {a.sample_steps} sampler steps; {cpu_name()}, "
           f"{a.threads} thread(s)")
+    names = {synset_id(c): c for c in a.categories}
     print("| label | cfg scale | 1-NN own category | mean-CD own < other | s/sample |")
     print("|---|---:|---:|---:|---:|")
     for r in results:
-        print(f"| {r['label']} | {r['cfg_scale']:g} | {r['nn_right']:.0%} | "
+        print(f"| {names.get(r['label'], '?')} ({r['label']}) | {r['cfg_scale']:g} | {r['nn_right']:.0%} | "
               f"{r['mean_right']:.0%} | {r['seconds_per_sample']:.2f} |")
     for scale in a.cfg_scales:
         rs = [x for r in results if r["cfg_scale"] == scale for x in r["rows"]]

@@ -135,6 +135,25 @@ def test_cfg_scale_one_is_the_conditional_prediction(cache, kind):
     assert isinstance(cd.sampler_model(net, c, 2.0), cd.Guided)
 
 
+def test_gradients_reach_the_condition_through_checkpointed_blocks(cache):
+    """Gradient checkpointing passes the context tokens on: the same gradients as without
+    it, and they reach the label table and every cross-attention."""
+    grads = []
+    for ck in (False, True):
+        cfg = ModelConfig(**{**SMALL, "checkpoint": [ck, ck]}, condition="label", num_labels=3,
+                          condition_mode="film+cross_attention")
+        net = _net(cfg, cache).train()
+        x, l = _inputs(net)
+        net(x, l, cond=torch.tensor([1, 2])).square().mean().backward()
+        grads.append({k: p.grad.clone() for k, p in net.named_parameters()})
+    for k in grads[0]:
+        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-4, atol=1e-6)
+    assert grads[1]["condition.table.weight"][1:3].abs().sum() > 0
+    assert grads[1]["condition.table.weight"][0].abs().sum() == 0      # label 0 unused
+    cross = [k for k in grads[1] if ".cross.kv." in k]
+    assert cross and all(grads[1][k].abs().sum() > 0 for k in cross)
+
+
 def test_cross_attention_reads_no_other_vertex(cache):
     """The conditional network's reach is the unconditional one's (pruning is unchanged)."""
     plain = _net(ModelConfig(**SMALL), cache)

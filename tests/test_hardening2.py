@@ -65,6 +65,21 @@ def _refused_fast(fn, match: str, seconds: float = 2.0):
     assert time.perf_counter() - t < seconds
 
 
+def _cli_in_fresh_interpreter(argv: list, modules: tuple) -> tuple[int, list, str]:
+    """Run `tetrapipe ARGV` in a new interpreter: (exit code, which of `modules` it loaded,
+    stderr). A refusal that never loads torch & co. costs only the CLI's start-up."""
+    import subprocess
+
+    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
+            f"sys.argv = ['tetrapipe', *{[str(a) for a in argv]!r}]\n"
+            "try:\n    main()\nexcept SystemExit as e:\n"
+            f"    print(e.code, sorted(m for m in {tuple(modules)!r} if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    code_s, _, loaded = r.stdout.strip().split("\n")[-1].partition(" ")
+    assert code_s.lstrip("-").isdigit(), r.stdout + r.stderr
+    return int(code_s), eval(loaded), r.stderr     # a list literal printed by the child
+
+
 # ------------------------------------------------------------------------ item 1 and 15: grids
 def test_item1_tiny_grid_is_refused_fast(tmp_path):
     _refused_fast(lambda: G.load_grid(H.tiny_grid(tmp_path / "t9.npz")), "use 4 of its 12")
@@ -74,18 +89,12 @@ def test_item1_tiny_grid_is_refused_fast(tmp_path):
 def test_item1_import_refuses_a_bad_grid_before_loading_torch(tmp_path):
     """`tetrapipe import --grid BAD` exits 2 from the grid check alone: torch, trimesh and the
     import code are never loaded (the whole command stays far below the review's bounds)."""
-    import subprocess
-    import sys
-
     (tmp_path / "td").mkdir()
-    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
-            f"sys.argv = ['tetrapipe', 'import', {str(tmp_path / 'td')!r}, {str(tmp_path / 'o')!r},"
-            f" '--grid', {str(H.tiny_grid(tmp_path / 't9.npz'))!r}]\n"
-            "try:\n    main()\nexcept SystemExit as e:\n"
-            "    print(e.code, sorted(m for m in ('torch', 'trimesh') if m in sys.modules))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.stdout.split("\n")[-2] == "2 []", r.stdout + r.stderr
-    assert "use 4 of its 12" in r.stderr and not (tmp_path / "o").exists()
+    code, loaded, err = _cli_in_fresh_interpreter(
+        ["import", tmp_path / "td", tmp_path / "o", "--grid", H.tiny_grid(tmp_path / "t9.npz")],
+        ("torch", "trimesh"))
+    assert (code, loaded) == (2, []), err
+    assert "use 4 of its 12" in err and not (tmp_path / "o").exists()
 
 
 def test_item1_infer_resolution_is_capped_and_bounded():
@@ -142,20 +151,15 @@ def test_item2_import_of_a_sample_bomb_never_loads_torch(tmp_path):
     """`tetrapipe import` of a tree whose only sample.pth is a deflate bomb fails that shape
     (exit 3, a failed manifest entry) from the zip directory alone: torch, trimesh and the
     metric code are never loaded, so the whole command stays within numpy's start-up."""
-    import subprocess
-
     p = tmp_path / "td" / "02691156" / "bomb" / "mesh_data" / "sample.pth"
     p.parent.mkdir(parents=True)
     H.sample_bomb(p, n=2_000_000)
     grid = Path(__file__).parent / "data" / "td_grids" / "16_tets.npz"
-    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
-            f"sys.argv = ['tetrapipe', 'import', {str(tmp_path / 'td')!r}, {str(tmp_path / 'o')!r},"
-            f" '--grid', {str(grid)!r}, '--no-progress']\n"
-            "try:\n    main()\nexcept SystemExit as e:\n"
-            "    print(e.code, sorted(m for m in ('torch', 'trimesh', 'igl') if m in sys.modules))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.stdout.split("\n")[-2] == "3 []", r.stdout + r.stderr
-    assert "imported 0, failed 1" in r.stderr
+    code, loaded, err = _cli_in_fresh_interpreter(
+        ["import", tmp_path / "td", tmp_path / "o", "--grid", grid, "--no-progress"],
+        ("torch", "trimesh", "igl"))
+    assert (code, loaded) == (3, []), err
+    assert "imported 0, failed 1" in err
     entry = json.loads((tmp_path / "o" / "manifest.jsonl").read_text().splitlines()[0])
     assert (entry["model_id"], entry["status"]) == ("bomb", "failed")
 
@@ -201,16 +205,11 @@ def test_item4_checkpoint_values_checked_before_building(tmp_path, kw, match):
 def test_item4_sample_refuses_a_hostile_checkpoint_before_torch(tmp_path, kw, match):
     """`tetrapipe sample` reads the checkpoint's facts without torch (pipeline.torchfile):
     the refusal costs the CLI's start-up only, torch and Prefect are never loaded."""
-    import subprocess
-
     run = H.hostile_run(tmp_path / "run", **kw)
-    code = ("import sys\nfrom tetrapipe.flows.cli import main\n"
-            f"sys.argv = ['tetrapipe', 'sample', {str(run)!r}, {str(tmp_path / 's')!r}]\n"
-            "try:\n    main()\nexcept SystemExit as e:\n"
-            "    print(e.code, sorted(m for m in ('torch', 'prefect') if m in sys.modules))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.stdout.split("\n")[-2] == "2 []", r.stdout + r.stderr
-    assert re.search(match, r.stderr) and not (tmp_path / "s").exists()
+    code, loaded, err = _cli_in_fresh_interpreter(["sample", run, tmp_path / "s"],
+                                                  ("torch", "prefect"))
+    assert (code, loaded) == (2, []), err
+    assert re.search(match, err) and not (tmp_path / "s").exists()
 
 
 def test_item4_rescore_refuses_a_record_on_another_grid(imported):

@@ -27,22 +27,17 @@ from tetrapipe.fitting.oracle import oracle_mesh
 from tetrapipe.pipeline import atomic, store
 from tetrapipe.pipeline.grid import grid_from_doc
 from tetrapipe.pipeline.ingest import load_shape
-from tetrapipe.pipeline.surface_metrics import METRICS_VERSION, SURFACE_METRIC_KEYS, surface_metrics
+from tetrapipe.pipeline.surface_metrics import (  # noqa: F401  (re-exported: rescore's public names)
+    METRICS_VERSION,
+    SURFACE_METRIC_KEYS,
+    metrics_version,
+    needs_rescore,
+    surface_metrics,
+)
 
 
 class RescoreError(ValueError):
     """A record that cannot be re-scored (unreadable meta.json or mesh.ply, another grid...)."""
-
-
-def metrics_version(meta: dict) -> int:
-    """The metrics version a record was scored with (records before versioning: 1)."""
-    v = meta.get("metrics_version", 1)
-    return v if isinstance(v, int) and not isinstance(v, bool) else 1
-
-
-def needs_rescore(meta: dict) -> bool:
-    """True when the record's metrics are older than the current metric code's."""
-    return metrics_version(meta) < METRICS_VERSION
 
 
 def read_meta(folder: str | Path) -> dict:

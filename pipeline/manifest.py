@@ -146,8 +146,10 @@ def printable(value) -> str:
                                    else f"\\u{ord(m.group()):04x}"), text)
 
 
-def shape_key(synset: str, model_id: str) -> str:
-    return f"{synset}/{model_id}"
+def shape_key(synset: str | None, model_id: str) -> str:
+    """The one key of a shape: '<synset>/<model_id>', just the model id when synset is ''
+    (a plain folder of meshes, whose record folder is OUT/<model_id>: record_folder)."""
+    return f"{synset}/{model_id}" if synset else model_id
 
 
 def now_iso() -> str:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tetrapipe.pipeline.formats import is_mesh_name as _is_mesh
-from tetrapipe.pipeline.manifest import check_split
+from tetrapipe.pipeline.manifest import check_split, shape_key
 from tetrapipe.pipeline.store import NotRegularFile, file_kind, read_regular
 
 log = logging.getLogger(__name__)
@@ -191,8 +191,8 @@ class ShapeRecord:
 
     @property
     def key(self) -> str:
-        """Dataset layout key '<synset>/<model_id>' (just the model id when synset is '')."""
-        return f"{self.synset}/{self.model_id}" if self.synset else self.model_id
+        """Dataset layout key (tetrapipe.pipeline.manifest.shape_key)."""
+        return shape_key(self.synset, self.model_id)
 
     def to_dict(self) -> dict:
         return {"synset": self.synset, "synset_name": self.synset_name,

@@ -52,6 +52,20 @@ from tetrapipe.pipeline.errors import ShapeError
 #: Bumped whenever a metric's definition changes; records scored with an older version are
 #: re-scored from their mesh.ply (`tetrapipe rescore`, and automatically by `build`).
 METRICS_VERSION = 2
+
+
+def metrics_version(meta: dict) -> int:
+    """The metrics version a record's meta.json says it was scored with (records before
+    versioning: 1)."""
+    v = meta.get("metrics_version", 1)
+    return v if isinstance(v, int) and not isinstance(v, bool) else 1
+
+
+def needs_rescore(meta: dict) -> bool:
+    """True when the record's metrics are older than the current metric code's."""
+    return metrics_version(meta) < METRICS_VERSION
+
+
 #: Worst-case distance for an empty prediction (larger than any distance inside [-1, 1]^3).
 EMPTY_DISTANCE = 10.0
 #: PSNR cap in dB when the colours match exactly (keeps the value finite).

@@ -1,17 +1,20 @@
 """The `build-dataset` Prefect flow: a folder of meshes -> a validated dataset of fitted grids.
 
-discover -> one `fit-shape` task per shape (ingest -> target views -> fit -> validate ->
-write, in tetrapipe.flows.shape_job.process_shape) -> manifest -> report. The output folder is the
-source of truth (tetrapipe.pipeline.manifest): done shapes are skipped without a fit (a done record with
-older metrics is re-scored from its mesh.ply in a worker, tetrapipe.fitting.rescore: still "skipped",
-counted in the summary's "rescored"), interrupted fits resume from their checkpoint, failures
-are recorded per shape and never stop the batch.
+discover -> decide once per shape what it needs (ShapeJob.decide: fit, re-score, nothing) ->
+one `fit-shape` task per shape to work on (ingest -> target views -> fit -> validate ->
+write, in tetrapipe.flows.shape_job.process_shape) -> manifest -> report. The output folder
+is the source of truth (tetrapipe.pipeline.manifest): done shapes get no task run (a done
+record with older metrics is re-scored from its mesh.ply in a worker, tetrapipe.fitting.rescore:
+still "skipped", counted in the summary's "rescored"), interrupted fits resume from their
+checkpoint, failures are recorded per shape and never stop the batch.
 
-This module holds the flow and its tasks only: the parameters are checked by
-flows.build_config.BuildConfig, the per-shape work is tetrapipe.flows.shape_job, the markdown and table
-artifacts are tetrapipe.flows.build_summary, the command-line driver (progress bar, SIGTERM, exit
-status) is flows.build_cli. The tasks carry their retries in their decorators; the flow
-orchestrates.
+This module holds the flow and its tasks only, and owns what the build writes besides the
+records: manifest.jsonl (appended here as outcomes arrive, rebuilt at the end) and
+failure.json (written here from a failed Outcome, cleared when a shape is fitted). The
+parameters are flows.build_config.BuildConfig; the bounded scheduler and task runners are
+flows.scheduling; the Outcome, failure rules and verdict are flows.outcomes; the per-shape
+work is flows.shape_job; the artifacts' text is flows.build_summary; the command-line
+driver is flows.build_cli.
 
 Runners (`runner`):
 - "process" (default): the tasks run in a ThreadPoolTaskRunner of `workers` threads, each
@@ -21,41 +24,31 @@ Runners (`runner`):
 - "dask": prefect-dask's DaskTaskRunner, on the cluster at `dask_address` or a local
   cluster of `workers` processes with one thread each.
 
-Caching: the task's cache key is a hash of the record key when the shape's record is done
-and its metrics are current (else no key), so Prefect's result cache (JSON outcomes: paths,
-checksums, timings) sits on top of the on-disk check and can never claim a shape the folder
-does not hold, nor skip a re-score.
+No result cache: the folder is the cache (a done shape gets no task run at all); results
+are persisted as JSON outcomes (paths, checksums, timings).
 """
 from __future__ import annotations
 
-import hashlib
-import importlib
 import os
-import queue
 import shutil
 import socket
-import threading
 import time
 from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from prefect import Flow, get_run_logger, task
-from prefect.artifacts import (
-    create_markdown_artifact,
-    create_progress_artifact,
-    create_table_artifact,
-    update_progress_artifact,
-)
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.cache_policies import NO_CACHE
 from prefect.client.orchestration import get_client
 from prefect.context import FlowRunContext
 from prefect.runtime import flow_run
-from prefect.states import Completed, Failed
-from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
-from prefect_dask import DaskTaskRunner
 
+from tetrapipe.flows import scheduling
 from tetrapipe.flows.artifacts import artifact_key, dataset_label, report_link, safe_artifact
 from tetrapipe.flows.build_config import (  # noqa: F401  (re-exported: the names tests and callers use)
     DASK_ALLOW_ENV,
@@ -82,77 +75,41 @@ from tetrapipe.flows.build_summary import (
     report_markdown,
     summary_markdown,
 )
-from tetrapipe.flows.report import write_report
-from tetrapipe.flows.shape_job import (
-    LOG_KEY,
-    ShapeJob,
-    needs_rescore_at,
-    process_shape,
-    skip_if_done,
+from tetrapipe.flows.outcomes import (  # noqa: F401  (re-exported)
+    EXIT_FAILED,
+    EXIT_PARTIAL,
+    EXIT_TERMINATED,
+    PARTIAL_STATE,
+    RETRY_ALONE,
+    BuildInterrupted,
+    Outcome,
+    _final_failure,
+    _final_state,
+    _Progress,
+    build_verdict,
+    should_retry,
 )
-from tetrapipe.flows.worker_init import WORKER_INITIALIZERS
+from tetrapipe.flows.report import write_report
+from tetrapipe.flows.scheduling import (  # noqa: F401  (re-exported)
+    _POOLS,
+    WORKER_PRELOAD,
+    Batch,
+    forget_task_run,
+    set_interrupted,
+    terminate_pools,
+)
+from tetrapipe.flows.shape_job import DONE, KNOWN_FAILED, LOG_KEY, ShapeJob, process_shape
 from tetrapipe.pipeline import atomic
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline.grid import copy_grid_file, grid_meta
 from tetrapipe.pipeline.lock import BuildLock, BuildLocked  # noqa: F401  (re-exported)
 from tetrapipe.pipeline.shapenet import discover
-from tetrapipe.pipeline.surface_metrics import METRICS_VERSION
-from tetrapipe.pipeline.workers import WorkerConfig, WorkerDied, WorkerPool
 
 FLOW_NAME = "build-dataset"
-TRANSIENT = (WorkerDied, OSError, TimeoutError, MemoryError)
-#: retried at most once, then recorded as a deterministic failure (reason timeout / too_large)
-RETRY_ONCE = (TimeoutError, MemoryError)
-#: exit status of a build stopped by SIGTERM (128 + 15)
-EXIT_TERMINATED = 143
-#: exit status of a build that ended Partial: some shapes failed, at most max_failed of them
-EXIT_PARTIAL = 3
-#: exit status of a build that ended Failed: more than max_failed of the shapes failed, or
-#: none is done
-EXIT_FAILED = 4
-#: name of the final flow-run state (type COMPLETED) of a build with failed shapes; its
-#: event, `prefect.flow-run.Partial`, is what an automation matches
-PARTIAL_STATE = "Partial"
 REPORT_NAME = "report.html"
-#: imported by each worker process at start-up (torch, Mitsuba, the fit), off the first shape
-WORKER_PRELOAD = ("tetrapipe.flows.shape_job", "tetrapipe.fitting.fit", "tetrapipe.fitting.record")
 
 __all__ = ["build_dataset", "BuildArgumentError", "BuildConfig", "BuildLocked",
            "BuildInterrupted", "progress_listener", "FLOW_NAME", "RUNNERS"]
-
-
-
-class BuildInterrupted(BaseException):
-    """The build was stopped by SIGTERM (the CLI exits EXIT_TERMINATED)."""
-
-
-def build_verdict(done: int, failed: int, counted: int, max_failed: float) -> tuple[str, int, str]:
-    """(final state name, exit status, why) of a build with `done` and `failed` shapes among
-    `counted` (the discovered shapes less those skipped for having no mesh):
-    Completed / 0 when all are done (low quality included); Failed / EXIT_FAILED when none is
-    done or failed / counted > max_failed; Partial / EXIT_PARTIAL otherwise."""
-    if counted > 0 and done == counted:
-        return "Completed", 0, f"all {counted} shapes done"
-    frac = failed / counted if counted else 0.0
-    if done == 0:
-        return "Failed", EXIT_FAILED, (f"no shape is done ({failed} of {counted} failed)"
-                                       if counted else "no shape to build")
-    if frac > max_failed:
-        return "Failed", EXIT_FAILED, (f"{failed} of {counted} shapes failed ({frac:.1%}), "
-                                       f"above max_failed {max_failed:.1%}")
-    rest = counted - done - failed
-    return PARTIAL_STATE, EXIT_PARTIAL, (f"{done} of {counted} shapes done, {failed} failed "
-                                         f"({frac:.1%}, at most max_failed {max_failed:.1%})"
-                                         + (f", {rest} not attempted or stale" if rest else ""))
-
-
-def _final_state(summary: dict):
-    """The flow run's final state for a summary: Completed, Completed named Partial, or
-    Failed, each with the summary as its data (the result) and a one-line message."""
-    msg = summary["state_message"]
-    if summary["state"] == "Failed":
-        return Failed(message=msg, data=summary)
-    return Completed(name=summary["state"], message=msg, data=summary)
 
 
 class _SummaryFlow(Flow):
@@ -219,107 +176,52 @@ def _deployment_run() -> bool:
     return bool(ctx is not None and ctx.flow_run is not None and ctx.flow_run.deployment_id)
 
 
-# ------------------------------------------------------------------------- progress hooks
-_LISTENERS: list[Callable[[dict], None]] = []
+# ------------------------------------------------------------------------- progress
+#: the progress callback of the builds run in this context (progress_listener sets it; the
+#: flow reads it once at its start and hands it to its _Progress)
+_ON_EVENT: ContextVar[Callable[[dict], None] | None] = ContextVar("tetrapipe_build_progress",
+                                                                   default=None)
 
 
 @contextmanager
 def progress_listener(fn: Callable[[dict], None]) -> Iterator[None]:
-    """Call fn(event) as the build goes: {"event": "start"|"shape"|"done"|"end", "total",
-    "completed", "outcome" (per shape), "counts"}. The CLI's progress bar uses it."""
-    _LISTENERS.append(fn)
+    """Call fn(event) as the builds started in this block go: {"event": "start"|"shape"|
+    "done"|"end", "total", "completed", "outcome" (per shape, a dict), "counts"}. The CLI's
+    progress bar uses it."""
+    token = _ON_EVENT.set(fn)
     try:
         yield
     finally:
-        _LISTENERS.remove(fn)
-
-
-def _emit(event: dict) -> None:
-    for fn in list(_LISTENERS):
-        try:
-            fn(event)
-        except Exception:  # a broken progress display must not break the build
-            pass
-
-
-# ------------------------------------------------------------------------- stopping
-_POOLS: dict[str, WorkerPool] = {}      # pool id -> a running build's worker pool (process runner)
-#: set while a build of this process is stopping (SIGTERM): nothing is retried
-_INTERRUPTED = threading.Event()
-
-
-def set_interrupted(on: bool = True) -> None:
-    """Mark the builds of this process as stopping (or not): nothing is retried. The flow
-    calls this instead of naming the Event: Prefect pickles the flow function by value for
-    the dask runner, and an Event does not pickle."""
-    _INTERRUPTED.set() if on else _INTERRUPTED.clear()
-
-
-def terminate_pools() -> None:
-    """Kill the worker processes of every running build of this process (the last resort of
-    a SIGTERM that the flow did not honour in time)."""
-    for pool in list(_POOLS.values()):
-        try:
-            pool.terminate()
-        except BaseException:
-            pass
+        _ON_EVENT.reset(token)
 
 
 # ------------------------------------------------------------------------- the tasks
-def _record_cache_key(context, inputs: dict) -> str | None:
-    """Prefect cache key: a hash of the record key when the record is done and its metrics
-    are current, else None (a record to re-score must reach the task body)."""
-    job: ShapeJob = inputs["job"]
-    key = job.done_key()
-    if key is None or needs_rescore_at(job.folder):
-        return None
-    # used as a file name by Prefect's result storage: hash it (paths hold slashes)
-    return hashlib.sha256(f"tetrapipe-record\0{key}\0{job.folder.resolve()}\0metrics-v"
-                          f"{METRICS_VERSION}".encode()).hexdigest()
-
-
-def _retry_once(exc: BaseException) -> bool:
-    """A cause retried once only: a timeout, MemoryError, or a worker death that looks like
-    memory exhaustion (SIGKILL: the OOM killer; SIGABRT: a C++ allocation failure)."""
-    return isinstance(exc, RETRY_ONCE) or (isinstance(exc, WorkerDied) and exc.out_of_memory)
-
-
 def _retry_transient(task, task_run, state) -> bool:
-    """Retry only transient errors (dead worker, I/O; a timeout or an out-of-memory death
-    once only); anything else fails at once. Nothing is retried while the build stops."""
-    if _INTERRUPTED.is_set():
-        return False
+    """Retry only transient errors (outcomes.should_retry); nothing while the build stops."""
     try:
         state.result()
-    except TRANSIENT as exc:
-        if _retry_once(exc):
-            return (getattr(task_run, "run_count", 1) or 1) <= 1
-        return True
-    except BaseException:
-        return False
+    except BaseException as exc:
+        return should_retry(exc, getattr(task_run, "run_count", 1) or 1,
+                            scheduling.interrupted())
     return False
 
 
 @task(name="fit-shape", task_run_name="fit {job.synset}/{job.model_id}", retries=3,
       retry_delay_seconds=exponential_backoff(backoff_factor=1),
-      retry_condition_fn=_retry_transient, cache_key_fn=_record_cache_key,
+      retry_condition_fn=_retry_transient, cache_policy=NO_CACHE,
       result_serializer="json", persist_result=True)
 def fit_shape_task(job: ShapeJob, runner: str = "process", pool_id: str | None = None,
                    timeout: float | None = None) -> dict:
-    """One shape: skip when done, else fit it (or re-score a done record with older
-    metrics) where the runner says (see module docstring). timeout: the wall-clock limit
-    of the worker's call, s (process runner: the worker is killed past it; None/0: none)."""
+    """One shape: fit it (or re-score a done record with older metrics: job.todo) where
+    the runner says (see module docstring); returns its Outcome as a dict. timeout: the
+    wall-clock limit of the worker's call, s (process runner: the worker is killed past
+    it; None/0: none)."""
     return _fit_one(job, runner, pool_id, timeout)
 
 
 def _fit_one(job: ShapeJob, runner: str, pool_id: str | None, timeout: float | None) -> dict:
-    done = skip_if_done(job, rescore=False)
-    if done is not None:
-        return done
     if runner == "process":
-        pool = _POOLS.get(pool_id or "")
-        if pool is None:
-            raise RuntimeError(f"no worker pool {pool_id!r} in this process")
+        pool = scheduling.worker_pool(pool_id)
         return _show_log(pool.run(process_shape, job, timeout=timeout or None))
     return _show_log(process_shape(job))
 
@@ -331,14 +233,10 @@ def _show_log(outcome: dict) -> dict:
     lines = outcome.pop(LOG_KEY, None) or []
     log = get_run_logger()
     for level, text in lines:
-        log.log(int(level), f"{outcome.get('synset')}/{outcome.get('model_id')}: {text}",
+        log.log(int(level), f"{mf.shape_key(outcome.get('synset'), outcome.get('model_id'))}: {text}",
                 extra={FIT_LOG_RECORD: True})
     return outcome
 
-
-#: the status of a fit-shapes outcome whose shape raised (a transient error, a dead or killed
-#: worker): the flow runs that shape again as a fit-shape task, with its retries
-RETRY_ALONE = "retry-alone"
 
 
 def _chunk_run_name(parameters: dict) -> str:
@@ -352,188 +250,19 @@ def fit_shapes_task(jobs: list[ShapeJob], runner: str = "process", pool_id: str 
                     timeout: float | None = None) -> list[dict]:
     """Several shapes in one task run (`--shapes-per-task`): each as fit-shape would, one
     after the other (each with its own worker call and timeout). A shape whose fit raises is
-    returned as {"status": RETRY_ALONE, "error": ...}: the flow hands it to a fit-shape task
-    of its own, so its retries and final failure follow the one-shape rules and the other
-    shapes of the chunk are not run again."""
+    returned with status RETRY_ALONE: the flow hands it to a fit-shape task of its own, so
+    its retries and final failure follow the one-shape rules and the other shapes of the
+    chunk are not run again."""
     out = []
     for job in jobs:
-        if _INTERRUPTED.is_set():
+        if scheduling.interrupted():
             raise BuildInterrupted("build stopped")
         try:
             out.append(_fit_one(job, runner, pool_id, timeout))
         except Exception as exc:
-            out.append({"status": RETRY_ALONE, "synset": job.synset, "model_id": job.model_id,
-                        "error": f"{type(exc).__name__}: {exc}"})
+            out.append(Outcome(job.synset, job.model_id, RETRY_ALONE,
+                               error=f"{type(exc).__name__}: {exc}").to_dict())
     return out
-
-
-# ------------------------------------------------------------------------- runners
-#: the preload of every Dask worker a build starts (tetrapipe.flows.dask_preload: one-thread
-#: torch / BLAS / Dr.Jit, as the process runner's workers); a module name, so it passes
-#: unquoted through a job script's command line
-DASK_PRELOAD = "tetrapipe.flows.dask_preload"
-
-
-def _is_jobqueue(cls: type) -> bool:
-    """cls is a dask-jobqueue cluster class (SLURMCluster, PBSCluster, ...), found without
-    importing dask_jobqueue."""
-    return any(c.__name__ == "JobQueueCluster" and c.__module__.startswith("dask_jobqueue")
-               for c in cls.__mro__)
-
-
-def dask_cluster_kwargs(cluster_class: type | None, kwargs: dict | None, workers: int,
-                        api_url: str, adapt: tuple[int, int] | None = None
-                        ) -> tuple[dict, str | None]:
-    """The keyword arguments a build starts its Dask cluster with (cluster_class None: the
-    default LocalCluster of `workers` one-thread processes), and a note when the workers'
-    set-up could not be passed. The user's kwargs, plus what every worker needs: the
-    flow's API (PREFECT_API_URL: without it each worker would start a Prefect server of its
-    own) and the preload DASK_PRELOAD, passed the way the class takes them:
-    - LocalCluster and subclasses: `env` and `preload` (appended to the user's);
-    - dask-jobqueue classes: `job_script_prologue` gets `export PREFECT_API_URL=...` and
-      `worker_extra_args` gets `--preload ...`, after the user's values or, when the
-      kwargs do not set them, the values of Dask's jobqueue configuration;
-    - another class whose constructor takes `env` (e.g. dask-kubernetes' KubeCluster):
-      PREFECT_API_URL and DASK_DISTRIBUTED__WORKER__PRELOAD in it;
-    - any other: nothing (the note says what its workers need).
-    Without adapt, n_workers defaults to `workers` where the class takes it."""
-    import inspect
-    import json
-    import shlex
-
-    from distributed import LocalCluster
-
-    kw = dict(kwargs or {})
-    if cluster_class is None:
-        kw = {"n_workers": workers, "threads_per_worker": 1, "processes": True,
-              "dashboard_address": None, **kw}
-    cls = cluster_class or LocalCluster
-    try:
-        params = inspect.signature(cls).parameters
-    except (TypeError, ValueError):
-        params = {}
-    if adapt is None and ("n_workers" in params or issubclass(cls, LocalCluster)):
-        kw.setdefault("n_workers", workers)
-    if issubclass(cls, LocalCluster):
-        kw["env"] = {"PREFECT_API_URL": api_url, **(kw.get("env") or {})}
-        pre = kw.get("preload") or []
-        kw["preload"] = [*([pre] if isinstance(pre, str) else pre), DASK_PRELOAD]
-        return kw, None
-    if _is_jobqueue(cls):
-        import dask
-
-        name = kw.get("config_name") or getattr(getattr(cls, "job_cls", None),
-                                                "config_name", None)
-
-        def current(key: str) -> list:
-            if kw.get(key) is not None:
-                v = kw[key]
-            else:
-                v = dask.config.get(f"jobqueue.{name}.{key.replace('_', '-')}",
-                                    default=None) if name else None
-            return [v] if isinstance(v, str) else list(v or [])
-
-        kw["job_script_prologue"] = [*current("job_script_prologue"),
-                                     f"export PREFECT_API_URL={shlex.quote(api_url)}"]
-        kw["worker_extra_args"] = [*current("worker_extra_args"), "--preload", DASK_PRELOAD]
-        return kw, None
-    if "env" in params:
-        kw["env"] = {"PREFECT_API_URL": api_url,
-                     "DASK_DISTRIBUTED__WORKER__PRELOAD": json.dumps([DASK_PRELOAD]),
-                     **(kw.get("env") or {})}
-        return kw, None
-    return kw, (f"{cls.__module__}.{cls.__qualname__} takes no env or preload: start its "
-                f"workers with --preload {DASK_PRELOAD} and PREFECT_API_URL={api_url}")
-
-
-@contextmanager
-def _sigterm_deferred(active: bool = True) -> Iterator[None]:
-    """SIGTERM held back until the block ends (main thread only). Prefect's SIGTERM handler
-    raises its TerminationSignal wherever the main thread is: inside DaskTaskRunner.submit,
-    which serialises Prefect's context with pydantic, it surfaces as a
-    PydanticSerializationError, a crash (exit 1 with a traceback); inside a Dask future's
-    result() it reads as that shape's failure and the build goes on (both seen on SLURM
-    with a SIGTERM just as a shape finished). The signal is re-delivered to the previous
-    handler right after the block."""
-    import signal
-
-    if not active or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending: list[int] = []
-    old = signal.signal(signal.SIGTERM, lambda signum, frame: pending.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
-        if pending:
-            os.kill(os.getpid(), signal.SIGTERM)
-
-
-@contextmanager
-def _task_runner(runner: str, workers: int, dask_address: str | None, pool_id: str,
-                 to_fit: int | None = None, memory_limit_mb: int | None = None, *,
-                 cluster_class: type | None = None, cluster_kwargs: dict | None = None,
-                 adapt: tuple[int, int] | None = None):
-    """The task runner of a build (+ its worker pool for the process runner). to_fit: how
-    many shapes are known to need a fit: the pool gets no more processes than that and
-    starts them at once only when there is work (a rerun of a done dataset spawns none).
-    memory_limit_mb: each worker's address-space limit (None: the default, 0: none). When
-    the build is stopped (an exception, SIGTERM's included) the workers are killed, not
-    waited for: their shapes are simply not done (a rerun resumes them).
-    dask: the scheduler at dask_address (as checked: dask_address_canonical), else a
-    cluster of cluster_class (default LocalCluster; already allow-listed and imported by
-    BuildConfig.check_dask) with cluster_kwargs (dask_cluster_kwargs adds the workers'
-    API URL and preload), adaptive between adapt's (minimum, maximum) workers when given."""
-    if runner == "dask":
-        if dask_address:
-            tr = DaskTaskRunner(address=dask_address_canonical(dask_address))
-        else:
-            # Workers must report to this flow's API; without PREFECT_API_URL (ephemeral
-            # mode) each worker process would otherwise start a server of its own.
-            api_url = str(get_client(sync_client=True).api_url).rstrip("/")
-            kw, note = dask_cluster_kwargs(cluster_class, cluster_kwargs, workers, api_url,
-                                           adapt)
-            log = get_run_logger()
-            if note:
-                log.warning(note)
-            if cluster_class is not None and any(h in api_url for h in ("//127.", "//localhost",
-                                                                         "//[::1]")):
-                log.warning(f"the Prefect API {api_url} is on loopback: workers of "
-                            f"{cluster_class.__name__} on other hosts cannot reach it (set "
-                            "PREFECT_API_URL to a server they reach)")
-            tr = DaskTaskRunner(cluster_class=cluster_class, cluster_kwargs=kw,
-                                adapt_kwargs={"minimum": adapt[0], "maximum": adapt[1]}
-                                if adapt else None)
-        with tr:
-            yield tr
-        return
-    with ThreadPoolTaskRunner(max_workers=workers) as tr:
-        if runner != "process":
-            if to_fit is None or to_fit > 0:
-                # the fits run in this process's threads: import what they use once, here;
-                # two threads importing Mitsuba at once can see it half-initialised
-                # ("module 'mitsuba' has no attribute 'variant'")
-                for name in (*WORKER_PRELOAD, "mitsuba"):
-                    importlib.import_module(name)
-            yield tr
-            return
-        size = workers if to_fit is None else max(1, min(workers, to_fit))
-        pool = WorkerPool(WorkerConfig(workers=size, preload=WORKER_PRELOAD,
-                                       memory_limit_mb=memory_limit_mb,
-                                       initializers=WORKER_INITIALIZERS))
-        if to_fit is None or to_fit > 0:
-            pool.start()
-        _POOLS[pool_id] = pool
-        try:
-            yield tr
-        except BaseException:
-            _INTERRUPTED.set()          # no retries of the calls the kill breaks
-            pool.terminate()
-            raise
-        finally:
-            _POOLS.pop(pool_id, None)
-            pool.close()
 
 
 # ------------------------------------------------------------------------- the flow's steps
@@ -544,35 +273,6 @@ def _discover(cfg: BuildConfig, source: str):
                         follow_symlinks=cfg.follow_symlinks)
     except (OSError, ValueError) as exc:
         raise BuildArgumentError(f"cannot discover shapes in {source}: {exc}") from None
-
-
-def _transient_reason(exc: BaseException) -> str:
-    if isinstance(exc, TimeoutError):    # an OSError too: first
-        return "timeout"
-    if isinstance(exc, MemoryError) or (isinstance(exc, WorkerDied) and exc.out_of_memory):
-        return "too_large"
-    if isinstance(exc, WorkerDied):
-        return "worker_died"
-    if isinstance(exc, OSError):
-        return "io_error"
-    return "error"
-
-
-def _final_failure(exc: BaseException, timeout: float | None,
-                   memory_limit_mb: int | None) -> tuple[str, str, bool, int]:
-    """(reason, message, transient, attempts) of a task whose retries ran out. A timeout
-    and an out-of-memory death were retried once and are recorded as deterministic for
-    these inputs (the next build does not retry them; --retry-failed does)."""
-    reason, msg = _transient_reason(exc), f"{type(exc).__name__}: {exc}"
-    if reason == "timeout":
-        limit = f"{timeout:g} s" if timeout else "its"
-        return (reason, f"ran past the {limit} limit twice (--task-timeout; retried by "
-                        f"--retry-failed): {msg}", False, 2)
-    if reason == "too_large":
-        lim = f"{memory_limit_mb} MiB" if memory_limit_mb else "the machine's"
-        return (reason, f"out of memory twice under {lim} worker memory limit "
-                        f"(--worker-memory; retried by --retry-failed): {msg}", False, 2)
-    return reason, msg, True, 1 + fit_shape_task.retries
 
 
 def _prune_work(out: Path) -> None:
@@ -591,228 +291,126 @@ def _prune_work(out: Path) -> None:
         pass
 
 
-def _failure_outcome(job: ShapeJob, reason: str, message: str, transient: bool = False) -> dict:
-    return {"synset": job.synset, "model_id": job.model_id, "status": "failed",
-            "reason": reason, "message": message, "transient": transient}
-
-
 def _partition(jobs: list[ShapeJob], retry_failed: bool
-               ) -> tuple[list[ShapeJob], list[dict], int, int]:
-    """(jobs to run, outcomes of shapes whose deterministic failure for the same inputs is
-    on record: not retried unless retry_failed, how many of the jobs to run need a worker:
-    a fit, or a re-score of a done record with older metrics, how many shapes are done and
-    current). Done shapes with current metrics get no task run at all: a task run costs
-    ~20-50 ms of Prefect bookkeeping even when its cache answers, 20+ minutes for a no-op
-    rerun of 50,000 shapes; they are counted as skipped."""
-    todo, known, to_fit, done = [], [], 0, 0
-    for job in jobs:
-        folder = job.folder
-        if job.done_key() is not None:
-            if needs_rescore_at(folder):      # re-scored in a worker (still "skipped")
-                todo.append(job)
-                to_fit += 1
-            else:
-                done += 1
-            # a fit killed between writing its record and removing its work folder leaves
-            # checkpoints of a finished shape: nothing will resume them
-            if os.path.isdir(job.work):
-                shutil.rmtree(job.work, ignore_errors=True)
-            continue
-        failure = mf.read_failure(folder)
-        repeat = (failure is not None and not failure.get("transient")
-                  and mf.failure_applies(failure, job.path, job.config_hash, job.grid_hash))
-        if repeat and retry_failed:
-            # start over: resuming the checkpoint of a diverged fit would diverge again
-            shutil.rmtree(job.work, ignore_errors=True)
-        if repeat and not retry_failed:
-            known.append(_failure_outcome(job, failure.get("reason"),
-                                          f"failed before with the same inputs (not retried): "
-                                          f"{failure.get('message')}"))
+               ) -> tuple[list[ShapeJob], list[Outcome], int]:
+    """(jobs to run, each with its decision (ShapeJob.decide: FIT or RESCORE), outcomes of
+    the shapes whose deterministic failure for the same inputs is on record: not retried
+    unless retry_failed, how many shapes are done and current). Done shapes with current
+    metrics get no task run at all: a task run costs ~20-50 ms of Prefect bookkeeping, 20+
+    minutes for a no-op rerun of 50,000 shapes; they are counted as skipped."""
+    todo, known, done = [], [], 0
+    for job in (j.decide(retry_failed) for j in jobs):
+        if job.todo == DONE:
+            done += 1
+        elif job.todo == KNOWN_FAILED:
+            failure = mf.read_failure(job.folder) or {}
+            known.append(Outcome(job.synset, job.model_id, "failed",
+                                 reason=failure.get("reason"),
+                                 message=f"failed before with the same inputs (not retried): "
+                                         f"{failure.get('message')}"))
         else:
             todo.append(job)
-            to_fit += 1
-    return todo, known, to_fit, done
+        if job.retried:
+            # start over: resuming the checkpoint of a diverged fit would diverge again
+            shutil.rmtree(job.work, ignore_errors=True)
+        elif job.record_key is not None and os.path.isdir(job.work):
+            # a fit killed between writing its record and removing its work folder leaves
+            # checkpoints of a finished shape: nothing will resume them
+            shutil.rmtree(job.work, ignore_errors=True)
+    return todo, known, done
 
 
-class _Progress:
-    """Counts outcomes; feeds the progress artifact, the listeners and the flow log.
+class _Owner:
+    """The flow's side of each outcome: the one writer of manifest.jsonl lines and of
+    failure.json, then the progress counts. A callable for scheduling.Batch.on_outcome
+    (returns True to stop: fail_fast) and, by `failure`, its on_failure."""
 
-    Holds counts only, no list of outcomes (the records on disk are the results), so the
-    flow's memory stays flat in the number of shapes; the progress artifact is updated at
-    most once per percent or every 10 s, not once per shape (50,000 API calls)."""
+    def __init__(self, cfg: BuildConfig, out: Path, progress: _Progress, timeout: float):
+        self.cfg, self.manifest, self.progress, self.timeout = cfg, mf.Manifest(out), progress, timeout
 
-    def __init__(self, total: int, out: Path):
-        self.total, self.completed = total, 0
-        self._shown, self._shown_at = -1.0, 0.0
-        self.counts = {"fitted": 0, "skipped": 0, "failed": 0, "rescored": 0}
-        self.task_runs = 0
-        self.artifact = safe_artifact(create_progress_artifact, progress=0.0,
-                                       key=artifact_key("progress", out),
-                                       description=f"shapes finished of {total} in {out}")
-        _emit({"event": "start", "total": total, "completed": 0, "counts": dict(self.counts)})
+    def __call__(self, job: ShapeJob, o: Outcome) -> bool:
+        if o.status == "failed":
+            mf.write_failure(job.folder, synset=job.synset, model_id=job.model_id,
+                             reason=o.reason, message=o.message, source=job.path,
+                             config_hash=job.config_hash, grid_hash=job.grid_hash,
+                             transient=o.transient, attempts=o.attempts or 1)
+        elif o.status == "fitted":
+            mf.clear_failure(job.folder)
+        if o.status in ("fitted", "failed") or o.rescored:
+            self.manifest.append(o.manifest_entry(job.split))
+        self.progress.add(o)
+        return self.cfg.fail_fast and o.status == "failed"
 
-    def add_done(self, n: int) -> None:
-        """n shapes found done and current (no task run): counted as skipped at once."""
-        if n <= 0:
-            return
-        self.counts["skipped"] += n
-        self.completed += n
-        get_run_logger().info(f"{n} shapes already done (records current): skipped")
-        self._update(force=True)
-        _emit({"event": "done", "total": self.total, "completed": self.completed,
-               "counts": dict(self.counts)})
-
-    def _update(self, force: bool = False) -> None:
-        pct = 100.0 * self.completed / max(self.total, 1)
-        now = time.monotonic()
-        if self.artifact is not None and (force or pct - self._shown >= 1.0
-                                          or now - self._shown_at >= 10.0
-                                          or self.completed == self.total):
-            safe_artifact(update_progress_artifact, self.artifact, progress=pct)
-            self._shown, self._shown_at = pct, now
-
-    def add(self, o: dict) -> None:
-        log = get_run_logger()
-        self.counts[o["status"]] = self.counts.get(o["status"], 0) + 1
-        self.counts["rescored"] += bool(o.get("rescored"))
-        self.completed += 1
-        name = f"{o['synset']}/{o['model_id']}"
-        if o["status"] == "failed":
-            first = (o.get("message") or "").splitlines()[0] if o.get("message") else ""
-            log.warning(f"{name} failed: {o.get('reason')}: {first}")
-        elif o["status"] == "fitted":
-            log.info(f"{name} fitted in {o.get('fit_seconds') or 0:.1f} s"
-                     + (f" (resumed from iteration {o['resumed_from']})"
-                        if o.get("resumed_from") is not None else ""))
-        elif o.get("rescored"):
-            log.info(f"{name} re-scored (metrics v{o.get('rescored_from')} -> "
-                     f"v{o.get('rescored_to')}, no refit)")
-        elif o.get("rescore_error"):
-            log.warning(f"{name}: done, but re-scoring its older metrics failed (kept as they "
-                        f"were): {o['rescore_error']}")
-        self._update()
-        _emit({"event": "shape", "total": self.total, "completed": self.completed,
-               "outcome": o, "counts": dict(self.counts)})
+    def failure(self, job: ShapeJob, exc: BaseException) -> Outcome:
+        """The failed Outcome of a task whose retries ran out (outcomes._final_failure)."""
+        reason, msg, transient, attempts = _final_failure(exc, self.timeout,
+                                                          self.cfg.worker_memory_mb,
+                                                          fit_shape_task.retries)
+        return Outcome(job.synset, job.model_id, "failed", folder=str(job.folder),
+                       reason=reason, message=msg, transient=transient, attempts=attempts)
 
 
-
-def forget_task_run(runner, fut, result) -> None:
-    """Drop what Prefect 3 keeps of a finished task run for the flow's whole life: the thread
-    pool runner's cancel event (`_cancel_events`, one per task run, never pruned) and the
-    flow run context's links from the result (and each of its items) to its state
-    (`run_results`, for passing results into later tasks as dependencies). The build reads
-    each result once and passes none on, and together they were 7 KB a task run
-    (tracemalloc of a 2,000-shape build: 9.3 MB over 1,300 task runs; flow RSS 330 -> 380 MB
-    over a 10,000-shape build, about 350 MB at 50,000). Attributes a Prefect version lacks
-    are skipped."""
-    events = getattr(runner, "_cancel_events", None)
-    if isinstance(events, dict):
-        events.pop(getattr(fut, "task_run_id", None), None)
-    ctx = FlowRunContext.get()
-    links = getattr(ctx, "run_results", None)
-    if isinstance(links, dict) and result is not None:
-        links.pop(id(result), None)
-        # its items, a dict's keys too (a result unpickled from a worker has keys of its own)
-        items = [*result.keys(), *result.values()] if isinstance(result, dict) else (
-            result if isinstance(result, (list, tuple)) else ())
-        for v in items:
-            links.pop(id(v), None)
-
-
-def _run_jobs(todo: list[ShapeJob], progress: _Progress, cfg: BuildConfig, *, out: Path,
-              config_hash: str, grid_hash: str, to_fit: int | None = None,
-              timeout: float | None = None) -> bool:
-    """Run the shapes as tasks, at most 2 x workers task runs in flight; returns True when
-    fail_fast stopped the batch. shapes_per_task 1: a fit-shape task per shape; K > 1: a
-    fit-shapes task per K shapes (K times fewer task runs, so less Prefect bookkeeping per
-    shape), whose shapes that raised run again alone as fit-shape tasks. Tasks whose retries
-    ran out are recorded as failures (transient, or for a timeout / out-of-memory death
-    deterministic: _final_failure). progress.task_runs counts the task runs submitted."""
-    pool_id = f"{os.getpid()}-{id(todo)}"
-    runner, workers, k = cfg.runner, cfg.workers, cfg.shapes_per_task
-    stop = cfg.fail_fast and progress.counts["failed"] > 0
+def _run(cfg: BuildConfig, todo: list[ShapeJob], owner: _Owner, timeout: float) -> bool:
+    """Run the jobs to do (scheduling.run_jobs); True when fail_fast stopped the batch."""
     fit_task, chunk_task = fit_shape_task, fit_shapes_task
-    if timeout and runner == "thread":
+    if timeout and cfg.runner == "thread":
         # no worker process to kill here: Prefect's own task timeout (best effort). Not for
         # dask: a task copy made by with_options does not pickle; a Dask worker enforces no
         # limit (its own --lifetime / memory limits apply)
         fit_task = fit_shape_task.with_options(timeout_seconds=timeout)
-        chunk_task = fit_shapes_task.with_options(timeout_seconds=timeout * k)
+        chunk_task = fit_shapes_task.with_options(timeout_seconds=timeout * cfg.shapes_per_task)
     # the cluster class again through its allow-list (imported once, at the flow's start)
-    cluster_class = cfg.check_dask(deployed=_deployment_run()) if runner == "dask" else None
-    with _task_runner(runner, workers, cfg.dask_address, pool_id, to_fit,
-                      cfg.worker_memory_mb, cluster_class=cluster_class,
-                      cluster_kwargs=cfg.dask_cluster_kwargs, adapt=cfg.dask_adapt) as tr:
-        done_q: queue.Queue = queue.Queue()
-        chunks = iter([todo[i:i + k] for i in range(0, len(todo), k)] if k > 1 else [])
-        singles = iter(todo) if k == 1 else iter(())
-        alone: list[ShapeJob] = []              # shapes of a chunk that raised
-        inflight: dict = {}
-        common = {"runner": runner, "pool_id": pool_id, "timeout": timeout}
+    cluster_class = cfg.check_dask(deployed=_deployment_run()) if cfg.runner == "dask" else None
+    batch = Batch(fit_task, chunk_task,
+                  {"runner": cfg.runner, "pool_id": f"{os.getpid()}-{id(todo)}",
+                   "timeout": timeout},
+                  on_outcome=owner, on_failure=owner.failure,
+                  stop=cfg.fail_fast and owner.progress.counts["failed"] > 0)
+    try:
+        return scheduling.run_jobs(todo, batch, cfg, to_fit=len(todo),
+                                   cluster_class=cluster_class)
+    finally:
+        owner.progress.task_runs = batch.task_runs
 
-        def submit(job=None, chunk=None) -> None:
-            with _sigterm_deferred(runner == "dask"):
-                if chunk is not None:
-                    fut = tr.submit(chunk_task, {"jobs": chunk, **common})
-                else:
-                    fut = tr.submit(fit_task, {"job": job, **common})
-            progress.task_runs += 1
-            inflight[fut] = (job, chunk)
-            fut.add_done_callback(done_q.put)
 
-        def submit_next() -> bool:
-            if alone:
-                submit(job=alone.pop(0))
-                return True
-            chunk = next(chunks, None)
-            if chunk is not None:
-                submit(chunk=chunk)
-                return True
-            job = next(singles, None)
-            if job is None:
-                return False
-            submit(job=job)
-            return True
+def _grid(cfg: BuildConfig, out: Path, resolution: int):
+    """(grid, grid_file, its build.json doc): the generated A15 grid, or (--grid) the
+    dataset's own copy of the grid file."""
+    if cfg.grid is None:
+        tet_grid = grid_for(resolution, boundary=cfg.boundary)
+        return tet_grid, None, grid_meta(tet_grid)
+    copied = copy_grid_file(cfg.grid, out)
+    tet_grid = grid_for(resolution, copied)
+    return tet_grid, str(copied), {**grid_meta(tet_grid), "file": copied.name,
+                                   "origin": str(Path(cfg.grid).resolve())}
 
-        def failed(job: ShapeJob, exc: BaseException) -> dict:
-            reason, msg, transient, attempts = _final_failure(exc, timeout, cfg.worker_memory_mb)
-            mf.write_failure(job.folder, synset=job.synset, model_id=job.model_id,
-                             reason=reason, message=msg, source=job.path,
-                             config_hash=config_hash, grid_hash=grid_hash,
-                             transient=transient, attempts=attempts)
-            return _failure_outcome(job, reason, msg, transient=transient)
 
-        while not stop and len(inflight) < max(2 * workers, 2) and submit_next():
-            pass
-        while inflight:
-            fut = done_q.get()
-            job, chunk = inflight.pop(fut)
-            try:
-                # dask: a SIGTERM of this process waits until the result is in, so that an
-                # exception out of result() is the shape's, never the signal's
-                with _sigterm_deferred(runner == "dask"):
-                    res = fut.result()
-                forget_task_run(tr, fut, res)
-            except BaseException as exc:       # retries exhausted, or not retryable
-                forget_task_run(tr, fut, None)
-                if _INTERRUPTED.is_set():
-                    raise BuildInterrupted("build stopped") from None
-                if chunk is not None:          # the chunk task itself died: each shape alone
-                    alone.extend(chunk)
-                    res = []
-                else:
-                    res = failed(job, exc)
-            outcomes = res if chunk is not None else [res]
-            for o in outcomes:
-                if o.get("status") == RETRY_ALONE:
-                    alone.append(next(j for j in chunk if j.synset == o["synset"]
-                                      and j.model_id == o["model_id"]))
-                    continue
-                progress.add(o)
-                stop = stop or (cfg.fail_fast and o["status"] == "failed")
-            while not stop and len(inflight) < max(2 * workers, 2) and submit_next():
-                pass
-    return stop
+def _build_info(cfg: BuildConfig, out: Path, overrides: dict, timeout: float) -> dict:
+    """build.json's document at the start of a build (its keys are an interface): the
+    config's parameters that it records, plus what they resolve to here."""
+    fit_cfg = make_config(cfg.preset, overrides)
+    p = cfg.to_params()
+    info = {k: p[k] for k in ("synsets", "follow_symlinks", "split", "limit", "preset",
+                              "runner", "workers", "worker_memory_mb")}
+    info.update(source=str(Path(cfg.source).resolve()), out=str(out),
+                split_csv=str(Path(cfg.split_csv).resolve()) if cfg.split_csv else None,
+                overrides=overrides, resolution=fit_cfg.resolution, config=fit_cfg.to_dict(),
+                config_hash=fit_cfg.hash(), quality=cfg.gate.to_dict(),
+                started_at=mf.now_iso(), hostname=socket.gethostname(), state="running",
+                task_timeout=timeout)
+    return info
+
+
+def _jobs(cfg: BuildConfig, out: Path, info: dict, records) -> list[ShapeJob]:
+    """One ShapeJob per discovered shape, and info's grid keys filled in."""
+    tet_grid, grid_file, info["grid"] = _grid(cfg, out, info["resolution"])
+    info.update(grid_hash=tet_grid.hash, num_vertices=int(len(tet_grid.vertices)))
+    base = ShapeJob(out=str(out), record={}, preset=cfg.preset, overrides=info["overrides"],
+                    config_hash=info["config_hash"], grid_hash=info["grid_hash"],
+                    num_vertices=info["num_vertices"], grid_file=grid_file,
+                    boundary=cfg.boundary, quality=info["quality"])
+    return [replace(base, record=r.to_dict(), overrides=dict(info["overrides"]))
+            for r in records]
 
 
 def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Progress,
@@ -868,8 +466,7 @@ def _finish(out: Path, records, info: dict, gate: mf.QualityGate, progress: _Pro
                   key=artifact_key("report", out), description=f"dataset report of {out}")
     mf.write_build_info(out, {**info, "state": "finished", "finished_at": mf.now_iso(),
                               "summary": summary})
-    _emit({"event": "end", "total": len(records), "completed": progress.completed,
-           "counts": dict(progress.counts), "summary": summary})
+    progress.emit("end", summary=summary)
     return summary
 
 
@@ -913,7 +510,9 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     lead outside SOURCE (default: such shapes fail with reason outside_source); max_failed:
     the largest fraction of failed shapes (of those with a mesh) that still ends Partial;
     shapes_per_task: shapes per task run (default 1; K > 1 cuts the task runs K-fold, for
-    presets of seconds per shape such as oracle: see _run_jobs). The parameters are checked by BuildConfig.
+    presets of seconds per shape such as oracle: see scheduling.run_jobs). The parameters
+    are BuildConfig's fields (tetrapipe.flows.build_config, where each one's help is), made
+    into the config on the first line and checked by it.
     The flow run's final state (build_verdict): Completed when every shape is done (low
     quality included); Completed named "Partial" (event prefect.flow-run.Partial) when some
     failed, at most max_failed of them; Failed when more failed, or none is done. A model
@@ -928,100 +527,74 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     "failed_fraction", "stopped_early", "report", "manifest", "flow_run_id", ...}.
     Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
     """
-
-
-    log = get_run_logger()
-    t0 = time.perf_counter()
+    cfg = BuildConfig(**locals())           # the parameters, from here on only as cfg
+    t0, log, on_event = time.perf_counter(), get_run_logger(), _ON_EVENT.get()
     set_interrupted(False)
-    cfg = BuildConfig(source=source, out=out, resolution=resolution, preset=preset,
-                      synsets=synsets, split_csv=split_csv, split=split, limit=limit,
-                      workers=workers, runner=runner, dask_address=dask_address,
-                      dask_cluster=dask_cluster, dask_cluster_kwargs=dask_cluster_kwargs,
-                      dask_adapt=dask_adapt,
-                      fail_fast=fail_fast, retry_failed=retry_failed, quality=quality,
-                      seed=seed, task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
-                      grid=grid, boundary=boundary, verify=verify,
-                      follow_symlinks=follow_symlinks, max_failed=max_failed,
-                      shapes_per_task=shapes_per_task)
-    _tag_run(run_tags(cfg.preset, out))
+    _tag_run(run_tags(cfg.preset, cfg.out))
     # a run of a deployment: dask_address and dask_cluster allow-listed
-    overrides, gate = cfg.check(deployed=_deployment_run()), cfg.gate
-    task_timeout = cfg.timeout(overrides.get("resolution"))
-    out_p = Path(out).absolute()
-    source = str(Path(source).resolve())    # absolute paths in records survive a cwd change
+    overrides = cfg.check(deployed=_deployment_run())
+    out_p = Path(cfg.out).absolute()
     try:        # a non-empty folder that no build made is not swept, nor built into
         mf.check_out_folder(out_p)
     except ValueError as exc:
         raise BuildArgumentError(str(exc)) from None
     out_p.mkdir(parents=True, exist_ok=True)
-    with BuildLock(out_p, command=f"{FLOW_NAME} {source} {out_p}") as lock, \
-            mf.stat_cache(out_p, verify=verify) as scache:
+    info = _build_info(cfg, out_p, overrides, cfg.timeout(overrides.get("resolution")))
+    with BuildLock(out_p, command=f"{FLOW_NAME} {info['source']} {out_p}") as lock, \
+            mf.stat_cache(out_p, verify=cfg.verify) as scache:
         if lock.took_over is not None:
             log.warning(f"took over a stale lock ({lock.took_over.describe()})")
         swept = atomic.sweep_temps(out_p)     # leftovers of a killed writer; none is active now
         if swept:
             log.warning(f"removed {len(swept)} temp file(s) left by an interrupted write, "
                         f"e.g. {swept[0]}")
-        fit_cfg = make_config(preset, overrides)
-        grid_file, grid_doc = None, None
-        if grid is not None:            # the dataset keeps its own copy of the grid file
-            copied = copy_grid_file(grid, out_p)
-            tet_grid = grid_for(fit_cfg.resolution, copied)
-            grid_doc = {**grid_meta(tet_grid), "file": copied.name,
-                        "origin": str(Path(grid).resolve())}
-            grid_file = str(copied)
-        else:
-            tet_grid = grid_for(fit_cfg.resolution, boundary=boundary)
-        config_hash, grid_hash, nv = fit_cfg.hash(), tet_grid.hash, int(len(tet_grid.vertices))
-        records = _discover(cfg, source)
-        info = {"source": source, "out": str(out_p), "synsets": synsets,
-                "follow_symlinks": follow_symlinks,
-                "split_csv": str(Path(split_csv).resolve()) if split_csv else None,
-                "split": split, "limit": limit, "preset": preset, "overrides": overrides,
-                "resolution": fit_cfg.resolution, "config": fit_cfg.to_dict(),
-                "config_hash": config_hash, "grid_hash": grid_hash, "num_vertices": nv,
-                "quality": gate.to_dict(), "grid": grid_doc or grid_meta(tet_grid),
-                "runner": runner, "workers": workers, "started_at": mf.now_iso(),
-                "hostname": socket.gethostname(), "state": "running",
-                "task_timeout": task_timeout, "worker_memory_mb": worker_memory_mb}
+        records = _discover(cfg, info["source"])  # absolute paths: records survive a cwd change
+        jobs = _jobs(cfg, out_p, info, records)
         mf.write_build_info(out_p, info)
-        jobs = [ShapeJob(out=str(out_p), synset=r.synset, model_id=r.model_id,
-                         path=str(r.path) if r.path is not None else None, split=r.split,
-                         record=r.to_dict(), preset=preset, overrides=dict(overrides),
-                         config_hash=config_hash, grid_hash=grid_hash, num_vertices=nv,
-                         grid_file=grid_file, boundary=boundary, quality=gate.to_dict())
-                for r in records]
-        log.info(f"{len(jobs)} shapes from {source}: preset {preset}, R={fit_cfg.resolution}, "
-                 f"{workers} worker(s), runner {runner}")
-        todo, known_failed, to_fit, already = _partition(jobs, retry_failed)
-        progress = _Progress(len(jobs), out_p)
+        log.info(f"{len(jobs)} shapes from {info['source']}: preset {cfg.preset}, "
+                 f"R={info['resolution']}, {cfg.workers} worker(s), runner {cfg.runner}")
+        todo, known_failed, already = _partition(jobs, cfg.retry_failed)
+        progress = _Progress(len(jobs), out_p, on_event=on_event)
         progress.add_done(already)
         for o in known_failed:
             progress.add(o)
-        try:
-            stopped = _run_jobs(todo, progress, cfg, out=out_p, config_hash=config_hash,
-                                grid_hash=grid_hash, to_fit=to_fit, timeout=task_timeout)
-        except BaseException:       # SIGTERM (Prefect's TerminationSignal, BuildInterrupted)
-            set_interrupted()
-            try:
-                mf.write_build_info(out_p, {**info, "state": "interrupted",
-                                            "finished_at": mf.now_iso()})
-            except BaseException:
-                pass
-            log.warning("build stopped: shapes in flight are not done (a rerun resumes them)")
-            raise
+        stopped = _run_or_mark(cfg, out_p, info, todo, progress)
         if stopped:
             log.warning(f"--fail-fast: stopped after the first failure; "
                         f"{len(jobs) - progress.completed} shapes not attempted")
-        summary = _finish(out_p, records, info, gate, progress, stopped, time.perf_counter() - t0,
-                          max_failed=cfg.max_failed)
+        summary = _finish(out_p, records, info, cfg.gate, progress, stopped,
+                          time.perf_counter() - t0, max_failed=cfg.max_failed)
         scache.prune_missing()
-        log.info(f"source and record checks: {scache.hits} from the stat cache, "
-                 f"{scache.misses} hashed" + (" (--verify)" if verify else ""))
-        log.info(f"done {summary['done']}/{len(jobs)} (low quality {summary['low_quality']}), "
-                 f"failed {summary['failed']}; fitted {summary['fitted']}, skipped "
-                 f"{summary['skipped']} (re-scored {summary['rescored']}) in "
-                 f"{summary['seconds']:.1f} s; report {summary['report']}")
-        (log.info if summary["state"] == "Completed" else log.warning)(
-            f"final state {summary['state']}: {summary['state_message']}")
+        _log_summary(summary, scache, len(jobs), cfg.verify)
         return _final_state(summary)
+
+
+def _run_or_mark(cfg: BuildConfig, out: Path, info: dict, todo: list[ShapeJob],
+                 progress: _Progress) -> bool:
+    """_run, with build.json marked "interrupted" when it is stopped (SIGTERM: Prefect's
+    TerminationSignal, BuildInterrupted)."""
+    try:
+        return _run(cfg, todo, _Owner(cfg, out, progress, info["task_timeout"]),
+                    info["task_timeout"])
+    except BaseException:
+        set_interrupted()
+        try:
+            mf.write_build_info(out, {**info, "state": "interrupted",
+                                      "finished_at": mf.now_iso()})
+        except BaseException:
+            pass
+        get_run_logger().warning("build stopped: shapes in flight are not done (a rerun "
+                                 "resumes them)")
+        raise
+
+
+def _log_summary(summary: dict, scache, shapes: int, verify: bool) -> None:
+    log = get_run_logger()
+    log.info(f"source and record checks: {scache.hits} from the stat cache, "
+             f"{scache.misses} hashed" + (" (--verify)" if verify else ""))
+    log.info(f"done {summary['done']}/{shapes} (low quality {summary['low_quality']}), "
+             f"failed {summary['failed']}; fitted {summary['fitted']}, skipped "
+             f"{summary['skipped']} (re-scored {summary['rescored']}) in "
+             f"{summary['seconds']:.1f} s; report {summary['report']}")
+    (log.info if summary["state"] == "Completed" else log.warning)(
+        f"final state {summary['state']}: {summary['state_message']}")

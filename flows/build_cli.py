@@ -29,7 +29,7 @@ from rich.theme import Theme
 
 import tetrapipe.flows.build as build_flow
 from tetrapipe.flows.build import EXIT_TERMINATED, BuildInterrupted, progress_listener, run_tags
-from tetrapipe.flows.build_config import DEFAULT_MAX_FAILED, BuildArgumentError, BuildConfig
+from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
 from tetrapipe.flows.deploy import HEARTBEAT_ENV, HEARTBEAT_S
 from tetrapipe.pipeline.lock import BuildLock, BuildLocked
 
@@ -168,14 +168,19 @@ def stop_on_sigterm(grace_s: float = 25.0) -> Iterator[None]:
         signal.signal(signal.SIGTERM, old)
 
 
-def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, split_csv=None,
-                  split=None, limit=None, workers=1, runner="process", dask_address=None,
-                  dask_cluster=None, dask_cluster_kwargs=None, dask_adapt=None,
-                  fail_fast=False, retry_failed=False, quality=None, seed=None,
-                  progress=True, as_json=False, echo=print, err=None, task_timeout=None,
-                  worker_memory_mb=None, grid=None, boundary="cube", verify=False,
-                  follow_symlinks=False, max_failed=DEFAULT_MAX_FAILED, shapes_per_task=1) -> int:
+def command_config(**fields) -> BuildConfig:
+    """The BuildConfig of `tetrapipe build`'s options (repeatable --synsets split at commas,
+    an empty --quality list as none, the grid file's path made absolute)."""
+    fields.update(synsets=split_list(fields.get("synsets")), quality=fields.get("quality") or None)
+    if fields.get("grid"):
+        fields["grid"] = str(Path(fields["grid"]).absolute())
+    return BuildConfig(**fields)
+
+
+def run_build_cli(cfg: BuildConfig | None = None, *, progress=True, as_json=False, echo=print,
+                  err=None, **fields) -> int:
     """`tetrapipe build`: validate, refuse a locked OUT, run the flow, print the summary.
+    cfg: the build's config, or its fields as keyword arguments (command_config).
 
     Returns the exit status, agreeing with the flow run's final state (build_verdict):
     0 all shapes done (state Completed; low quality included, model folders without a mesh
@@ -186,20 +191,10 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
     """
     err = err or (lambda m: print(m, file=sys.stderr))
     try:
-        cfg = BuildConfig(source=source, out=out, resolution=resolution, preset=preset,
-                          synsets=split_list(synsets), split_csv=split_csv, split=split,
-                          limit=limit, workers=workers, runner=runner,
-                          dask_address=dask_address, dask_cluster=dask_cluster,
-                          dask_cluster_kwargs=dask_cluster_kwargs, dask_adapt=dask_adapt,
-                          fail_fast=fail_fast,
-                          retry_failed=retry_failed, quality=quality or None, seed=seed,
-                          task_timeout=task_timeout, worker_memory_mb=worker_memory_mb,
-                          grid=str(Path(grid).absolute()) if grid else None, boundary=boundary,
-                          verify=verify, follow_symlinks=follow_symlinks,
-                          max_failed=max_failed, shapes_per_task=shapes_per_task)
+        cfg = cfg if cfg is not None else command_config(**fields)
         cfg.check()
-        if Path(out).is_dir():          # refuse early, before Prefect starts
-            BuildLock(out).acquire().release()
+        if Path(cfg.out).is_dir():          # refuse early, before Prefect starts
+            BuildLock(cfg.out).acquire().release()
     except (BuildArgumentError, BuildLocked) as exc:
         err(f"error: {exc}")
         return 2
@@ -213,7 +208,7 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
         err(TEMPORARY_SERVER_NOTE)
     bar = ProgressBar(progress)
     try:
-        with stop_on_sigterm(), progress_listener(bar), tags(*run_tags(cfg.preset, out)), \
+        with stop_on_sigterm(), progress_listener(bar), tags(*run_tags(cfg.preset, cfg.out)), \
                 fit_logs_off_console():
             # by module attribute: a test replaces the flow to see that it never starts
             summary = build_flow.build_dataset(**cfg.to_params())
@@ -222,7 +217,7 @@ def run_build_cli(*, source, out, resolution=None, preset="toy", synsets=None, s
         return 2
     except BuildInterrupted:
         bar.close()
-        err(f"error: build of {out} stopped by SIGTERM: finished shapes are kept, shapes in "
+        err(f"error: build of {cfg.out} stopped by SIGTERM: finished shapes are kept, shapes in "
             "flight are not done (rerun the same command to resume them)")
         return EXIT_TERMINATED
     finally:

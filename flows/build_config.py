@@ -27,9 +27,9 @@ import json
 import math
 import os
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 from tetrapipe.flows.presets import FIT_PRESETS, fit_config
 from tetrapipe.pipeline import manifest as mf
@@ -40,7 +40,8 @@ RUNNERS = ("thread", "process", "dask")
 #: the largest fraction of failed shapes (of those with a mesh) that still ends Partial by
 #: default: a build where more than 5% fail is Failed (exit 4) and alerts
 DEFAULT_MAX_FAILED = 0.05
-PRESETS = tuple(FIT_PRESETS)
+#: the fit presets' names (a live view of FIT_PRESETS: a registered preset is in it)
+PRESETS = FIT_PRESETS.keys()
 #: comma-separated host:port list of the Dask schedulers a build may use (the deployment's
 #: environment sets it); a deployment run refuses any other `dask_address`
 DASK_ALLOW_ENV = "TETRAPIPE_DASK_ALLOW"
@@ -62,11 +63,25 @@ DEPLOYED_CLUSTER_KWARGS = ("n_workers", "threads_per_worker", "processes", "core
                            "memory_limit", "walltime", "queue", "account", "job_cpu",
                            "job_mem")
 DEPLOYED_KWARG_VALUE = re.compile(r"[A-Za-z0-9_.:+-]{1,64}\Z")
-#: default wall-clock limit of one shape task per preset, s (generous: about 10x the measured
-#: time per shape on one CPU core: smoke seconds, toy about a minute, fast 81-360 s, paper
-#: 6.8 h), scaled by (R / the preset's R)^3 for a larger --resolution
-TASK_TIMEOUTS = {"oracle": 600.0, "smoke": 900.0, "toy": 3600.0, "fast": 3 * 3600.0,
-                 "paper": 72 * 3600.0}
+
+
+class _TaskTimeouts(Mapping):
+    """preset -> its default task timeout, s (FitPreset.task_timeout_s; a live view)."""
+
+    def __getitem__(self, preset: str) -> float:
+        return float(FIT_PRESETS[preset].task_timeout_s)
+
+    def __iter__(self):
+        return iter(FIT_PRESETS)
+
+    def __len__(self) -> int:
+        return len(FIT_PRESETS)
+
+
+#: default wall-clock limit of one shape task per preset, s (flows.presets: smoke seconds,
+#: toy about a minute, fast 81-360 s, paper 6.8 h, times 10), scaled by (R / the preset's
+#: R)^3 for a larger --resolution
+TASK_TIMEOUTS: Mapping[str, float] = _TaskTimeouts()
 #: fields holding paths (a deployment makes them absolute: its runs start in a temp folder)
 PATH_FIELDS = ("source", "out", "split_csv", "grid")
 
@@ -97,8 +112,11 @@ def check_shapes_per_task(k) -> int:
 
 
 def default_task_timeout(preset: str, resolution: int | None = None) -> float:
-    """The default wall-clock limit (s) of one shape task of a build (TASK_TIMEOUTS)."""
-    base = TASK_TIMEOUTS.get(preset, max(TASK_TIMEOUTS.values()))
+    """The default wall-clock limit (s) of one shape task of a build (TASK_TIMEOUTS; an
+    unknown preset is a BuildArgumentError, never some other preset's limit)."""
+    if preset not in TASK_TIMEOUTS:
+        raise BuildArgumentError(f"unknown preset {preset!r} ({', '.join(PRESETS)})")
+    base = TASK_TIMEOUTS[preset]
     if resolution:
         own = make_config(preset).resolution
         base *= max(1.0, (int(resolution) / own) ** 3)
@@ -417,38 +435,86 @@ def _tuple(values) -> tuple[str, ...] | None:
 
 
 # ------------------------------------------------------------------------- the config
+#: marks a field without a default (source, out: positional on the command line)
+REQUIRED = dataclasses.MISSING
+
+
+def _param(default, kind: str, help: str, *, cli: str | None = None, metavar: str | None = None,
+           deployed: str | None = None, **bounds):
+    """A BuildConfig field with what its command-line option needs (read by
+    tetrapipe.flows.build_options, which makes the options of build / serve / deploy):
+    kind: the option's value type (path, int, float, str, strs: repeatable, flag, preset,
+    runner, boundary); help ({presets}, {timeouts}: filled in from flows.presets); cli: the
+    option's spelling when it is not --<field-name>; metavar; deployed: what a deployment's
+    help (serve, deploy) adds; bounds: click's min / max."""
+    meta = {"kind": kind, "help": help, "cli": cli, "metavar": metavar, "deployed": deployed,
+            "bounds": bounds}
+    return field(metadata=meta) if default is REQUIRED else field(default=default, metadata=meta)
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     """The build-dataset flow's parameters (see tetrapipe.flows.build.build_dataset for each one),
     value-checked on construction (BuildArgumentError). source / out are None only in a
     deployment's defaults, whose runs pass them."""
 
-    source: str | None
-    out: str | None
-    resolution: int | None = None
-    preset: str = "toy"
-    synsets: tuple[str, ...] | None = None
-    split_csv: str | None = None
-    split: str | None = None
-    limit: int | None = None
-    workers: int = 1
-    runner: str = "process"
-    dask_address: str | None = None
-    dask_cluster: str | None = None
-    dask_cluster_kwargs: dict | None = None
-    dask_adapt: tuple[int, int] | None = None
-    fail_fast: bool = False
-    retry_failed: bool = False
-    quality: tuple[str, ...] | None = None
-    seed: int | None = None
-    task_timeout: float | None = None
-    worker_memory_mb: int | None = None
-    grid: str | None = None
-    boundary: str = "cube"
-    verify: bool = False
-    follow_symlinks: bool = False
-    max_failed: float = DEFAULT_MAX_FAILED
-    shapes_per_task: int = 1
+    source: str | None = _param(REQUIRED, "path", "ShapeNet v1/v2 tree or folder of meshes",
+                                deployed="a path the workers see")
+    out: str | None = _param(REQUIRED, "path", "dataset output folder (resumable)",
+                             deployed="a path the workers see")
+    resolution: int | None = _param(None, "int", "grid resolution R (default: the preset's)")
+    preset: str = _param("toy", "preset", "{presets}")
+    synsets: tuple[str, ...] | None = _param(None, "strs", "ids or names (repeat or "
+                                                           "comma-separate)")
+    split_csv: str | None = _param(None, "path", "ShapeNet split CSV")
+    split: str | None = _param(None, "str", "train / val / test (needs --split-csv)")
+    limit: int | None = _param(None, "int", "at most N shapes")
+    workers: int = _param(1, "int", "worker processes (one core each)")
+    runner: str = _param("process", "runner", "where the fits run")
+    dask_address: str | None = _param(None, "str", "existing Dask scheduler (tcp://...)")
+    dask_cluster: str | None = _param(
+        None, "str", "start a Dask cluster of this class (import path, e.g. "
+        "dask_jobqueue.SLURMCluster; needs --runner dask)", metavar="CLASS",
+        deployed="on the runs' TETRAPIPE_DASK_CLUSTER_ALLOW (deploy --dask-cluster-allow)")
+    dask_cluster_kwargs: dict | None = _param(
+        None, "str", "the cluster class's keyword arguments, a JSON object, e.g. "
+        "'{\"cores\": 1, \"memory\": \"4GB\"}' (default class: the local cluster's)",
+        metavar="JSON", deployed="a run takes resource keys only: n_workers, cores, memory, "
+        "walltime, queue, ...")
+    dask_adapt: tuple[int, int] | None = _param(
+        None, "str", "adaptive cluster of MIN to MAX workers (default: --workers, fixed)",
+        metavar="MIN,MAX")
+    fail_fast: bool = _param(False, "flag", "stop at the first failed shape")
+    retry_failed: bool = _param(False, "flag", "retry shapes that failed before with the "
+                                               "same inputs")
+    quality: tuple[str, ...] | None = _param(None, "strs", "low_quality thresholds, e.g. "
+                                                           "'fscore_h>=0.9' (repeatable)")
+    seed: int | None = _param(None, "int", "fit seed (default: the preset's)")
+    task_timeout: float | None = _param(
+        None, "float", "wall-clock limit of one shape, s (default: by preset, {timeouts}; "
+        "0: none); past it the worker is killed, retried once, then reason timeout")
+    worker_memory_mb: int | None = _param(
+        None, "int", "address-space limit of each worker process, MiB (default: 3/4 of "
+        "physical memory; 0: none); out of memory twice: reason too_large",
+        cli="--worker-memory")
+    grid: str | None = _param(
+        None, "path", "fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz) "
+        "instead of the generated A15 grid; R and vertex order are the file's (needed to "
+        "export for TetraDiffusion)", deployed="a path the workers see")
+    boundary: str = _param("cube", "boundary", "generated grid's boundary: cube (covers "
+                           "[-1,1]^3), quartet (Quartet's cube: TetraDiffusion's vertex set, "
+                           "see export --td-grid)")
+    verify: bool = _param(False, "flag", "re-hash every source file and re-validate every "
+                                         "record (ignore the stat cache)")
+    follow_symlinks: bool = _param(False, "flag", "read through symlinks that lead outside "
+                                   "SOURCE (default: such shapes fail with outside_source)")
+    max_failed: float = _param(
+        DEFAULT_MAX_FAILED, "float", "above this fraction of failed shapes (of those with a "
+        "mesh) the run is Failed and the exit status 4 (1.0: only a build with no shape done "
+        "is Failed)", metavar="FRACTION", min=0.0, max=1.0)
+    shapes_per_task: int = _param(
+        1, "int", "shapes per Prefect task run (K > 1: K times fewer task runs; for the "
+        "seconds-per-shape oracle preset at scale)", metavar="K", min=1)
 
     def __post_init__(self) -> None:
         norm = {k: None if getattr(self, k) is None else str(getattr(self, k))

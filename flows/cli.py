@@ -25,7 +25,8 @@ if not os.environ.get("PREFECT_API_URL"):
 
 import typer  # noqa: E402
 
-from tetrapipe.flows.build_config import DEFAULT_MAX_FAILED, RUNNERS  # noqa: E402
+from tetrapipe.flows.build_config import BUILD_PARAMETERS, RUNNERS  # noqa: E402
+from tetrapipe.flows.build_options import config_options  # noqa: E402
 from tetrapipe.flows.presets import FIT_PRESETS, TRAIN_PRESETS  # noqa: E402
 from tetrapipe.pipeline.formats import DATASET_FORMATS  # noqa: E402
 from tetrapipe.pipeline.grid import BOUNDARIES  # noqa: E402
@@ -38,6 +39,14 @@ Runner = Literal[RUNNERS]
 Boundary = Literal[BOUNDARIES]
 DatasetFormat = Literal[DATASET_FORMATS]
 CollisionStrategy = Literal["enqueue", "cancel-new"]     # tetrapipe.flows.deploy.COLLISION_STRATEGIES
+#: the BuildConfig fields each command takes as options (tetrapipe.flows.build_options)
+BUILD_FIELDS = tuple(n for n in BUILD_PARAMETERS if n not in ("source", "out"))
+#: a served deployment: the fields up to the Dask cluster's
+SERVE_FIELDS = BUILD_FIELDS[:BUILD_FIELDS.index("dask_adapt") + 1]
+#: a registered deployment's defaults
+DEPLOY_FIELDS = ("source", "out", "preset", "resolution",
+                 *SERVE_FIELDS[SERVE_FIELDS.index("synsets"):], "grid", "task_timeout",
+                 "worker_memory_mb")
 
 # The temporary Prefect server a command starts when no PREFECT_API_URL is set must come up
 # on a loaded machine too: Prefect's default 20 s startup timeout was measured to run out
@@ -303,34 +312,10 @@ def oracle(source: Path = typer.Argument(..., help="ShapeNet tree or folder of m
 
 
 @app.command()
-def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder of meshes"),
-          out: Path = typer.Argument(..., help="dataset output folder (resumable)"),
-          resolution: Optional[int] = typer.Option(None, help="grid resolution R (default: the preset's)"),
-          preset: FitPreset = typer.Option("toy", help="fit preset"),
-          synsets: Optional[list[str]] = typer.Option(None, "--synsets", help="ids or names (repeat or comma-separate)"),
-          split_csv: Optional[Path] = typer.Option(None, "--split-csv", help="ShapeNet split CSV"),
-          split: Optional[str] = typer.Option(None, help="train / val / test (needs --split-csv)"),
-          limit: Optional[int] = typer.Option(None, help="at most N shapes"),
-          workers: int = typer.Option(1, help="worker processes (one core each)"),
-          runner: Runner = typer.Option("process", help="where the fits run"),
-          dask_address: Optional[str] = typer.Option(None, "--dask-address", help="existing Dask scheduler (tcp://...)"),
-          dask_cluster: Optional[str] = typer.Option(None, "--dask-cluster", metavar="CLASS", help="start a Dask cluster of this class (import path, e.g. dask_jobqueue.SLURMCluster; needs --runner dask)"),
-          dask_cluster_kwargs: Optional[str] = typer.Option(None, "--dask-cluster-kwargs", metavar="JSON", help="the cluster class's keyword arguments, a JSON object, e.g. '{\"cores\": 1, \"memory\": \"4GB\"}' (default class: the local cluster's)"),
-          dask_adapt: Optional[str] = typer.Option(None, "--dask-adapt", metavar="MIN,MAX", help="adaptive cluster of MIN to MAX workers (default: --workers, fixed)"),
-          fail_fast: bool = _flag(False, "--fail-fast", help="stop at the first failed shape"),
-          retry_failed: bool = _flag(False, "--retry-failed", help="retry shapes that failed before with the same inputs"),
-          quality: Optional[list[str]] = typer.Option(None, "--quality", help="low_quality thresholds, e.g. 'fscore_h>=0.9' (repeatable)"),
-          seed: Optional[int] = typer.Option(None, help="fit seed (default: the preset's)"),
-          task_timeout: Optional[float] = typer.Option(None, "--task-timeout", help="wall-clock limit of one shape, s (default: by preset, smoke 900 ... paper 259200; 0: none); past it the worker is killed, retried once, then reason timeout"),
-          worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="address-space limit of each worker process, MiB (default: 3/4 of physical memory; 0: none); out of memory twice: reason too_large"),
-          grid_file: Optional[Path] = typer.Option(None, "--grid", help="fit on this grid file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid; R and vertex order are the file's (needed to export for TetraDiffusion)"),
-          boundary: Boundary = typer.Option("cube", help="generated grid's boundary: cube (covers [-1,1]^3), quartet (Quartet's cube: TetraDiffusion's vertex set, see export --td-grid)"),
-          verify: bool = _flag(False, "--verify", help="re-hash every source file and re-validate every record (ignore the stat cache)"),
-          follow_symlinks: bool = _flag(False, "--follow-symlinks", help="read through symlinks that lead outside SOURCE (default: such shapes fail with outside_source)"),
-          progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr"),
-          max_failed: float = typer.Option(DEFAULT_MAX_FAILED, "--max-failed", min=0.0, max=1.0, metavar="FRACTION", help="above this fraction of failed shapes (of those with a mesh) the run is Failed and the exit status 4 (1.0: only a build with no shape done is Failed)"),
-          shapes_per_task: int = typer.Option(1, "--shapes-per-task", min=1, metavar="K", help="shapes per Prefect task run (K > 1: K times fewer task runs; for the seconds-per-shape oracle preset at scale)"),
-          as_json: bool = _flag(False, "--json", help="print the build summary as JSON on stdout")):
+@config_options(BUILD_FIELDS, arguments=("source", "out"))
+def build(progress: bool = _flag(True, "--progress/--no-progress", help="progress bar on stderr"),
+          as_json: bool = _flag(False, "--json", help="print the build summary as JSON on stdout"),
+          **fields):
     """Build (or resume) a dataset: the Prefect flow build-dataset.
 
     Exit status (the flow run's final state agrees): 0 all shapes done, low quality included
@@ -341,16 +326,7 @@ def build(source: Path = typer.Argument(..., help="ShapeNet v1/v2 tree or folder
     """
     from tetrapipe.flows.build_cli import run_build_cli
 
-    code = run_build_cli(source=source, out=out, resolution=resolution, preset=preset, synsets=synsets,
-                         split_csv=split_csv, split=split, limit=limit, workers=workers, runner=runner,
-                         dask_address=dask_address, dask_cluster=dask_cluster,
-                         dask_cluster_kwargs=dask_cluster_kwargs, dask_adapt=dask_adapt,
-                         fail_fast=fail_fast, retry_failed=retry_failed,
-                         quality=quality, seed=seed, progress=progress, as_json=as_json,
-                         echo=typer.echo, err=_err, task_timeout=task_timeout,
-                         worker_memory_mb=worker_memory, grid=grid_file, boundary=boundary,
-                         verify=verify, follow_symlinks=follow_symlinks, max_failed=max_failed,
-                         shapes_per_task=shapes_per_task)
+    code = run_build_cli(progress=progress, as_json=as_json, echo=typer.echo, err=_err, **fields)
     raise typer.Exit(code)
 
 
@@ -610,37 +586,22 @@ def import_(src: Path = typer.Argument(..., help="TetraDiffusion data root (<syn
 
 
 @app.command()
-def serve(source: Path = typer.Argument(..., help="source tree"),
-          out: Path = typer.Argument(..., help="dataset output folder"),
-          cron: Optional[str] = typer.Option(None, help="schedule, e.g. '0 2 * * *' (nightly rebuild)"),
+@config_options(SERVE_FIELDS, arguments=("source", "out"), own_first=2, deployed=True)
+def serve(cron: Optional[str] = typer.Option(None, help="schedule, e.g. '0 2 * * *' (nightly rebuild)"),
           name: str = typer.Option("tetrapipe", help="deployment name: build-dataset/<name>, as `deploy` names it"),
-          resolution: Optional[int] = typer.Option(None),
-          preset: FitPreset = typer.Option("toy", help="fit preset"),
-          synsets: Optional[list[str]] = typer.Option(None, "--synsets"),
-          split_csv: Optional[Path] = typer.Option(None, "--split-csv"),
-          split: Optional[str] = typer.Option(None),
-          limit: Optional[int] = typer.Option(None),
-          workers: int = typer.Option(1),
-          runner: Runner = typer.Option("process", help="where the fits run"),
-          dask_address: Optional[str] = typer.Option(None, "--dask-address"),
-          dask_cluster: Optional[str] = typer.Option(None, "--dask-cluster", metavar="CLASS", help="Dask cluster class of the runs (on TETRAPIPE_DASK_CLUSTER_ALLOW of this environment)"),
-          dask_cluster_kwargs: Optional[str] = typer.Option(None, "--dask-cluster-kwargs", metavar="JSON", help="its keyword arguments, a JSON object (a run takes resource keys only)"),
-          dask_adapt: Optional[str] = typer.Option(None, "--dask-adapt", metavar="MIN,MAX", help="adaptive cluster of MIN to MAX workers"),
           concurrency_limit: int = typer.Option(1, "--concurrency-limit", min=0, help="runs of the deployment at once (0: no limit)"),
           collision_strategy: CollisionStrategy = typer.Option("enqueue", "--collision-strategy", help="a run beyond the limit waits (enqueue) or is cancelled (cancel-new)"),
-          heartbeat: int = typer.Option(30, help="flow-run heartbeat interval, s (>= 30): the lost-run automation of `deploy` covers served runs")):
+          heartbeat: int = typer.Option(30, help="flow-run heartbeat interval, s (>= 30): the lost-run automation of `deploy` covers served runs"),
+          **fields):
     """Serve build-dataset from this process as the deployment build-dataset/<name> on PREFECT_API_URL's server (optional cron): each run picks up new shapes only. Stops cleanly on SIGTERM or Ctrl-C."""
     from tetrapipe.flows.build import build_dataset
     from tetrapipe.flows.build_cli import split_list
     from tetrapipe.flows.build_config import BuildArgumentError, BuildConfig
     from tetrapipe.flows.deploy import DeployError, serve_build
 
-    params = dict(source=str(source.resolve()), out=str(out.resolve()), resolution=resolution,
-                  preset=preset, synsets=split_list(synsets),
-                  split_csv=str(split_csv.resolve()) if split_csv else None, split=split,
-                  limit=limit, workers=workers, runner=runner, dask_address=dask_address,
-                  dask_cluster=dask_cluster, dask_cluster_kwargs=dask_cluster_kwargs,
-                  dask_adapt=dask_adapt)
+    params = {**fields, "synsets": split_list(fields["synsets"])}
+    for k in ("source", "out", "split_csv"):
+        params[k] = str(Path(params[k]).resolve()) if params[k] else None
     try:
         cfg = BuildConfig(**params)
         cfg.check(deployed=True)
@@ -675,47 +636,28 @@ def _flow_params(items: Optional[list[str]]) -> dict[str, dict]:
 
 
 @app.command()
+@config_options(DEPLOY_FIELDS, own_first=3, deployed=True, prefix="build-dataset default: ",
+                no_defaults=True)
 def deploy(pool: str = typer.Option(..., "--pool", help="process work pool (created if missing)"),
            name: str = typer.Option("tetrapipe", help="deployment name: <flow>/<name>"),
            cron: Optional[str] = typer.Option(None, help="build-dataset schedule, e.g. '0 2 * * *' (needs --source and --out)"),
-           source: Optional[Path] = typer.Option(None, help="build-dataset default source (a path the workers see)"),
-           out: Optional[Path] = typer.Option(None, help="build-dataset default output folder (a path the workers see)"),
-           preset: Optional[FitPreset] = typer.Option(None, help="build-dataset default preset"),
-           resolution: Optional[int] = typer.Option(None),
-           synsets: Optional[list[str]] = typer.Option(None, "--synsets"),
-           split_csv: Optional[Path] = typer.Option(None, "--split-csv"),
-           split: Optional[str] = typer.Option(None),
-           limit: Optional[int] = typer.Option(None),
-           workers: Optional[int] = typer.Option(None, help="build-dataset default worker processes"),
-           runner: Optional[Runner] = typer.Option(None, help="build-dataset default runner"),
-           dask_address: Optional[str] = typer.Option(None, "--dask-address"),
-           dask_cluster: Optional[str] = typer.Option(None, "--dask-cluster", metavar="CLASS", help="build-dataset default Dask cluster class (import path; must be on --dask-cluster-allow)"),
-           dask_cluster_kwargs: Optional[str] = typer.Option(None, "--dask-cluster-kwargs", metavar="JSON", help="build-dataset default cluster keyword arguments, a JSON object (resource keys only: n_workers, cores, memory, walltime, queue, ...)"),
-           dask_adapt: Optional[str] = typer.Option(None, "--dask-adapt", metavar="MIN,MAX", help="build-dataset default adaptive workers"),
            dask_cluster_allow: Optional[str] = typer.Option(None, "--dask-cluster-allow", metavar="CLASSES", help="Dask cluster classes build-dataset runs may start, comma-separated import paths (set as TETRAPIPE_DASK_CLUSTER_ALLOW on the runs; default: the workers' environment; unset there, every dask_cluster is refused)"),
-           grid_file: Optional[Path] = typer.Option(None, "--grid", help="build-dataset default grid file (a path the workers see); its R is the resolution"),
            dask_allow: Optional[str] = typer.Option(None, "--dask-allow", help="Dask schedulers build-dataset runs may use, comma-separated host:port (set as TETRAPIPE_DASK_ALLOW on the runs; default: the workers' environment; unset there, every dask_address is refused)"),
-           task_timeout: Optional[float] = typer.Option(None, "--task-timeout", help="build-dataset default wall-clock limit of one shape, s (0: none)"),
-           worker_memory: Optional[int] = typer.Option(None, "--worker-memory", help="build-dataset default worker address-space limit, MiB (0: none)"),
            param: Optional[list[str]] = typer.Option(None, "--param", help="other flows' defaults: FLOW.KEY=VALUE (repeatable), e.g. train.preset=toy"),
            heartbeat: int = typer.Option(30, help="flow-run heartbeat interval, s (>= 30)"),
            concurrency_limit: int = typer.Option(1, "--concurrency-limit", min=0, help="runs of each deployment at once (0: no limit); a nightly build that runs past a day makes the next one wait"),
            collision_strategy: CollisionStrategy = typer.Option("enqueue", "--collision-strategy", help="a run beyond the limit waits (enqueue) or is cancelled (cancel-new)"),
            crash_after: int = typer.Option(90, "--crash-after", help="mark a run Crashed after this long without a heartbeat, s"),
            crash_automation: bool = _flag(True, "--crash-automation/--no-crash-automation", help="the lost-run automation"),
-           as_json: bool = _flag(False, "--json", help="print what was registered as JSON on stdout")):
+           as_json: bool = _flag(False, "--json", help="print what was registered as JSON on stdout"),
+           **fields):
     """Register build-dataset, train, sample, evaluate as deployments on PREFECT_API_URL's server."""
     import httpx
 
     from tetrapipe.flows.build_cli import split_list
     from tetrapipe.flows.deploy import DeployError, register_deployments
 
-    build = dict(source=source, out=out, preset=preset, resolution=resolution,
-                 synsets=split_list(synsets), split_csv=split_csv, split=split, limit=limit,
-                 workers=workers, runner=runner, dask_address=dask_address,
-                 dask_cluster=dask_cluster, dask_cluster_kwargs=dask_cluster_kwargs,
-                 dask_adapt=dask_adapt, grid=grid_file,
-                 task_timeout=task_timeout, worker_memory_mb=worker_memory)
+    build = {**fields, "synsets": split_list(fields["synsets"])}
     try:
         res = register_deployments(pool, cron, build_parameters=build, parameters=_flow_params(param),
                                    name=name, heartbeat_s=heartbeat, dask_allow=dask_allow,

@@ -58,6 +58,7 @@ class Outcome:
     resumed_from: int | None = None           # the checkpoint's iteration
     worker: dict | None = None
     transient: bool = False
+    attempts: int | None = None               # of a failure: the task's tries
     rescored: bool = False
     rescored_from: int | None = None          # metrics versions of a re-score
     rescored_to: int | None = None

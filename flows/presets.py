@@ -4,8 +4,12 @@ A preset names a whole component configuration; the values live in the component
 constructors (`FitConfig.fast()`, `TrainConfig.toy()`, `ModelConfig.paper128()`), and this
 registry is the only place that maps a name to one:
 
-- `FIT_PRESETS`: `tetrapipe build --preset NAME` -> FitConfig (which holds the fit's
-  RenderConfig, CameraConfig and LossWeights);
+- `FIT_PRESETS`: `tetrapipe build --preset NAME` -> a `FitPreset`: its FitConfig
+  constructor (the FitConfig holds the fit's RenderConfig, CameraConfig and LossWeights),
+  its one-line description and its default task timeout. A new fit preset is one entry
+  here (or one `register_fit_preset` call): the CLI's --preset choices and help, the
+  default task timeouts (build_config.TASK_TIMEOUTS) and the config check read this table;
+  an entry cannot leave its timeout out;
 - `TRAIN_PRESETS`: `tetrapipe train --preset NAME` -> (TrainConfig, ModelConfig), the model
   scaled to the dataset's resolution (`ModelConfig.at_resolution`);
 - `MODEL_PRESETS`: the network architectures by name.
@@ -15,18 +19,55 @@ stays quick.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 from tetrapipe.diffusion.config import ModelConfig, TrainConfig
 from tetrapipe.fitting.config import FitConfig
 
-FIT_PRESETS: dict[str, Callable[..., FitConfig]] = {
-    "toy": FitConfig.toy,          # R=32, 128^2 views: about a minute per shape on one core
-    "smoke": FitConfig.smoke,      # seconds per shape, R=16: tests
-    "paper": FitConfig.paper,      # the paper's iterations and views (GPU users)
-    "fast": FitConfig.fast,        # R=128 at CPU cost: pre-solve + short rendered refinement
-    "oracle": FitConfig.oracle,    # no rendered optimisation: winding sign + pre-solve
+
+@dataclass(frozen=True)
+class FitPreset:
+    """A build preset: make(**overrides) -> FitConfig; description (one line, for --help);
+    task_timeout_s: the default wall-clock limit of one shape task, s, at the preset's own
+    resolution (generous: about 10x the measured time per shape on one CPU core)."""
+
+    make: Callable[..., FitConfig]
+    description: str
+    task_timeout_s: float
+
+    def __post_init__(self) -> None:
+        if isinstance(self.task_timeout_s, bool) or not (
+                isinstance(self.task_timeout_s, (int, float)) and self.task_timeout_s > 0):
+            raise ValueError(f"a fit preset needs a task timeout > 0 s, got "
+                             f"{self.task_timeout_s!r}")
+
+
+FIT_PRESETS: dict[str, FitPreset] = {
+    "toy": FitPreset(FitConfig.toy, "R=32, 128^2 views: about a minute per shape on one core",
+                     3600.0),
+    "smoke": FitPreset(FitConfig.smoke, "seconds per shape, R=16: tests", 900.0),
+    "paper": FitPreset(FitConfig.paper, "the paper's iterations and views (GPU users)",
+                       72 * 3600.0),
+    "fast": FitPreset(FitConfig.fast, "R=128 at CPU cost: pre-solve + short rendered "
+                                      "refinement", 3 * 3600.0),
+    "oracle": FitPreset(FitConfig.oracle, "no rendered optimisation: winding sign + "
+                                          "pre-solve", 600.0),
 }
+
+
+def register_fit_preset(name: str, make: Callable[..., FitConfig], description: str,
+                        task_timeout_s: float) -> FitPreset:
+    """Add (or replace) fit preset `name`: the one registration a new preset needs."""
+    entry = FitPreset(make, description, task_timeout_s)
+    FIT_PRESETS[name] = entry
+    return entry
+
+
+def fit_presets_help() -> str:
+    """--preset's help: every fit preset with its description."""
+    return "fit preset: " + "; ".join(f"{n} ({p.description})" for n, p in FIT_PRESETS.items())
+
 
 MODEL_PRESETS: dict[str, Callable[[], ModelConfig]] = {
     "toy": ModelConfig.toy,
@@ -54,7 +95,7 @@ def _lookup(table: dict, name: str, what: str):
 
 def fit_config(name: str, **overrides) -> FitConfig:
     """FitConfig of build preset `name` with keyword overrides (e.g. resolution, seed)."""
-    return _lookup(FIT_PRESETS, name, "fit")(**overrides)
+    return _lookup(FIT_PRESETS, name, "fit").make(**overrides)
 
 
 def model_config(name: str) -> ModelConfig:

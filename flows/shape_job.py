@@ -30,14 +30,16 @@ import shutil
 import time
 import traceback
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tetrapipe.flows.build_config import grid_for, make_config
+from tetrapipe.flows.outcomes import Outcome
 from tetrapipe.pipeline import manifest as mf
 from tetrapipe.pipeline import store
 from tetrapipe.pipeline.errors import ShapeError
 from tetrapipe.pipeline.shapenet import ShapeRecord
+from tetrapipe.pipeline.surface_metrics import metrics_version, needs_rescore
 from tetrapipe.pipeline.workers import worker_info
 
 FIT_LOG = "fit.log"
@@ -50,16 +52,20 @@ LOG_KEY = "log"
 LOG_LINES, LOG_HEAD, LOG_LINE_CHARS = 200, 20, 500
 
 
+#: what a build does with a shape, decided once (tetrapipe.flows.build._partition) and
+#: carried by its ShapeJob: fit it (or resume its checkpoint), re-score a done record whose
+#: metrics are older than the metric code's, nothing (done and current), or nothing (its
+#: deterministic failure for the same inputs is on record)
+FIT, RESCORE, DONE, KNOWN_FAILED = "fit", "rescore", "done", "known_failed"
+
+
 @dataclass(frozen=True)
 class ShapeJob:
     """One shape of a build, with what a worker needs to fit it and to check that it runs
-    the flow's code (config_hash, grid_hash)."""
+    the flow's code (config_hash, grid_hash). The shape itself is `record` (ShapeRecord's
+    to_dict: synset, model id, mesh path, split), held once."""
 
     out: str                     # the build's output folder (absolute)
-    synset: str
-    model_id: str
-    path: str | None             # the mesh; None: a model folder without one
-    split: str | None
     record: dict                 # ShapeRecord.to_dict() of the discovered shape
     preset: str
     overrides: dict              # FitConfig keyword overrides of the preset
@@ -69,11 +75,31 @@ class ShapeJob:
     grid_file: str | None = None     # the dataset's copy of a --grid file
     boundary: str = "cube"           # the generated grid's boundary
     quality: dict | None = None      # the build's QualityGate (to_dict): the log's verdict
+    todo: str = FIT                  # FIT | RESCORE | DONE | KNOWN_FAILED (see above)
+    record_key: str | None = None    # the done record's key (RESCORE, DONE)
+    retried: bool = False            # FIT of a deterministic failure on record (--retry-failed)
+
+    @property
+    def synset(self) -> str:
+        return self.record.get("synset") or ""
+
+    @property
+    def model_id(self) -> str:
+        return self.record["model_id"]
+
+    @property
+    def path(self) -> str | None:
+        """The mesh; None: a model folder without one."""
+        return self.record.get("path")
+
+    @property
+    def split(self) -> str | None:
+        return self.record.get("split")
 
     @property
     def key(self) -> str:
-        """The shape's key, synset/model_id."""
-        return f"{self.synset}/{self.model_id}"
+        """The shape's key (manifest.shape_key)."""
+        return mf.shape_key(self.synset, self.model_id)
 
     @property
     def folder(self) -> Path:
@@ -85,10 +111,21 @@ class ShapeJob:
         """The shape's work folder (checkpoints, target views)."""
         return mf.work_folder(self.out, self.synset, self.model_id)
 
-    def done_key(self) -> str | None:
-        """The record key when the shape's record is done for these inputs, else None."""
-        return mf.is_done(self.folder, self.path, self.config_hash, self.grid_hash,
-                          self.num_vertices)
+    def decide(self, retry_failed: bool = False) -> "ShapeJob":
+        """This job with `todo` (and `record_key`) decided from the shape's folder: the one
+        done / re-score / known-failed check of a shape in a build."""
+        key = mf.is_done(self.folder, self.path, self.config_hash, self.grid_hash,
+                         self.num_vertices)
+        if key is not None:
+            meta = _read_meta(self.folder)
+            todo = RESCORE if meta is not None and needs_rescore(meta) else DONE
+            return replace(self, todo=todo, record_key=key)
+        failure = mf.read_failure(self.folder)
+        repeat = (failure is not None and not failure.get("transient")
+                  and mf.failure_applies(failure, self.path, self.config_hash, self.grid_hash))
+        if repeat and not retry_failed:
+            return replace(self, todo=KNOWN_FAILED)
+        return replace(self, todo=FIT, retried=repeat)
 
 
 class FitLog:
@@ -152,43 +189,9 @@ class FitLog:
             self("quality: ok")
 
 
-def _outcome(job: ShapeJob, status: str, **kw) -> dict:
-    out = {"synset": job.synset, "model_id": job.model_id, "status": status,
-           "folder": str(job.folder),
-           "reason": None, "message": None, "record_key": None, "sample_sha256": None,
-           "fit_seconds": None, "task_seconds": None, "resumed_from": None,
-           "worker": worker_info(), "transient": False, "rescored": False}
-    out.update(kw)
-    return out
-
-
-def skip_if_done(job: ShapeJob, rescore: bool = True) -> dict | None:
-    """The 'skipped' outcome when the shape's record is already done, else None.
-
-    A done record with older metrics is re-scored here first (outcome `rescored: true`);
-    with rescore=False it is not, and None is returned: the caller hands the job on to
-    process_shape (in a worker process), which re-scores it."""
-    folder = job.folder
-    key = job.done_key()
-    if key is None:
-        return None
-    meta = _read_meta(folder)
-    if meta is not None and _needs_rescore(meta):
-        return _rescore(job, folder, key, meta) if rescore else None
-    return _outcome(job, "skipped", record_key=key,
-                    sample_sha256=(meta or {}).get("sample_sha256"))
-
-
-def needs_rescore_at(folder: str | Path) -> bool:
-    """True when the record in `folder` has metrics older than the metric code's."""
-    meta = _read_meta(Path(folder))
-    return meta is not None and _needs_rescore(meta)
-
-
-def _needs_rescore(meta: dict) -> bool:
-    from tetrapipe.fitting.rescore import needs_rescore  # torch: see the module docstring
-
-    return needs_rescore(meta)
+def _outcome(job: ShapeJob, status: str, **kw) -> Outcome:
+    return Outcome(synset=job.synset, model_id=job.model_id, status=status,
+                   folder=str(job.folder), worker=worker_info(), **kw)
 
 
 def _read_meta(folder: Path) -> dict | None:
@@ -198,14 +201,13 @@ def _read_meta(folder: Path) -> dict | None:
         return None
 
 
-def _rescore(job: ShapeJob, folder: Path, key: str, meta: dict) -> dict:
+def _rescore(job: ShapeJob) -> Outcome:
     """Re-score a done record (no refit); the record stays done either way."""
-    from tetrapipe.fitting.rescore import (  # see the module docstring
-        metrics_version,
-        rescore_record,
-    )
+    from tetrapipe.fitting.rescore import rescore_record  # see the module docstring
 
     t0 = time.perf_counter()
+    folder, key = job.folder, job.record_key
+    meta = _read_meta(folder) or {}
     old = metrics_version(meta)
     try:
         grid = grid_for(int(meta["grid"]["resolution"]), job.grid_file, job.boundary)
@@ -217,7 +219,6 @@ def _rescore(job: ShapeJob, folder: Path, key: str, meta: dict) -> dict:
     entry = _outcome(job, "skipped", record_key=key, sample_sha256=new.get("sample_sha256"),
                      rescored=True, rescored_from=old, rescored_to=new["metrics_version"],
                      task_seconds=time.perf_counter() - t0, computed_at=new.get("computed_at"))
-    mf.Manifest(job.out).append({**entry, "status": "done", "split": job.split})
     return entry
 
 
@@ -228,13 +229,11 @@ def _load(job: ShapeJob):
 
 
 def process_shape(job: ShapeJob) -> dict:
-    """Fit one shape and write its record (see the module docstring). Returns the outcome."""
+    """Fit one shape and write its record, or re-score it (job.todo RESCORE); see the module
+    docstring. Returns the Outcome as a dict (it crosses the worker / Prefect boundary)."""
+    if job.todo == RESCORE:
+        return _rescore(job).to_dict()
     t0 = time.perf_counter()
-    done = skip_if_done(job)
-    if done is not None:
-        return done
-    out, synset, model_id = job.out, job.synset, job.model_id
-    folder, work = job.folder, job.work
     cfg = make_config(job.preset, job.overrides)
     if cfg.hash() != job.config_hash:
         raise RuntimeError(f"config hash {cfg.hash()} differs from the build's "
@@ -242,19 +241,13 @@ def process_shape(job: ShapeJob) -> dict:
     grid = grid_for(cfg.resolution, job.grid_file, job.boundary)
     if grid.hash != job.grid_hash:
         raise RuntimeError(f"grid hash {grid.hash} differs from the build's {job.grid_hash}")
-
-    work.mkdir(parents=True, exist_ok=True)
-    flog = FitLog(work / FIT_LOG)
+    job.work.mkdir(parents=True, exist_ok=True)
+    flog = FitLog(job.work / FIT_LOG)
 
     def fail(reason: str, message: str) -> dict:
-        mf.write_failure(folder, synset=synset, model_id=model_id, reason=reason,
-                         message=message, source=job.path, config_hash=job.config_hash,
-                         grid_hash=job.grid_hash)
-        entry = _outcome(job, "failed", reason=reason, message=message,
-                         task_seconds=time.perf_counter() - t0)
-        mf.Manifest(out).append({**entry, "status": "failed"})
         flog(f"failed: {reason}: {message}", logging.ERROR)
-        return {**entry, LOG_KEY: flog.lines()}
+        return _outcome(job, "failed", reason=reason, message=message,
+                        task_seconds=time.perf_counter() - t0, log=flog.lines()).to_dict()
 
     try:
         from tetrapipe.fitting.fit import fit_shape  # see the module docstring
@@ -263,11 +256,11 @@ def process_shape(job: ShapeJob) -> dict:
         shape = _load(job)
         for w in shape.warnings:
             flog(f"ingest: {w}", logging.WARNING)
-        flog(f"fit {synset}/{model_id} pid {os.getpid()}")
+        flog(f"fit {job.key} pid {os.getpid()}")
         t_fit = time.perf_counter()
-        result = fit_shape(shape, grid, cfg, workdir=work, log=flog)
+        result = fit_shape(shape, grid, cfg, workdir=job.work, log=flog)
         fit_seconds = time.perf_counter() - t_fit
-        meta = write_fit_record(folder, shape, grid, cfg, result)
+        meta = write_fit_record(job.folder, shape, grid, cfg, result)
     except ShapeError as exc:
         return fail(exc.reason, str(exc))
     except (OSError, MemoryError):
@@ -278,14 +271,12 @@ def process_shape(job: ShapeJob) -> dict:
         return fail("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
     finally:
         flog.close()
-    mf.clear_failure(folder)
-    shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(job.work, ignore_errors=True)
     flog.path = None                   # the work folder is gone: the rest is for the task run
     flog(f"fitted in {fit_seconds:.1f} s" + (f" (resumed from iteration {meta['resumed_from']})"
                                              if meta.get("resumed_from") is not None else ""))
     flog.summary(meta, job.quality)
-    entry = _outcome(job, "fitted", record_key=meta["key"], sample_sha256=meta["sample_sha256"],
-                     fit_seconds=fit_seconds, task_seconds=time.perf_counter() - t0,
-                     resumed_from=meta.get("resumed_from"), computed_at=meta.get("computed_at"))
-    mf.Manifest(out).append({**entry, "status": "done", "split": job.split})
-    return {**entry, LOG_KEY: flog.lines()}
+    return _outcome(job, "fitted", record_key=meta["key"], sample_sha256=meta["sample_sha256"],
+                    fit_seconds=fit_seconds, task_seconds=time.perf_counter() - t0,
+                    resumed_from=meta.get("resumed_from"), computed_at=meta.get("computed_at"),
+                    log=flog.lines()).to_dict()

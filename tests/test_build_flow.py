@@ -213,12 +213,34 @@ def test_shape_job_pickles_and_names_its_folders(tmp_path):
 
     from tetrapipe.flows.shape_job import ShapeJob
 
-    job = ShapeJob(out=str(tmp_path), synset="s", model_id="m", path=None, split="train",
-                   record={"synset": "s"}, preset="smoke", overrides={"resolution": 16},
+    job = ShapeJob(out=str(tmp_path), record={"synset": "s", "model_id": "m", "path": None,
+                                              "split": "train"},
+                   preset="smoke", overrides={"resolution": 16},
                    config_hash="c", grid_hash="g", num_vertices=8)
     assert pickle.loads(pickle.dumps(job)) == job
+    assert (job.synset, job.model_id, job.path, job.split) == ("s", "m", None, "train")
     assert job.key == "s/m" and job.folder == mf.record_folder(tmp_path, "s", "m")
-    assert job.work == mf.work_folder(tmp_path, "s", "m") and job.done_key() is None
+    assert job.work == mf.work_folder(tmp_path, "s", "m")
+    assert job.decide().todo == "fit" and job.decide().record_key is None
+
+
+def test_shape_job_decides_once_from_its_failure(tmp_path):
+    """ShapeJob.decide is the one done / known-failed check: a deterministic failure for
+    the same inputs is KNOWN_FAILED (not retried) unless retry_failed, which retries it
+    and marks it `retried` (its checkpoint is dropped); a transient one is simply refitted."""
+    from tetrapipe.flows.shape_job import FIT, KNOWN_FAILED, ShapeJob
+
+    job = ShapeJob(out=str(tmp_path), record={"synset": "s", "model_id": "m", "path": None},
+                   preset="smoke", overrides={}, config_hash="c", grid_hash="g", num_vertices=8)
+    job.folder.mkdir(parents=True)
+    mf.write_failure(job.folder, synset="s", model_id="m", reason="diverged", message="x",
+                     source=None, config_hash="c", grid_hash="g")
+    assert job.decide().todo == KNOWN_FAILED
+    again = job.decide(retry_failed=True)
+    assert again.todo == FIT and again.retried
+    mf.write_failure(job.folder, synset="s", model_id="m", reason="io_error", message="x",
+                     source=None, config_hash="c", grid_hash="g", transient=True)
+    assert job.decide().todo == FIT and not job.decide().retried
 
 
 # ----------------------------------------------------------------------------- the flow

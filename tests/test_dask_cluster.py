@@ -229,7 +229,7 @@ def test_local_cluster_workers_run_the_preload():
     user's own preload and env (kept)."""
     from distributed import Client, LocalCluster
 
-    from tetrapipe.flows.build import DASK_PRELOAD, dask_cluster_kwargs
+    from tetrapipe.flows.scheduling import DASK_PRELOAD, dask_cluster_kwargs
 
     kw, note = dask_cluster_kwargs(LocalCluster, {**json.loads(ONE_WORKER),
                                                   "dashboard_address": None,
@@ -252,7 +252,7 @@ def test_jobqueue_job_script_gets_the_preload_and_api_url():
     jq = pytest.importorskip("dask_jobqueue")
     import dask
 
-    from tetrapipe.flows.build import DASK_PRELOAD, dask_cluster_kwargs
+    from tetrapipe.flows.scheduling import DASK_PRELOAD, dask_cluster_kwargs
 
     api = "http://10.0.0.1:4200/api"
     with dask.config.set({"jobqueue.slurm.worker-extra-args": ["--lifetime", "55m"]}):
@@ -275,7 +275,7 @@ def test_jobqueue_job_script_gets_the_preload_and_api_url():
 def test_other_cluster_classes_get_env_or_a_note():
     from distributed.deploy import Cluster
 
-    from tetrapipe.flows.build import DASK_PRELOAD, dask_cluster_kwargs
+    from tetrapipe.flows.scheduling import DASK_PRELOAD, dask_cluster_kwargs
 
     class WithEnv(Cluster):
         def __init__(self, n_workers=0, env=None):
@@ -404,7 +404,7 @@ def test_build_on_slurm_stopped_and_resumed(procedural_tree, tmp_path):
 def test_default_local_cluster_gets_the_preload_and_the_users_kwargs():
     """No class: the build's own LocalCluster of --workers one-thread processes, now with
     the preload; user kwargs (--dask-cluster-kwargs alone) override its defaults."""
-    from tetrapipe.flows.build import DASK_PRELOAD, dask_cluster_kwargs
+    from tetrapipe.flows.scheduling import DASK_PRELOAD, dask_cluster_kwargs
 
     kw, note = dask_cluster_kwargs(None, None, 3, "http://h:1/api")
     assert note is None and kw == {"n_workers": 3, "threads_per_worker": 1, "processes": True,

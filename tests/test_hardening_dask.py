@@ -85,7 +85,7 @@ def test_a_misread_allow_list_entry_is_an_error_of_the_list(monkeypatch):
 def test_the_build_connects_to_the_checked_address(monkeypatch):
     """_task_runner hands DaskTaskRunner the canonical address (port filled in), not the
     parameter as typed."""
-    import tetrapipe.flows.build as build
+    import tetrapipe.flows.scheduling as scheduling
 
     seen = {}
 
@@ -99,7 +99,7 @@ def test_the_build_connects_to_the_checked_address(monkeypatch):
         def __exit__(self, *exc):
             return False
 
-    monkeypatch.setattr(build, "DaskTaskRunner", FakeRunner)
-    with build._task_runner("dask", 1, "Dask-Scheduler", "pool"):
+    monkeypatch.setattr(scheduling, "DaskTaskRunner", FakeRunner)
+    with scheduling._task_runner("dask", 1, "Dask-Scheduler", "pool"):
         pass
     assert seen == {"address": "tcp://dask-scheduler:8786"}

@@ -487,45 +487,22 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
                   shapes_per_task: int = 1) -> dict:
     """Build (or resume) the dataset of `source` in `out`; returns the build summary.
 
-    Parameters carry the CLI options' names. quality: thresholds "metric>=value" /
-    "metric<=value" (default fscore_h>=0.9) for the low_quality flag; retry_failed: also
-    retry shapes whose recorded failure was deterministic; seed: the fit's seed;
-    task_timeout: wall-clock limit of one shape task, s (None: default_task_timeout of the
-    preset, 0: none; past it the worker is killed, retried once, then reason "timeout");
-    worker_memory_mb: each worker's address-space limit, MiB (None: 3/4 of physical
-    memory, 0: none; an out-of-memory death is retried once, then reason "too_large");
-    dask_address: must be on TETRAPIPE_DASK_ALLOW in a deployment run; dask_cluster: the
-    import path of the Dask cluster class to start (e.g. dask_jobqueue.SLURMCluster; on
-    TETRAPIPE_DASK_CLUSTER_ALLOW in a deployment run, which imports nothing else),
-    dask_cluster_kwargs its keyword arguments (a JSON object; a deployment run takes only
-    DEPLOYED_CLUSTER_KWARGS), dask_adapt [MIN, MAX] (or "MIN,MAX") adaptive workers (all
-    three: runner dask, no dask_address; see dask_cluster_kwargs for what the build adds);
-    grid: fit on this grid
-    file (Quartet / TetraDiffusion / nvdiffrec .npz) instead of the generated A15 grid, its R
-    and vertex order kept (copied to OUT/grid.npz; its hash is part of every record key);
-    boundary: the generated grid's, "cube" or "quartet" (tetrapipe.flows.build_config.BuildConfig); verify:
-    re-hash every source file and re-validate every record in full, ignoring the stat cache
-    (OUT/.statcache.json, tetrapipe.pipeline.statcache; by default a file whose size, mtime, ctime
-    and inode are unchanged is not read again); follow_symlinks: read through symlinks that
-    lead outside SOURCE (default: such shapes fail with reason outside_source); max_failed:
-    the largest fraction of failed shapes (of those with a mesh) that still ends Partial;
-    shapes_per_task: shapes per task run (default 1; K > 1 cuts the task runs K-fold, for
-    presets of seconds per shape such as oracle: see scheduling.run_jobs). The parameters
-    are BuildConfig's fields (tetrapipe.flows.build_config, where each one's help is), made
-    into the config on the first line and checked by it.
-    The flow run's final state (build_verdict): Completed when every shape is done (low
-    quality included); Completed named "Partial" (event prefect.flow-run.Partial) when some
-    failed, at most max_failed of them; Failed when more failed, or none is done. A model
-    folder without its mesh (reason missing_mesh) is skipped: "skipped_no_mesh", not failed.
-    Called as a function it returns the summary whatever the state (return_state=True: the
-    state, whose result is the summary).
-    The summary: {"done", "failed" (missing_mesh excluded), "stale", "pending",
-    "low_quality" (status counts over the discovered shapes), "skipped_no_mesh", "fitted",
-    "skipped", "rescored" (of the skipped, the done records re-scored for newer metrics),
-    "failed_now" (this run), "state" (Completed | Partial | Failed), "state_message",
-    "exit_code" (0 Completed, EXIT_PARTIAL 3, EXIT_FAILED 4), "max_failed",
-    "failed_fraction", "stopped_early", "report", "manifest", "flow_run_id", ...}.
-    Raises BuildArgumentError for bad parameters, BuildLocked when another build holds OUT.
+    The parameters are BuildConfig's fields, with the CLI options' names (each one's help
+    is its field's metadata in tetrapipe.flows.build_config: `tetrapipe build --help`); they
+    become the config on the first line, checked by it (BuildArgumentError), and are read
+    from it only. The flow run's final state (build_verdict): Completed when every shape is
+    done (low quality included); Completed named "Partial" (event prefect.flow-run.Partial)
+    when some failed, at most max_failed of them; Failed when more failed, or none is done.
+    A model folder without its mesh (reason missing_mesh) is skipped ("skipped_no_mesh"),
+    not failed. Called as a function it returns the summary whatever the state
+    (return_state=True: the state, whose result is the summary): {"done", "failed"
+    (missing_mesh excluded), "stale", "pending", "low_quality" (status counts over the
+    discovered shapes), "skipped_no_mesh", "fitted", "skipped", "rescored" (of the skipped,
+    the done records re-scored for newer metrics), "failed_now" (this run), "state"
+    (Completed | Partial | Failed), "state_message", "exit_code" (0 Completed,
+    EXIT_PARTIAL 3, EXIT_FAILED 4), "max_failed", "failed_fraction", "stopped_early",
+    "report", "manifest", "flow_run_id", ...}. Raises BuildLocked when another build
+    holds OUT.
     """
     cfg = BuildConfig(**locals())           # the parameters, from here on only as cfg
     t0, log, on_event = time.perf_counter(), get_run_logger(), _ON_EVENT.get()

@@ -1,9 +1,10 @@
 """The parameters of a dataset build, validated once: `BuildConfig`.
 
 One frozen dataclass whose fields are the `build-dataset` flow's parameters (same names, same
-defaults), shared by the three places that take them: the CLI (`tetrapipe build`, checked
-before Prefect starts), the flow itself (a deployment run passes them by name) and
-`tetrapipe deploy` (a deployment's defaults, tetrapipe.flows.deploy.build_defaults). Every refusal is a
+defaults), shared by the places that take them: the CLI (`tetrapipe build`, `serve`,
+`deploy`, whose options are made from the fields' metadata, checked before Prefect starts),
+the flow itself (a deployment run passes them by name; the flow makes its config on its
+first line) and a deployment's defaults (tetrapipe.flows.deploy.build_defaults). Every refusal is a
 `BuildArgumentError` (a ValueError; the CLI exits 2) whose message names the parameter.
 
 Three levels of checks:
@@ -454,9 +455,15 @@ def _param(default, kind: str, help: str, *, cli: str | None = None, metavar: st
 
 @dataclass(frozen=True)
 class BuildConfig:
-    """The build-dataset flow's parameters (see tetrapipe.flows.build.build_dataset for each one),
-    value-checked on construction (BuildArgumentError). source / out are None only in a
-    deployment's defaults, whose runs pass them."""
+    """The build-dataset flow's parameters, value-checked on construction
+    (BuildArgumentError): the one carrier of a build's parameters. Each field's metadata
+    holds its help and CLI spelling (_param; the options of build / serve / deploy are made
+    from it: tetrapipe.flows.build_options). source / out are None only in a deployment's
+    defaults, whose runs pass them. task_timeout: None: the preset's default
+    (default_task_timeout), 0: none; worker_memory_mb: None: 3/4 of physical memory, 0:
+    none; dask_address / dask_cluster: allow-listed in a deployment run (check_dask), which
+    takes only DEPLOYED_CLUSTER_KWARGS; grid: the dataset keeps a copy (OUT/grid.npz) and
+    its R becomes the resolution; verify: ignore the stat cache (OUT/.statcache.json)."""
 
     source: str | None = _param(REQUIRED, "path", "ShapeNet v1/v2 tree or folder of meshes",
                                 deployed="a path the workers see")

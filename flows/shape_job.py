@@ -2,14 +2,17 @@
 
 `process_shape(job)` runs in a worker process (tetrapipe.pipeline.workers), a Dask worker or, for
 debugging, a thread: ingest -> target views -> fit (resuming from the shape's checkpoint) ->
-validate -> write the record. It returns a small JSON-able outcome (paths, checksums and
-timings only). Deterministic failures (ShapeError: bad input, diverged fits; and any other
-exception from the library code, reason "error") are recorded in OUT/<synset>/<model>/
-failure.json and returned as failed outcomes; transient ones (OSError, a dying process)
-propagate so the caller can retry them.
+validate -> write the record. It returns a small outcome (flows.outcomes.Outcome as a dict:
+paths, checksums and timings only). Deterministic failures (ShapeError: bad input, diverged
+fits; and any other exception from the library code, reason "error") are returned as failed
+outcomes, which the flow records in OUT/<synset>/<model>/failure.json and the manifest (the
+worker writes the record only); transient ones (OSError, a dying process) propagate so the
+caller can retry them.
 
-A done record whose metrics are older than the metric code's (meta.json `metrics_version`,
-tetrapipe.fitting.rescore) is re-scored from its mesh.ply instead of being refitted: the outcome is
+What a shape needs is decided once, in the flow (ShapeJob.decide), and carried by its job
+(`todo`): the worker does not ask again. A done record whose metrics are older than the
+metric code's (meta.json `metrics_version`, pipeline.surface_metrics.needs_rescore) is
+re-scored from its mesh.ply instead of being refitted (todo RESCORE): the outcome is
 "skipped" (the record was done and stays done, nothing is fitted) with `rescored: true`; a
 re-score that fails leaves the record as it was, "skipped" with `rescore_error` set.
 
@@ -20,7 +23,7 @@ to_dict / from_dict.
 The fitting code (tetrapipe.fitting.fit, tetrapipe.fitting.record, tetrapipe.fitting.rescore, tetrapipe.pipeline.ingest) is imported
 in the functions that use it: tetrapipe.flows.build imports this module in the flow process, which
 with the process runner never fits, and those imports cost ~4 s there (torch, Mitsuba,
-trimesh; measured). Worker processes preload them (tetrapipe.flows.build.WORKER_PRELOAD).
+trimesh; measured). Worker processes preload them (tetrapipe.flows.scheduling.WORKER_PRELOAD).
 """
 from __future__ import annotations
 

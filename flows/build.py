@@ -303,11 +303,10 @@ def _partition(jobs: list[ShapeJob], retry_failed: bool
         if job.todo == DONE:
             done += 1
         elif job.todo == KNOWN_FAILED:
-            failure = mf.read_failure(job.folder) or {}
             known.append(Outcome(job.synset, job.model_id, "failed",
-                                 reason=failure.get("reason"),
+                                 reason=job.failure.get("reason"),
                                  message=f"failed before with the same inputs (not retried): "
-                                         f"{failure.get('message')}"))
+                                         f"{job.failure.get('message')}"))
         else:
             todo.append(job)
         if job.retried:

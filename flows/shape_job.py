@@ -81,6 +81,7 @@ class ShapeJob:
     todo: str = FIT                  # FIT | RESCORE | DONE | KNOWN_FAILED (see above)
     record_key: str | None = None    # the done record's key (RESCORE, DONE)
     retried: bool = False            # FIT of a deterministic failure on record (--retry-failed)
+    failure: dict | None = None      # KNOWN_FAILED: its failure.json
 
     @property
     def synset(self) -> str:
@@ -127,7 +128,7 @@ class ShapeJob:
         repeat = (failure is not None and not failure.get("transient")
                   and mf.failure_applies(failure, self.path, self.config_hash, self.grid_hash))
         if repeat and not retry_failed:
-            return replace(self, todo=KNOWN_FAILED)
+            return replace(self, todo=KNOWN_FAILED, failure=failure)
         return replace(self, todo=FIT, retried=repeat)
 
 

@@ -235,7 +235,7 @@ def test_shape_job_decides_once_from_its_failure(tmp_path):
     job.folder.mkdir(parents=True)
     mf.write_failure(job.folder, synset="s", model_id="m", reason="diverged", message="x",
                      source=None, config_hash="c", grid_hash="g")
-    assert job.decide().todo == KNOWN_FAILED
+    assert job.decide().todo == KNOWN_FAILED and job.decide().failure["reason"] == "diverged"
     again = job.decide(retry_failed=True)
     assert again.todo == FIT and again.retried
     mf.write_failure(job.folder, synset="s", model_id="m", reason="io_error", message="x",
@@ -666,3 +666,44 @@ def test_status_consolidate_export_cli(full_build, tmp_path):
                           env=env).returncode == 2
     r = subprocess.run(_cli("serve", "--help"), capture_output=True, text=True, env=env)
     assert r.returncode == 0 and "--cron" in r.stdout
+
+
+def test_the_flow_is_the_one_writer_of_failure_and_manifest(tmp_path):
+    """A worker's failed shape writes neither failure.json nor a manifest line: it returns
+    the Outcome, and the flow's side (_Owner) writes both, once; a later fit clears the
+    failure."""
+    from tetrapipe.flows.build import _Owner
+    from tetrapipe.flows.build_config import BuildConfig, grid_for, make_config
+    from tetrapipe.flows.outcomes import Outcome
+    from tetrapipe.flows.shape_job import ShapeJob, process_shape
+    from tetrapipe.pipeline.shapenet import ShapeRecord
+
+    src, out = tmp_path / "src", tmp_path / "out"
+    (src / "s" / "m").mkdir(parents=True)
+    fit_cfg = make_config("smoke")
+    grid = grid_for(fit_cfg.resolution)
+    rec = ShapeRecord("s", "s", "m", src / "s" / "m" / "model.obj", None, src)
+    job = ShapeJob(out=str(out), record=rec.to_dict(), preset="smoke", overrides={},
+                   config_hash=fit_cfg.hash(), grid_hash=grid.hash,
+                   num_vertices=len(grid.vertices))
+    o = Outcome.from_dict(process_shape(job))
+    assert o.status == "failed" and o.reason == "missing_mesh" and o.log
+    assert not (job.folder / mf.FAILURE_NAME).exists() and not (out / mf.MANIFEST_NAME).exists()
+
+    class Counts:
+        seen: list = []
+
+        def add(self, outcome):
+            self.seen.append(outcome.status)
+
+    owner = _Owner(BuildConfig(str(src), str(out), preset="smoke", fail_fast=True), out,
+                   Counts(), 60.0)
+    assert owner(job, o) is True                          # fail_fast: stop
+    failure = mf.read_failure(job.folder)
+    assert failure["reason"] == "missing_mesh" and failure["config_hash"] == fit_cfg.hash()
+    assert [e["status"] for e in mf.Manifest(out).entries()] == ["failed"]
+    fitted = Outcome("s", "m", "fitted", record_key="k")
+    assert owner(job, fitted) is False
+    assert mf.read_failure(job.folder) is None
+    assert [e["status"] for e in mf.Manifest(out).entries()] == ["failed", "done"]
+    assert Counts.seen == ["failed", "fitted"]

@@ -185,7 +185,7 @@ def test_task_timeout_fails_as_timeout_after_one_retry(procedural_tree, tmp_path
     src, out = tmp_path / "src", tmp_path / "out"
     key = _one_shape(procedural_tree, src)
     monkeypatch.setattr(fb, "process_shape", _hang_job)
-    monkeypatch.setattr(fb, "WORKER_PRELOAD", ())
+    monkeypatch.setattr("tetrapipe.flows.scheduling.WORKER_PRELOAD", ())
     t0 = time.perf_counter()
     s = fb.build_dataset(source=str(src), out=str(out), workers=1, task_timeout=12, **SMOKE)
     assert time.perf_counter() - t0 < 120
@@ -277,7 +277,7 @@ def test_out_of_memory_is_too_large_after_one_retry(job, procedural_tree, tmp_pa
     src, out = tmp_path / "src", tmp_path / "out"
     key = _one_shape(procedural_tree, src)
     monkeypatch.setattr(fb, "process_shape", job)
-    monkeypatch.setattr(fb, "WORKER_PRELOAD", ())
+    monkeypatch.setattr("tetrapipe.flows.scheduling.WORKER_PRELOAD", ())
     s = fb.build_dataset(source=str(src), out=str(out), workers=1, worker_memory_mb=3072,
                          **SMOKE)
     assert s["failed"] == 1

@@ -183,6 +183,13 @@ _ON_EVENT: ContextVar[Callable[[dict], None] | None] = ContextVar("tetrapipe_bui
                                                                    default=None)
 
 
+def _progress_callback() -> Callable[[dict], None] | None:
+    """The callback progress_listener set (the flow names this function, not the ContextVar:
+    Prefect pickles the flow function by value for the dask runner, and a ContextVar does
+    not pickle)."""
+    return _ON_EVENT.get()
+
+
 @contextmanager
 def progress_listener(fn: Callable[[dict], None]) -> Iterator[None]:
     """Call fn(event) as the builds started in this block go: {"event": "start"|"shape"|
@@ -504,7 +511,7 @@ def build_dataset(source: str, out: str, resolution: int | None = None, preset: 
     holds OUT.
     """
     cfg = BuildConfig(**locals())           # the parameters, from here on only as cfg
-    t0, log, on_event = time.perf_counter(), get_run_logger(), _ON_EVENT.get()
+    t0, log, on_event = time.perf_counter(), get_run_logger(), _progress_callback()
     set_interrupted(False)
     _tag_run(run_tags(cfg.preset, cfg.out))
     # a run of a deployment: dask_address and dask_cluster allow-listed

@@ -177,25 +177,35 @@ def _deployment_run() -> bool:
 
 
 # ------------------------------------------------------------------------- progress
-#: the progress callback of the builds run in this context (progress_listener sets it; the
-#: flow reads it once at its start and hands it to its _Progress)
-_ON_EVENT: ContextVar[Callable[[dict], None] | None] = ContextVar("tetrapipe_build_progress",
-                                                                   default=None)
+#: the progress callbacks of the builds run in this context (progress_listener adds one; the
+#: flow reads them once at its start and hands them to its _Progress)
+_ON_EVENT: ContextVar[tuple[Callable[[dict], None], ...]] = ContextVar(
+    "tetrapipe_build_progress", default=())
 
 
 def _progress_callback() -> Callable[[dict], None] | None:
-    """The callback progress_listener set (the flow names this function, not the ContextVar:
-    Prefect pickles the flow function by value for the dask runner, and a ContextVar does
-    not pickle)."""
-    return _ON_EVENT.get()
+    """One callback calling each of progress_listener's (None without any). The flow names
+    this function, not the ContextVar: Prefect pickles the flow function by value for the
+    dask runner, and a ContextVar does not pickle."""
+    fns = _ON_EVENT.get()
+    if not fns:
+        return None
+
+    def each(event: dict) -> None:
+        for fn in fns:
+            try:
+                fn(event)
+            except Exception:  # a broken progress display must not break the build
+                pass
+    return each
 
 
 @contextmanager
 def progress_listener(fn: Callable[[dict], None]) -> Iterator[None]:
-    """Call fn(event) as the builds started in this block go: {"event": "start"|"shape"|
-    "done"|"end", "total", "completed", "outcome" (per shape, a dict), "counts"}. The CLI's
-    progress bar uses it."""
-    token = _ON_EVENT.set(fn)
+    """Call fn(event) as the builds started in this block go (nested listeners all hear
+    them): {"event": "start"|"shape"|"done"|"end", "total", "completed", "outcome" (per
+    shape, a dict), "counts"}. The CLI's progress bar uses it."""
+    token = _ON_EVENT.set((*_ON_EVENT.get(), fn))
     try:
         yield
     finally:

@@ -707,3 +707,17 @@ def test_the_flow_is_the_one_writer_of_failure_and_manifest(tmp_path):
     assert mf.read_failure(job.folder) is None
     assert [e["status"] for e in mf.Manifest(out).entries()] == ["failed", "done"]
     assert Counts.seen == ["failed", "fitted"]
+
+
+def test_nested_progress_listeners_all_hear_the_build():
+    """progress_listener adds a callback for the builds started in its block (the CLI's bar
+    inside a caller's listener: both get every event); a broken one does not stop the rest."""
+    from tetrapipe.flows import build as fb
+
+    seen_a, seen_b = [], []
+    assert fb._progress_callback() is None
+    with fb.progress_listener(seen_a.append), fb.progress_listener(lambda ev: 1 / 0), \
+            fb.progress_listener(seen_b.append):
+        fb._progress_callback()({"event": "start"})
+    assert seen_a == seen_b == [{"event": "start"}]
+    assert fb._progress_callback() is None

@@ -213,12 +213,34 @@ def test_shape_job_pickles_and_names_its_folders(tmp_path):
 
     from tetrapipe.flows.shape_job import ShapeJob
 
-    job = ShapeJob(out=str(tmp_path), synset="s", model_id="m", path=None, split="train",
-                   record={"synset": "s"}, preset="smoke", overrides={"resolution": 16},
+    job = ShapeJob(out=str(tmp_path), record={"synset": "s", "model_id": "m", "path": None,
+                                              "split": "train"},
+                   preset="smoke", overrides={"resolution": 16},
                    config_hash="c", grid_hash="g", num_vertices=8)
     assert pickle.loads(pickle.dumps(job)) == job
+    assert (job.synset, job.model_id, job.path, job.split) == ("s", "m", None, "train")
     assert job.key == "s/m" and job.folder == mf.record_folder(tmp_path, "s", "m")
-    assert job.work == mf.work_folder(tmp_path, "s", "m") and job.done_key() is None
+    assert job.work == mf.work_folder(tmp_path, "s", "m")
+    assert job.decide().todo == "fit" and job.decide().record_key is None
+
+
+def test_shape_job_decides_once_from_its_failure(tmp_path):
+    """ShapeJob.decide is the one done / known-failed check: a deterministic failure for
+    the same inputs is KNOWN_FAILED (not retried) unless retry_failed, which retries it
+    and marks it `retried` (its checkpoint is dropped); a transient one is simply refitted."""
+    from tetrapipe.flows.shape_job import FIT, KNOWN_FAILED, ShapeJob
+
+    job = ShapeJob(out=str(tmp_path), record={"synset": "s", "model_id": "m", "path": None},
+                   preset="smoke", overrides={}, config_hash="c", grid_hash="g", num_vertices=8)
+    job.folder.mkdir(parents=True)
+    mf.write_failure(job.folder, synset="s", model_id="m", reason="diverged", message="x",
+                     source=None, config_hash="c", grid_hash="g")
+    assert job.decide().todo == KNOWN_FAILED and job.decide().failure["reason"] == "diverged"
+    again = job.decide(retry_failed=True)
+    assert again.todo == FIT and again.retried
+    mf.write_failure(job.folder, synset="s", model_id="m", reason="io_error", message="x",
+                     source=None, config_hash="c", grid_hash="g", transient=True)
+    assert job.decide().todo == FIT and not job.decide().retried
 
 
 # ----------------------------------------------------------------------------- the flow
@@ -644,3 +666,58 @@ def test_status_consolidate_export_cli(full_build, tmp_path):
                           env=env).returncode == 2
     r = subprocess.run(_cli("serve", "--help"), capture_output=True, text=True, env=env)
     assert r.returncode == 0 and "--cron" in r.stdout
+
+
+def test_the_flow_is_the_one_writer_of_failure_and_manifest(tmp_path):
+    """A worker's failed shape writes neither failure.json nor a manifest line: it returns
+    the Outcome, and the flow's side (_Owner) writes both, once; a later fit clears the
+    failure."""
+    from tetrapipe.flows.build import _Owner
+    from tetrapipe.flows.build_config import BuildConfig, grid_for, make_config
+    from tetrapipe.flows.outcomes import Outcome
+    from tetrapipe.flows.shape_job import ShapeJob, process_shape
+    from tetrapipe.pipeline.shapenet import ShapeRecord
+
+    src, out = tmp_path / "src", tmp_path / "out"
+    (src / "s" / "m").mkdir(parents=True)
+    fit_cfg = make_config("smoke")
+    grid = grid_for(fit_cfg.resolution)
+    rec = ShapeRecord("s", "s", "m", src / "s" / "m" / "model.obj", None, src)
+    job = ShapeJob(out=str(out), record=rec.to_dict(), preset="smoke", overrides={},
+                   config_hash=fit_cfg.hash(), grid_hash=grid.hash,
+                   num_vertices=len(grid.vertices))
+    o = Outcome.from_dict(process_shape(job))
+    assert o.status == "failed" and o.reason == "missing_mesh" and o.log
+    assert not (job.folder / mf.FAILURE_NAME).exists() and not (out / mf.MANIFEST_NAME).exists()
+
+    class Counts:
+        seen: list = []
+
+        def add(self, outcome):
+            self.seen.append(outcome.status)
+
+    owner = _Owner(BuildConfig(str(src), str(out), preset="smoke", fail_fast=True), out,
+                   Counts(), 60.0)
+    assert owner(job, o) is True                          # fail_fast: stop
+    failure = mf.read_failure(job.folder)
+    assert failure["reason"] == "missing_mesh" and failure["config_hash"] == fit_cfg.hash()
+    assert [e["status"] for e in mf.Manifest(out).entries()] == ["failed"]
+    fitted = Outcome("s", "m", "fitted", record_key="k")
+    assert owner(job, fitted) is False
+    assert mf.read_failure(job.folder) is None
+    assert [e["status"] for e in mf.Manifest(out).entries()] == ["failed", "done"]
+    assert Counts.seen == ["failed", "fitted"]
+
+
+def test_nested_progress_listeners_all_hear_the_build():
+    """progress_listener adds a callback for the builds started in its block (the CLI's bar
+    inside a caller's listener: both get every event); a broken one does not stop the rest."""
+    from tetrapipe.flows import build as fb
+
+    seen_a, seen_b = [], []
+    assert fb._progress_callback() is None
+    with fb.progress_listener(seen_a.append), fb.progress_listener(lambda ev: 1 / 0), \
+            fb.progress_listener(seen_b.append):
+        fb._progress_callback()({"event": "start"})
+    assert seen_a == seen_b == [{"event": "start"}]
+    assert fb._progress_callback() is None

@@ -349,22 +349,31 @@ def test_build_run_is_named_tagged_and_its_tasks_hold_the_fit_log(full_build):
         LogFilterTaskRunId,
         TaskRunFilter,
     )
+    from prefect.logging.handlers import APILogHandler
 
     out, summary = full_build
     label = "/".join(Path(out).absolute().parts[-2:])
+    # the API's log worker sends in batches, in the background: what the flow logged last may
+    # still be queued when the in-process build returns (a loaded machine: seconds)
+    APILogHandler.flush()
     with get_client(sync_client=True) as client:
         run = client.read_flow_run(summary["flow_run_id"])
         tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(
             id=FlowRunFilterId(any_=[run.id])), task_run_filter=TaskRunFilter())
         fits = [t for t in tasks if t.name.startswith("fit ")]
-        logs = client.read_logs(log_filter=LogFilter(task_run_id=LogFilterTaskRunId(
-            any_=[t.id for t in fits])))
+        deadline = time.monotonic() + 60
+        while True:
+            logs = client.read_logs(log_filter=LogFilter(task_run_id=LogFilterTaskRunId(
+                any_=[t.id for t in fits])))
+            by_task: dict = {}
+            for rec in logs:
+                by_task.setdefault(rec.task_run_id, []).append(rec.message)
+            if set(by_task) == {t.id for t in fits} or time.monotonic() > deadline:
+                break
+            time.sleep(1.0)
     assert run.name == f"build smoke {label}"
     assert {"tetrapipe", "smoke", label} <= set(run.tags)
     assert len(fits) == N_SHAPES
-    by_task: dict = {}
-    for rec in logs:
-        by_task.setdefault(rec.task_run_id, []).append(rec.message)
     assert set(by_task) == {t.id for t in fits}           # every shape's task run has its log
     for msgs in by_task.values():
         text = "\n".join(msgs)

@@ -45,7 +45,7 @@ from tetrapipe.pipeline.dataset import select_records
 from tetrapipe.pipeline.meshio import read_mesh
 from tetrapipe.pipeline.metrics import chamfer_distance, sample_point_cloud
 from tetrapipe.pipeline.shapenet import synset_id
-from tetrapipe.pipeline.toy import make_category
+from tetrapipe.toydata.toy import make_category
 
 
 def write_source(src: Path, categories: list[str], count: int) -> Path:

@@ -355,7 +355,7 @@ def test_build_run_is_named_tagged_and_its_tasks_hold_the_fit_log(full_build):
     label = "/".join(Path(out).absolute().parts[-2:])
     # the API's log worker sends in batches, in the background: what the flow logged last may
     # still be queued when the in-process build returns (a loaded machine: seconds)
-    APILogHandler.flush()
+    APILogHandler().flush()
     with get_client(sync_client=True) as client:
         run = client.read_flow_run(summary["flow_run_id"])
         tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(

@@ -40,7 +40,7 @@ Tables index vertices by lattice position: a level's vertices are snapped to its
 (TD's R=128 file was made with spacing 0.007812, which puts vertices up to 0.012 cells off
 it; the snap is checked to be one-to-one and within `SNAP_TOLERANCE` cells).
 
-The levels: `tetrapipe.pipeline.td.td_cube_range(R)`: TD's [32, 48, 64, 96, 128] at R = 128
+The levels: `tetrapipe.pipeline.export.td.td_cube_range(R)`: TD's [32, 48, 64, 96, 128] at R = 128
 (its config), the same ratios rounded to multiples of 4 at another R (R=32 -> [8, 12, 16, 24,
 32]), or a given cube_range (`check_cube_range`).
 """
@@ -57,9 +57,9 @@ import torch
 
 from tetrapipe.diffusion.neighbors import KERNEL_SIZE, knn_table, neighbor_table
 from tetrapipe.pipeline import atomic
+from tetrapipe.pipeline.export.td import TDError, check_cube_range, td_cube_range
 from tetrapipe.pipeline.grid import TetGrid, build_edges
 from tetrapipe.pipeline.quartet import quartet_cube
-from tetrapipe.pipeline.td import TDError, check_cube_range, td_cube_range
 
 #: Columns of every table (TD's kernel_size and its down/up SingleTetraConvBlock's 16).
 COLUMNS = KERNEL_SIZE

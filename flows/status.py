@@ -71,7 +71,7 @@ def _imported_status(out: Path, info: dict) -> dict:
     # against this code's import version, not build.json's: records of an older import
     # (import-td-v1 converted TD's colour) show as stale until imported again (deferred:
     # pipeline.td loads torch, which a status of a build does not need)
-    from tetrapipe.pipeline import td
+    from tetrapipe.pipeline.export import td
 
     config_hash = td.IMPORT_CONFIG_HASH if str(info.get("config_hash", "")).startswith(
         td.IMPORT_CONFIG_PREFIX) else info["config_hash"]

@@ -1,7 +1,11 @@
 """The fast preset per shape: wall time, peak RSS and exact quality against the oracle.
 
     .venv/bin/python bench/fast.py [--shapes bunny,car,airplane,toyplane] [--resolution 128]
-                                   [--jobs 2] [--preset fast] [--set KEY=JSON ...]
+                                   [--jobs 2] [--preset fast] [--set KEY=JSON ...] [--suite]
+
+`--suite`: the 14 meshes of bench/suite.py (bundled and procedural: 0.1k-500k faces, large flat
+areas, holes, an open sheet, up to 6 textures) instead of `--shapes`, and a second table with
+each shape's split (init, targets, ms per iteration by part, metrics) and the median and worst.
 
 Each shape is fitted in its own fresh process (one core: torch and Dr.Jit on one thread),
 `--jobs` at a time. Besides the record's own metrics (held-out views at the preset's view
@@ -16,6 +20,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import queue
 import sys
 import tempfile
 import time
@@ -73,29 +78,38 @@ def main() -> None:
     ap.add_argument("--preset", default="fast")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON")
+    ap.add_argument("--suite", action="store_true", help="the bench/suite.py meshes")
     ap.add_argument("--json", help="also write the raw results here")
     a = ap.parse_args()
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
     ctx = mp.get_context("spawn")
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        paths = shape_paths(Path(tmp))
-        names = a.shapes.split(",")
+        if a.suite:
+            from suite import suite_paths
+            paths = suite_paths(Path(tmp))
+            names = list(paths)
+        else:
+            paths = shape_paths(Path(tmp))
+            names = a.shapes.split(",")
         q = ctx.Queue()
         pending = list(names)
-        running = []
+        running: dict[str, mp.Process] = {}
         while pending or running:
             while pending and len(running) < a.jobs:
                 n = pending.pop(0)
-                p = ctx.Process(target=_one, args=(n, str(paths[n]), a.preset, a.resolution,
-                                                   overrides, q))
-                p.start()
-                running.append(p)
-            results.append(q.get())
-            for p in list(running):
-                p.join(timeout=5)
-                if not p.is_alive():
-                    running.remove(p)
+                running[n] = ctx.Process(target=_one, args=(n, str(paths[n]), a.preset,
+                                                            a.resolution, overrides, q))
+                running[n].start()
+            try:
+                r = q.get(timeout=2)
+                results.append(r)
+                running.pop(r["shape"]).join()
+            except queue.Empty:    # a child that died without a result (killed, OOM) is named
+                for n, p in list(running.items()):
+                    if not p.is_alive() and q.empty():
+                        print(f"{n}: the fit process died (exit {p.exitcode})", flush=True)
+                        running.pop(n)
     print(f"machine: {cpu_name()}; preset {a.preset} R={a.resolution} {overrides or ''}; "
           f"{a.jobs} shapes at a time, one core each")
     print("| shape | wall s | peak RSS MB | CD-L1 fit / oracle (ratio) | F@h/2 fit / oracle | "
@@ -109,8 +123,37 @@ def main() -> None:
               f"{m['fscore_half_h']:.3f} / {o['fscore_half_h']:.3f} | "
               f"{m['color_psnr']:.2f} / {o['color_psnr']:.2f} | {m5['color_psnr']:.2f} / {o5['color_psnr']:.2f} | "
               f"{m['normal_consistency']:.3f} | {kept} |", flush=True)
+    _print_split(sorted(results, key=lambda r: names.index(r["shape"])))
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1, default=float))
+
+
+_PARTS = ("marching", "raycast", "shading", "antialias", "losses", "backward", "optimizer")
+
+
+def _print_split(results: list[dict]) -> None:
+    """Where each shape's time went (meta.json's timings), then the median and the worst."""
+    import statistics
+
+    print("\n| shape | wall s | init s | targets s | presolve s | iterations s | ms/it "
+          + " | ".join(_PARTS) + " | metrics s | peak RSS MB | marched faces |")
+    print("|---|" + "---:|" * (10 + len(_PARTS)))
+    for r in results:
+        t = r["timings"]
+        per = t.get("per_iteration_ms", {})
+        print(f"| {r['shape']} | {r['wall_s']:.1f} | {t.get('init_s', 0):.1f} | "
+              f"{t.get('targets_s', 0):.1f} | {t.get('presolve_s', 0):.1f} | {t.get('fit_s', 0):.1f} | "
+              f"{sum(per.values()):.0f} " + " | ".join(f"{per.get(k, 0):.0f}" for k in _PARTS)
+              + f" | {t.get('metrics_s', 0):.1f} | {r['peak_rss_mb']:.0f} | "
+              f"{t.get('marched_faces', '')} |")
+    for key, label in (("wall_s", "wall s"), ("peak_rss_mb", "peak RSS MB")):
+        vals = [r[key] for r in results]
+        worst = max(results, key=lambda r: r[key])
+        print(f"{label}: median {statistics.median(vals):.1f}, worst {worst[key]:.1f} ({worst['shape']})")
+    for key in ("init_s", "targets_s", "metrics_s"):
+        vals = [r["timings"].get(key, 0) for r in results]
+        worst = max(results, key=lambda r: r["timings"].get(key, 0))
+        print(f"{key}: median {statistics.median(vals):.1f}, worst {max(vals):.1f} ({worst['shape']})")
 
 
 if __name__ == "__main__":

@@ -176,6 +176,14 @@ class FitConfig:
     surface_points: int = added(0)       # GT samples per iteration for weights.surface's loss
     lr_final: float = added(1.0)         # each stage's learning rates decay (cosine) to this fraction
     keep_best: bool = added(False)       # end on the better (exact chamfer) of pre-solve and refinement
+    # per-iteration cost bounded on large surfaces (fitting/reuse.py, the surface term); a fit
+    # whose marched mesh is smaller than these computes exactly what it did before they existed
+    reuse_faces: int = added(60_000)     # stage 2 keeps BVH + mesh tree from this many faces (0: never)
+    reuse_tol: float = added(0.1)        # ... while no vertex moved farther than this (in h)
+    surface_vertex_cap: int = added(60_000)  # marched vertices the surface term samples (0: all)
+    # RSS budget in MiB (None: the worker's address limit less its reserve; 0: none); a fit
+    # that would not fit caches fewer target views and warns (fitting/budget.py)
+    memory_mb: int | None = not_hashed(None)
     device: str = not_hashed("cpu")      # torch device of the fit: "auto" | "cpu" | "cuda[:k]"
 
     @property

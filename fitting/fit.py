@@ -36,12 +36,14 @@ import torch
 from scipy.spatial import ConvexHull, cKDTree
 
 from tetrapipe.fitting import presolve, terms
+from tetrapipe.fitting.budget import resolve_budget, views_within
 from tetrapipe.fitting.callbacks import FitCallback
 from tetrapipe.fitting.camera import fixed_cameras, sample_cameras
 from tetrapipe.fitting.config import FitConfig
 from tetrapipe.fitting.losses import weighted_sum
 from tetrapipe.fitting.oracle import gt_at_grid, oracle_mesh, use_marcher
 from tetrapipe.fitting.render import Renderer, RenderOutput, setup_mitsuba
+from tetrapipe.fitting.reuse import GeometryReuse
 from tetrapipe.fitting.targets import TargetViews, load_or_render_targets
 from tetrapipe.pipeline import atomic
 from tetrapipe.pipeline.devices import resolve_device
@@ -50,6 +52,7 @@ from tetrapipe.pipeline.grid import TetGrid
 from tetrapipe.pipeline.marching import MarchingTets
 from tetrapipe.pipeline.sdf import AUTO as WINDING_AUTO
 from tetrapipe.pipeline.surface_metrics import image_metrics, surface_metrics
+from tetrapipe.pipeline.workers import peak_rss_mb, rss_mb
 
 CKPT_NAME = "checkpoint.pt"
 
@@ -145,18 +148,48 @@ class FitResult:
 
 
 # ---------------------------------------------------------------------- helpers
+#: hulls with more facets are tested by exact signed distance to the hull's triangles
+HULL_FACETS_HALFSPACE = 1024
+#: elements of one (points x facets) block of the half-space test (32 MB as float64)
+_HULL_BLOCK = 1 << 22
+
+
 def _outside_hull(points: np.ndarray, gt_vertices: np.ndarray) -> np.ndarray:
-    """(P,) bool: grid points strictly outside the GT's convex hull (facet half-spaces)."""
+    """(P,) bool: grid points strictly outside (by more than 1e-9) the GT's convex hull.
+
+    Up to HULL_FACETS_HALFSPACE facets: every facet's half-space, in blocks of _HULL_BLOCK
+    elements. A hull of more facets (a finely tessellated round shape: a 500k-face torus has
+    49k, the closed bunny 3k) is asked for the signed distance of each point to its triangles
+    (libigl's AABB tree, sign from the pseudo-normals, exact for a closed convex mesh):
+    O(P log K) time and O(P) memory, where the half-space test is O(P K) in both."""
     try:
         hull = ConvexHull(gt_vertices)
     except Exception:  # flat / degenerate hull: nothing can be claimed outside
         return np.zeros(len(points), bool)
     eq = hull.equations                                  # (K, 4): n . x + c <= 0 inside
+    if len(eq) > HULL_FACETS_HALFSPACE:
+        return _outside_hull_distance(points, hull)
     out = np.zeros(len(points), bool)
-    for lo in range(0, len(points), 65536):             # chunks bound the (chunk, K) temp
-        p = np.asarray(points[lo:lo + 65536], np.float64)
-        out[lo:lo + 65536] = (p @ eq[:, :3].T + eq[:, 3] > 1e-9).any(1)
+    rows = max(1, _HULL_BLOCK // len(eq))
+    for lo in range(0, len(points), rows):
+        p = np.asarray(points[lo:lo + rows], np.float64)
+        out[lo:lo + rows] = (p @ eq[:, :3].T + eq[:, 3] > 1e-9).any(1)
     return out
+
+
+def _outside_hull_distance(points: np.ndarray, hull) -> np.ndarray:
+    """`_outside_hull` by signed distance to the hull's triangles, oriented outwards (Qhull's
+    simplices come in either order; its facet normals say which)."""
+    import igl
+
+    v = np.asarray(hull.points, np.float64)
+    f = np.asarray(hull.simplices, np.int64).copy()
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    flip = np.einsum("ij,ij->i", n, hull.equations[:, :3]) < 0
+    f[flip] = f[flip][:, ::-1]
+    s, _, _, _ = igl.signed_distance(np.ascontiguousarray(points, np.float64), v, f,
+                                     sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    return np.asarray(s) > 1e-9
 
 
 def _grid_torch(grid: TetGrid, device=None):
@@ -287,6 +320,7 @@ class ShapeFitter:
         # what the work folder's checkpoint and target views belong to (shape_source_hash)
         self.source_hash = source_hash if source_hash is not None else shape_source_hash(shape)
         self.callbacks: list[FitCallback] = list(callbacks)
+        self.reuse = GeometryReuse(config.reuse_faces, config.reuse_tol * self.h)
 
     # -- set-up shared by fresh and resumed fits
     def _prepare(self) -> None:
@@ -297,7 +331,7 @@ class ShapeFitter:
         if cfg.iterations == 0:      # no rendered optimisation (the oracle preset): no targets
             self.targets = None
         else:
-            cams = sample_cameras(cfg.views, self.camera_config, seed=cfg.seed)
+            cams = sample_cameras(self._views_in_budget(), self.camera_config, seed=cfg.seed)
             self.targets: TargetViews = load_or_render_targets(
                 self.shape, cams, cfg.render, self.workdir, renderer=self.renderer,
                 source_hash=self.source_hash)
@@ -305,11 +339,25 @@ class ShapeFitter:
             self.targets = TargetViews(self.targets.views.to(self.dev), self.targets.cameras,
                                        [d.to(self.dev) for d in self.targets.dirs])
         self.timings["targets_s"] = time.perf_counter() - t0
+        self._rss("targets")
         gt_v = np.asarray(self.shape.vertices, np.float64)
         pts, _, _ = self.shape.sample_surface(cfg.gt_points, seed=cfg.seed)
         self.gt_points = np.asarray(pts, np.float32)
         self.gt_tree = cKDTree(self.gt_points)
         self.outside = torch.from_numpy(_outside_hull(self.grid.vertices, gt_v)).to(self.dev)
+
+    def _views_in_budget(self) -> int:
+        """cfg.views, or fewer where they would not fit the memory budget (a warning says so)."""
+        cfg = self.cfg
+        budget = resolve_budget(cfg.memory_mb)
+        n = views_within(budget, rss_mb(), cfg.views, len(self.grid.tets),
+                         cfg.render.resolution, cfg.render.spp)
+        if budget is not None:
+            self.timings["memory_budget_mb"] = budget
+        if n < cfg.views:
+            self.warnings.append(f"memory budget {budget} MB: cached target views lowered "
+                                 f"from {cfg.views} to {n}")
+        return n
 
     def _init_state(self) -> _State:
         cfg, n = self.cfg, len(self.grid.vertices)
@@ -341,6 +389,7 @@ class ShapeFitter:
         color0 = torch.from_numpy(gt.colors.copy()).clamp(0, 1).to(self.dev)
         self.timings["init_s"] = time.perf_counter() - t0    # the initial colours included
         self.timings["init_winding"] = gt.query.method
+        self._rss("init")
         sdf = sdf.to(self.dev)
         sdf[self.outside] = sdf[self.outside].abs().clamp(min=1e-3)
         st = _State(sdf.requires_grad_(True), torch.zeros(n, 3, device=self.dev, requires_grad=True),
@@ -349,6 +398,13 @@ class ShapeFitter:
         st.np_rng = np.random.default_rng(cfg.seed)
         st.make_optimizer(cfg)
         return st
+
+    def _rss(self, phase: str) -> None:
+        """timings["peak_rss_mb"][phase]: the process's peak RSS (VmHWM, MiB) at the end of
+        `phase`; it only grows, so the phase where it rises is where the peak is."""
+        mb = peak_rss_mb()
+        if mb is not None:
+            self.timings.setdefault("peak_rss_mb", {})[phase] = round(mb, 1)
 
     # -- geometry from parameters
     def _bound(self, stage: int) -> float:
@@ -420,6 +476,7 @@ class ShapeFitter:
         st.rollbacks = rollbacks
         st.lr_scale *= 0.5
         st.make_optimizer(self.cfg)       # fresh moments at the lower rate
+        self.reuse.reset()
         self._rollbacks = rollbacks
         self.warnings.append(f"rolled back to iteration {st.it} ({why}); lr x{st.lr_scale:g}")
         self.log(f"rollback {rollbacks}: {why} -> iteration {st.it}")
@@ -466,6 +523,7 @@ class ShapeFitter:
                                         st.color.detach().cpu().numpy())
             st.color = torch.from_numpy(col).to(self.dev).requires_grad_(True)
         self.timings["presolve_s"] = time.perf_counter() - t0
+        self._rss("stage1")     # the pre-solve's peak counts with stage 1 (its last step)
         return d2
 
     # -- one iteration
@@ -499,9 +557,10 @@ class ShapeFitter:
         prof["marching"] += t1 - t0
         if f.shape[0] == 0:
             raise _EmptyMesh()
+        prof["faces"] = max(prof.get("faces", 0), int(f.shape[0]))
         idx = torch.randperm(len(self.targets.cameras), generator=st.gen)[:self.cfg.views_per_iter]
         cams = [self.targets.cameras[i] for i in idx.tolist()]
-        pred = self.renderer.render(v, f, c, cams, timings=prof)
+        pred = self.renderer.render(v, f, c, cams, timings=prof, rebuild=self._rebuild(st, v, f))
         tgt = self.targets.select(idx)
         dirs = torch.stack([self.targets.dirs[i] for i in idx.tolist()])
         t2 = t()
@@ -513,6 +572,15 @@ class ShapeFitter:
             loss = cb.on_loss(self, st, loss, values)
         prof["losses"] += t() - t2
         return loss
+
+    def _rebuild(self, st: _State, v: torch.Tensor, f: torch.Tensor) -> bool:
+        """Whether this iteration rebuilds the BVH and the marched mesh's tree (always in
+        stage 1 and below cfg.reuse_faces; fitting/reuse.py)."""
+        if st.stage == 1 or not self.reuse.active(f):
+            self.reuse.reset()
+            return True
+        force = st.it % self.cfg.checkpoint_every == 0 or st.it == self.cfg.iters_stage1
+        return self.reuse.due(v, f, force=force)
 
     def _decay_lr(self, st: _State, frac: float) -> None:
         lr_final = self.cfg.lr_final
@@ -565,6 +633,7 @@ class ShapeFitter:
         t0 = time.perf_counter()
         result = self._finish(st, resumed_from)
         self.timings["metrics_s"] = time.perf_counter() - t0
+        self._rss("metrics")
         self.timings["total_s"] = time.perf_counter() - t_start
         result.timings = dict(self.timings)
         result.iterations = st.it
@@ -605,6 +674,9 @@ class ShapeFitter:
             self._keep_best(st)
         n_it = st.it - it_start
         self.timings["fit_s"] = time.perf_counter() - t_fit
+        self._rss("stage2")
+        self.timings["marched_faces"] = int(prof.pop("faces", 0))   # the most in one iteration
+        self.timings["bvh_rebuilds"] = {"rebuilt": self.reuse.rebuilds, "kept": self.reuse.reuses}
         self.timings["per_iteration_ms"] = {k: 1e3 * v / max(1, n_it) for k, v in prof.items()}
         return st
 

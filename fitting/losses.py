@@ -89,7 +89,8 @@ def chamfer_loss(pred_points: torch.Tensor, gt_points: np.ndarray, gt_tree: cKDT
 
 def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarray,
                  gt_faces: np.ndarray, gt_points: np.ndarray, trim: float,
-                 gt_index=None) -> torch.Tensor:
+                 gt_index=None, mesh_index=None, vertex_sel: torch.Tensor | None = None
+                 ) -> torch.Tensor:
     """Exact point-to-surface distance, both ways, differentiable in `verts`.
 
     verts (V,3) with grad, faces (F,3) long: the marched mesh; gt_vertices (G,3) /
@@ -100,6 +101,11 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
     chamfer, it sees sub-pixel, sub-sample error. Pairs farther apart than `trim` are left
     out (parts the grid cannot carry: enclosed inner parts, caps over holes). gt_index: the
     GT's pipeline.surface_metrics.TriangleIndex, so a fit builds its tree once, not per call.
+    Bounded cost on large surfaces: vertex_sel (K,) long, the marched vertices the first term
+    averages over (all when None); mesh_index, a TriangleIndex of an earlier state of this
+    mesh (same faces, vertices moved by little): each GT sample keeps the triangle it finds
+    there and its closest point on that triangle is taken at `verts`, so the mesh's tree is
+    not rebuilt every call.
     """
     if faces.shape[0] == 0:
         return verts.sum() * 0.0
@@ -107,15 +113,24 @@ def surface_loss(verts: torch.Tensor, faces: torch.Tensor, gt_vertices: np.ndarr
     v_np = verts.detach().double().cpu().numpy()
     f_np = faces.cpu().numpy()
     index = gt_index if gt_index is not None else TriangleIndex(gt_vertices, gt_faces)
-    d1, _, c1 = index.query(v_np)
+    v1 = verts if vertex_sel is None else verts.index_select(0, vertex_sel)
+    d1, _, c1 = index.query(v_np if vertex_sel is None else v_np[vertex_sel.cpu().numpy()])
     keep1 = torch.from_numpy(d1 <= trim).to(dev)
     c1 = torch.as_tensor(c1, dtype=verts.dtype, device=dev)
-    r1 = ((verts - c1)[keep1] ** 2).sum(-1).add(1e-12).sqrt()
-    d2, fid2 = point_mesh_distance(gt_points, v_np, f_np)
+    r1 = ((v1 - c1)[keep1] ** 2).sum(-1).add(1e-12).sqrt()
+    g_all = np.asarray(gt_points, np.float64)
+    if mesh_index is None:
+        d2, fid2 = point_mesh_distance(gt_points, v_np, f_np)
+        cp2 = None
+    else:
+        _, fid2, _ = mesh_index.query(g_all)
+        cp2 = closest_point(v_np[f_np[fid2]], g_all)
+        d2 = np.linalg.norm(cp2 - g_all, axis=1)
     keep2 = d2 <= trim
-    g = np.asarray(gt_points, np.float64)[keep2]
+    g = g_all[keep2]
     tri = f_np[fid2[keep2]]
-    b = np.clip(barycentric(v_np[tri], closest_point(v_np[tri], g)), 0, 1)
+    cp = closest_point(v_np[tri], g) if cp2 is None else cp2[keep2]
+    b = np.clip(barycentric(v_np[tri], cp), 0, 1)
     b = torch.as_tensor(b / np.maximum(b.sum(1, keepdims=True), 1e-12), dtype=verts.dtype,
                         device=dev)
     tri_t = torch.from_numpy(tri).to(dev)

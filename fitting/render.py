@@ -338,6 +338,13 @@ class _DrJitShader:
         return img, prim
 
 
+def _same(a: torch.Tensor | None, b: torch.Tensor | None) -> bool:
+    """Both None, or equal shape, device and values."""
+    if a is None or b is None:
+        return a is None and b is None
+    return a.shape == b.shape and a.device == b.device and bool(torch.equal(a, b.detach()))
+
+
 # ----------------------------------------------------------------------------- renderer
 class Renderer:
     """`render(verts, faces, feats, cameras)` for the fit (differentiable) and
@@ -388,13 +395,18 @@ class Renderer:
 
     # -- rendering
     def render(self, verts: torch.Tensor, faces: torch.Tensor, feats: torch.Tensor,
-               cameras: Sequence[Camera], timings: dict | None = None) -> RenderOutput:
+               cameras: Sequence[Camera], timings: dict | None = None,
+               rebuild: bool = True) -> RenderOutput:
         """verts (V, 3) float, faces (F, 3) long, feats (V, C) float (grad flows to verts
         and feats) -> RenderOutput of (B, 2, H, W, k), B = len(cameras), H = W =
         config.resolution (a camera's own `resolution` is not used here).
 
         timings: if given, seconds are added to its 'raycast' (scene update + ray cast;
-        the whole Dr.Jit pass for backend 'drjit'), 'shading' and 'antialias' entries."""
+        the whole Dr.Jit pass for backend 'drjit'), 'shading' and 'antialias' entries.
+        rebuild=False (torch backend): cast against the mesh of the last render, whose BVH
+        is kept, when it had the same face count; the hits' ids then come from that mesh and
+        depth, normals and colour from `verts` (the caller knows the two differ by little:
+        ShapeFitter's stage 2, whose topology is fixed)."""
         t0 = time.perf_counter()
         faces = faces.long()
         if feats.ndim != 2 or feats.shape[0] != verts.shape[0]:
@@ -403,7 +415,8 @@ class Renderer:
         check_mesh(verts.detach(), faces)
         o, d = self.camera_rays(cameras, verts.device)
         if self.config.backend == "torch" or faces.shape[0] == 0:
-            self.caster.update(verts.detach(), faces, check=False)
+            if rebuild or self.caster.num_faces != faces.shape[0]:
+                self.caster.update(verts.detach(), faces, check=False)
             hits = self.caster.cast(o, d)
             prim = hits.prim.T.contiguous()
             t1 = time.perf_counter()
@@ -433,13 +446,32 @@ class Renderer:
                             else mesh_faces).long()
         if self._target_caster is None:
             self._target_caster = RayCaster()
-        self._target_caster.update(v, f, name)
+        last = getattr(self, "_target_mesh", None)
+        if last is None or last[0].shape != v.shape or last[1].shape != f.shape \
+                or not (torch.equal(last[0], v) and torch.equal(last[1], f)):
+            # the same GT mesh is rendered in chunks of views, then for the held-out views:
+            # its BVH is built once
+            self._target_caster.update(v, f, name)
+            self._target_mesh = (v.clone(), f.clone())
         o, d = self.camera_rays(cameras, v.device)
         hits = self._target_caster.cast(o, d)
         prim = hits.prim.T.contiguous()
         packed = shade_hits(v, f, prim, o, d, color_fn=color_fn)
         C = packed.shape[-1] - 8
         return self._finish(packed, prim, v, f, cameras, C, weld=True)
+
+    def _adjacency(self, faces: torch.Tensor, weld_vertices: torch.Tensor | None):
+        """edge_adjacency, kept for the last mesh of each kind: a fit's stage 2 marches the
+        same faces every iteration, and a GT is rendered in chunks of views (one sort of 3F
+        half-edges, and for the GT a weld of its vertices, saved per call)."""
+        slot = "_adj_welded" if weld_vertices is not None else "_adj_last"
+        last = getattr(self, slot, None)
+        if last is not None and _same(last[0], faces) and _same(last[1], weld_vertices):
+            return last[2]
+        adj = edge_adjacency(faces, weld_vertices)
+        setattr(self, slot, (faces.clone(), None if weld_vertices is None
+                             else weld_vertices.detach().clone(), adj))
+        return adj
 
     def _finish(self, packed, prim, verts, faces, cameras, C, weld) -> RenderOutput:
         """packed (2, B * R * R, K), prim (2, B * R * R) -> RenderOutput (antialias,
@@ -453,7 +485,7 @@ class Renderer:
         if self.config.antialias and faces.shape[0] > 0:
             dep = img[..., C + 6].detach()
             depth = torch.where(ids >= 0, dep, torch.full_like(dep, float("inf")))
-            adj = edge_adjacency(faces, verts if weld else None)
+            adj = self._adjacency(faces, verts if weld else None)
             img = antialias(img, ids, depth, self._project(verts, cameras), faces, adj,
                             max_walk=self.config.aa_max_walk)
         if k > 1:

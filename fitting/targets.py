@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,17 +23,29 @@ from tetrapipe.pipeline import atomic
 _FIELDS16 = ("color", "normal", "flat_normal")
 _FIELDS32 = ("depth", "mask")
 
+#: rays rendered at once when the targets are made (4 views at 256^2, 1 at 512^2)
+TARGET_CHUNK_PIXELS = 1 << 18
+
 
 @dataclass
 class TargetViews:
-    """Cached GT views: `views` (RenderOutput, B views), cameras, ray directions (B,H,W,3)."""
+    """Cached GT views: `views` (RenderOutput of B views as stored: colour and normals
+    float16, prim_ids int32), cameras, ray directions (B,H,W,3)."""
 
     views: RenderOutput
     cameras: list[Camera]
     dirs: list[torch.Tensor]
 
     def select(self, idx: torch.Tensor) -> RenderOutput:
-        return self.views.index(idx)
+        """The views `idx` as the renderer makes them: float32, prim_ids int64."""
+        v = self.views.index(idx)
+        return RenderOutput(**{k: getattr(v, k).float() for k in _FIELDS16 + _FIELDS32},
+                            prim_ids=v.prim_ids.long())
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self.views, k).nbytes for k in (*_FIELDS16, *_FIELDS32, "prim_ids")) \
+            + sum(d.nbytes for d in self.dirs)
 
 
 def _key(shape, cameras: list[Camera], config: RenderConfig, source_hash: str | None = None) -> str:
@@ -56,17 +69,40 @@ def _to_arrays(out: RenderOutput) -> dict[str, np.ndarray]:
 
 
 def _from_arrays(z) -> RenderOutput:
-    kw = {k: torch.from_numpy(np.asarray(z[k]).astype(np.float32)) for k in _FIELDS16 + _FIELDS32}
-    kw["prim_ids"] = torch.from_numpy(np.asarray(z["prim_ids"]).astype(np.int64))
+    kw = {k: torch.from_numpy(np.asarray(z[k]).astype(np.float16)) for k in _FIELDS16}
+    kw.update({k: torch.from_numpy(np.asarray(z[k]).astype(np.float32)) for k in _FIELDS32})
+    kw["prim_ids"] = torch.from_numpy(np.asarray(z["prim_ids"]).astype(np.int32))
     return RenderOutput(**kw)
 
 
-def _load(path: Path) -> RenderOutput | None:
+def _load(path: Path, shape: tuple[int, ...]) -> RenderOutput | None:
+    """The cached views if every array has the layout `shape` (B, 2, H, W) leads with, else
+    None (a cache of other cameras, a corrupt or partial file: render again). The sizes are
+    read from the zip's headers before anything is decompressed."""
     try:
         with np.load(path, allow_pickle=False) as z:
+            for k in (*_FIELDS16, *_FIELDS32, "prim_ids"):
+                with z.zip.open(f"{k}.npy") as fh:
+                    fmt = np.lib.format
+                    read = (fmt.read_array_header_1_0 if fmt.read_magic(fh) == (1, 0)
+                            else fmt.read_array_header_2_0)
+                    dims = read(fh)[0]
+                if tuple(dims[:4]) != shape or len(dims) > 5 or np.prod(dims) > 16 * np.prod(shape):
+                    return None
             return _from_arrays(z)
     except Exception:  # corrupt or partial cache: render again
         return None
+
+
+def render_targets(shape, cameras: list[Camera], renderer: Renderer) -> dict[str, np.ndarray]:
+    """The GT views of `cameras` as stored (`_to_arrays`), rendered a chunk of cameras at a
+    time: each view's pixels are computed exactly as in one call over all of them."""
+    res = renderer.config.resolution * math.isqrt(renderer.config.spp)
+    step = max(1, TARGET_CHUNK_PIXELS // (res * res))
+    parts = [_to_arrays(renderer.render_target(shape.vertices, shape.faces, shape.color_at,
+                                               cameras[i:i + step]))
+             for i in range(0, len(cameras), step)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def load_or_render_targets(shape, cameras: list[Camera], config: RenderConfig,
@@ -82,10 +118,10 @@ def load_or_render_targets(shape, cameras: list[Camera], config: RenderConfig,
     if workdir is not None:
         path = Path(workdir) / f"targets_{_key(shape, cameras, config, source_hash)}.npz"
         if path.exists():
-            out = _load(path)
+            H = config.resolution
+            out = _load(path, (len(cameras), 2, H, H))
     if out is None:
-        arrays = _to_arrays(renderer.render_target(shape.vertices, shape.faces, shape.color_at,
-                                                   cameras))
+        arrays = render_targets(shape, cameras, renderer)
         if path is not None:
             atomic.save_npz(path, **arrays)
             for old in Path(workdir).glob("targets_*.npz"):   # another source's or config's

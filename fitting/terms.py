@@ -124,8 +124,13 @@ def _surface(s: Step) -> torch.Tensor:
     sel = torch.randint(len(fit.gt_points), (fit.cfg.surface_points,), generator=s.st.gen)
     if getattr(fit, "gt_index", None) is None:   # the GT's tree, once per fit
         fit.gt_index = TriangleIndex(fit.shape.vertices, fit.shape.faces)
+    cap, nv = fit.cfg.surface_vertex_cap, s.v.shape[0]
+    # a fixed-size random subset of marched vertices on large surfaces (all below the cap)
+    vsel = torch.randperm(nv, generator=s.st.gen)[:cap].to(s.v.device) if 0 < cap < nv else None
     return surface_loss(s.v, s.f, fit.shape.vertices, fit.shape.faces, fit.gt_points[sel.numpy()],
-                        trim=fit.cfg.presolve_trim * fit.h, gt_index=fit.gt_index)
+                        trim=fit.cfg.presolve_trim * fit.h, gt_index=fit.gt_index,
+                        mesh_index=fit.reuse.mesh_index() if fit.reuse.active(s.f) else None,
+                        vertex_sel=vsel)
 
 
 def _image_term(name: str) -> Callable[[Step], torch.Tensor]:

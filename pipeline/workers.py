@@ -94,6 +94,35 @@ def physical_memory_mb() -> int | None:
         return None
 
 
+def _proc_status_mb(key: str) -> float | None:
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith(key):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def peak_rss_mb() -> float | None:
+    """This process's peak resident set (VmHWM) in MiB; None where /proc is not there."""
+    return _proc_status_mb("VmHWM:")
+
+
+def rss_mb() -> float | None:
+    """This process's resident set now (VmRSS) in MiB; None where /proc is not there."""
+    return _proc_status_mb("VmRSS:")
+
+
+def address_limit_mb() -> int | None:
+    """This process's soft RLIMIT_AS in MiB (what `set_memory_limit` set); None: unlimited."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    return None if soft == resource.RLIM_INFINITY else int(soft // 2**20)
+
+
 def default_memory_limit_mb() -> int:
     """MEMORY_FRACTION of physical memory, at least MIN_MEMORY_MB (0: unknown, no limit)."""
     phys = physical_memory_mb()

@@ -6,6 +6,8 @@
 `--suite`: the 14 meshes of bench/suite.py (bundled and procedural: 0.1k-500k faces, large flat
 areas, holes, an open sheet, up to 6 textures) instead of `--shapes`, and a second table with
 each shape's split (init, targets, ms per iteration by part, metrics) and the median and worst.
+`--compare BEFORE.json AFTER.json`: two `--json` files side by side (wall, peak RSS, quality),
+nothing run.
 
 Each shape is fitted in its own fresh process (one core: torch and Dr.Jit on one thread),
 `--jobs` at a time. Besides the record's own metrics (held-out views at the preset's view
@@ -29,6 +31,9 @@ from pathlib import Path
 os.environ.setdefault("IGL_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+SHAPES = "bunny,car,airplane,toyplane"
 
 
 def _vmhwm_mb() -> float:
@@ -73,14 +78,18 @@ def main() -> None:
     from bench.machine import cpu_name
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--shapes", default="bunny,car,airplane,toyplane")
+    ap.add_argument("--shapes", default=SHAPES, help="with --suite: a subset of the suite")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--preset", default="fast")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON")
     ap.add_argument("--suite", action="store_true", help="the bench/suite.py meshes")
     ap.add_argument("--json", help="also write the raw results here")
+    ap.add_argument("--compare", nargs=2, metavar=("BEFORE", "AFTER"),
+                    help="print two --json files side by side and exit")
     a = ap.parse_args()
+    if a.compare:
+        return _compare(*(json.loads(Path(p).read_text()) for p in a.compare))
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
     ctx = mp.get_context("spawn")
     results = []
@@ -88,7 +97,7 @@ def main() -> None:
         if a.suite:
             from suite import suite_paths
             paths = suite_paths(Path(tmp))
-            names = list(paths)
+            names = list(paths) if a.shapes == SHAPES else a.shapes.split(",")
         else:
             paths = shape_paths(Path(tmp))
             names = a.shapes.split(",")
@@ -126,6 +135,39 @@ def main() -> None:
     _print_split(sorted(results, key=lambda r: names.index(r["shape"])))
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1, default=float))
+
+
+def _compare(before: list[dict], after: list[dict]) -> None:
+    """Per shape: wall, peak RSS, ms per iteration, CD ratio to the oracle, F@h/2, PSNR,
+    before -> after (shapes in BEFORE's order; a shape missing on one side is marked)."""
+    import statistics
+
+    b, a = {r["shape"]: r for r in before}, {r["shape"]: r for r in after}
+    print("| shape | marched faces | wall s | peak RSS MB | ms/it | CD-L1 / oracle | F@h/2 | "
+          "PSNR dB | PSNR @512 |")
+    print("|---|---:|---|---|---|---|---|---|---|")
+
+    def cells(r):
+        if r is None:
+            return None
+        m, o = r["metrics"], r["oracle"]
+        return (r["wall_s"], r["peak_rss_mb"], sum(r["timings"]["per_iteration_ms"].values()),
+                m["chamfer_l1"] / o["chamfer_l1"], m["fscore_half_h"], m["color_psnr"],
+                r["metrics_512"]["color_psnr"])
+
+    fmt = ("{:.0f}", "{:.0f}", "{:.0f}", "{:.3f}x", "{:.3f}", "{:.2f}", "{:.2f}")
+    for name in [*b, *(n for n in a if n not in b)]:
+        x, y = cells(b.get(name)), cells(a.get(name))
+        faces = (a.get(name) or b.get(name))["timings"].get("marched_faces", "")
+        row = [" -> ".join("failed" if c is None else f.format(c[i]) for c in (x, y))
+               for i, f in enumerate(fmt)]
+        print(f"| {name} | {faces} | " + " | ".join(row) + " |")
+    for label, i in (("wall s", 0), ("peak RSS MB", 1)):
+        for side, rs in (("before", before), ("after", after)):
+            vals = [cells(r)[i] for r in rs]
+            worst = max(rs, key=lambda r: cells(r)[i])
+            print(f"{label} {side}: median {statistics.median(vals):.1f}, worst "
+                  f"{cells(worst)[i]:.1f} ({worst['shape']}), {len(rs)} shapes")
 
 
 _PARTS = ("marching", "raycast", "shading", "antialias", "losses", "backward", "optimizer")

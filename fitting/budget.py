@@ -6,7 +6,8 @@ What a fit at R=128 holds (bench/fast.py --suite, peak RSS by phase in meta.json
 `timings.peak_rss_mb`): the process with torch, Mitsuba, the grid and the shape (~1.0-1.1 GB),
 the cached views (6 MiB each at 256^2: two layers of colour, normals, depth, mask and ids,
 their ray directions and the renderer's rays), and an iteration's working set (marching over
-every tet, the rendered views' autograd graph: `WORK_MB_R128`, scaled by the tet count).
+every tet, the rendered views' autograd graph, the scoring at the end: `WORK_MB_R128`, scaled
+by the tet count).
 """
 from __future__ import annotations
 
@@ -14,9 +15,10 @@ import math
 
 from tetrapipe.pipeline.workers import address_limit_mb
 
-#: the iteration working set at R=128 (1.5M tets), MiB: the largest rise of peak RSS after
-#: the views were cached, over the suite's shapes (BENCHMARKS "Fit cost on real meshes")
-WORK_MB_R128 = 700.0
+#: the working set at R=128 (1.5M tets), MiB, beyond the set-up and the views: what the
+#: fit adds up to its peak (the scoring at the end: 730 MB measured on the bunny under a
+#: 1400 MB budget, BENCHMARKS "Fit cost on real meshes"), with a margin
+WORK_MB_R128 = 850.0
 TETS_R128 = 1_525_824
 #: RLIMIT_AS counts address space that torch and Dr.Jit's LLVM back end reserve without
 #: touching it (pipeline/workers.py): the RSS a worker's limit leaves is this much smaller

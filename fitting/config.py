@@ -179,7 +179,7 @@ class FitConfig:
     # per-iteration cost bounded on large surfaces (fitting/reuse.py, the surface term); a fit
     # whose marched mesh is smaller than these computes exactly what it did before they existed
     reuse_faces: int = added(60_000)     # stage 2 keeps BVH + mesh tree from this many faces (0: never)
-    reuse_tol: float = added(0.1)        # ... while no vertex moved farther than this (in h)
+    reuse_tol: float = added(0.05)       # ... while no vertex moved farther than this (in h)
     surface_vertex_cap: int = added(60_000)  # marched vertices the surface term samples (0: all)
     # RSS budget in MiB (None: the worker's address limit less its reserve; 0: none); a fit
     # that would not fit caches fewer target views and warns (fitting/budget.py)

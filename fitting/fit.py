@@ -349,11 +349,12 @@ class ShapeFitter:
     def _views_in_budget(self) -> int:
         """cfg.views, or fewer where they would not fit the memory budget (a warning says so)."""
         cfg = self.cfg
-        budget = resolve_budget(cfg.memory_mb)
-        n = views_within(budget, rss_mb(), cfg.views, len(self.grid.tets),
+        budget, now = resolve_budget(cfg.memory_mb), rss_mb()
+        n = views_within(budget, now, cfg.views, len(self.grid.tets),
                          cfg.render.resolution, cfg.render.spp)
         if budget is not None:
             self.timings["memory_budget_mb"] = budget
+            self.timings["rss_setup_mb"] = None if now is None else round(now, 1)
         if n < cfg.views:
             self.warnings.append(f"memory budget {budget} MB: cached target views lowered "
                                  f"from {cfg.views} to {n}")

@@ -20,7 +20,7 @@ from tetrapipe.fitting.camera import sample_cameras
 from tetrapipe.fitting.config import FitConfig
 from tetrapipe.fitting.fit import ShapeFitter, fit_shape
 from tetrapipe.fitting.losses import surface_loss
-from tetrapipe.fitting.render import Renderer, RenderConfig
+from tetrapipe.fitting.render import RenderConfig, Renderer
 from tetrapipe.fitting.reuse import GeometryReuse
 from tetrapipe.pipeline.grid import make_grid
 from tetrapipe.pipeline.ingest import load_shape
@@ -264,4 +264,4 @@ def test_memory_budget_defaults_to_the_workers_address_limit(monkeypatch):
     assert budget.view_mb(256) == pytest.approx(6.0)
     assert budget.views_within(None, 1000, 64, budget.TETS_R128, 256) == 64
     assert budget.views_within(3000, 1000, 64, budget.TETS_R128, 256) == 64
-    assert budget.views_within(1900, 1000, 64, budget.TETS_R128, 256) == 33
+    assert budget.views_within(2050, 1000, 64, budget.TETS_R128, 256) == 33

@@ -36,13 +36,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 SHAPES = "bunny,car,airplane,toyplane"
 
 
-def _vmhwm_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q) -> None:
     import torch
 
@@ -52,6 +45,7 @@ def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q)
     from tetrapipe.flows.presets import fit_config
     from tetrapipe.pipeline.grid import make_grid
     from tetrapipe.pipeline.ingest import load_shape
+    from tetrapipe.pipeline.workers import peak_rss_mb
 
     cfg = fit_config(preset, resolution=resolution, **overrides)
     shape = load_shape(path)
@@ -59,7 +53,7 @@ def _one(name: str, path: str, preset: str, resolution: int, overrides: dict, q)
     t0 = time.perf_counter()
     r = fit_shape(shape, grid, cfg)
     wall = time.perf_counter() - t0
-    rss = _vmhwm_mb()
+    rss = peak_rss_mb()
     # the paper preset's held-out scoring (views=1: no training targets needed)
     judge = ShapeFitter(shape, grid, FitConfig.paper(resolution=resolution, views=1))
     judge._prepare()

@@ -446,9 +446,8 @@ class Renderer:
                             else mesh_faces).long()
         if self._target_caster is None:
             self._target_caster = RayCaster()
-        last = getattr(self, "_target_mesh", None)
-        if last is None or last[0].shape != v.shape or last[1].shape != f.shape \
-                or not (torch.equal(last[0], v) and torch.equal(last[1], f)):
+        last = getattr(self, "_target_mesh", (None, None))
+        if not (_same(last[0], v) and _same(last[1], f)):
             # the same GT mesh is rendered in chunks of views, then for the held-out views:
             # its BVH is built once
             self._target_caster.update(v, f, name)

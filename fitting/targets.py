@@ -42,11 +42,6 @@ class TargetViews:
         return RenderOutput(**{k: getattr(v, k).float() for k in _FIELDS16 + _FIELDS32},
                             prim_ids=v.prim_ids.long())
 
-    @property
-    def nbytes(self) -> int:
-        return sum(getattr(self.views, k).nbytes for k in (*_FIELDS16, *_FIELDS32, "prim_ids")) \
-            + sum(d.nbytes for d in self.dirs)
-
 
 def _key(shape, cameras: list[Camera], config: RenderConfig, source_hash: str | None = None) -> str:
     h = hashlib.sha256()

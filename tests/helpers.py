@@ -45,3 +45,14 @@ def wait_for(pred, timeout, what, proc=None):
         if time.time() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.1)
+
+
+def fast_small(**kw):
+    """The fast preset's pipeline at smoke sizes (R=16, 10 + 20 iterations)."""
+    from tetrapipe.fitting.config import FitConfig
+
+    base = dict(resolution=16, iters_stage1=10, iters_stage2=20, views=8, heldout_views=2,
+                render=FitConfig.smoke().render, checkpoint_every=10, chamfer_points=1000,
+                gt_points=4000, metric_samples=20_000, color_samples=20_000, surface_points=2000)
+    base.update(kw)
+    return FitConfig.fast(**base)

@@ -2,8 +2,8 @@
 oracle, determinism, resume from a checkpoint, divergence handling, target-view caching."""
 import numpy as np
 import pytest
+from helpers import fast_small, loss_callback
 from helpers import interrupt_at as _interrupt_at
-from helpers import loss_callback
 
 from tetrapipe.fitting import fit as fit_mod
 from tetrapipe.fitting.config import FitConfig
@@ -125,13 +125,7 @@ def test_random_init_option_runs(chair, grid):
         fit_shape(chair, grid, FitConfig.smoke(init="bogus"))
 
 
-def _fast_small(**kw):
-    """The fast preset's pipeline at smoke sizes (R=16, a few iterations)."""
-    base = dict(resolution=16, iters_stage1=10, iters_stage2=20, views=8, heldout_views=2,
-                render=FitConfig.smoke().render, checkpoint_every=10, chamfer_points=1000,
-                gt_points=4000, metric_samples=20_000, color_samples=20_000, surface_points=2000)
-    base.update(kw)
-    return FitConfig.fast(**base)
+_fast_small = fast_small
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from helpers import interrupt_at
+from helpers import fast_small, interrupt_at
 
 from tetrapipe.fitting import fit as fit_mod
 from tetrapipe.fitting import targets as tg
@@ -37,13 +37,7 @@ def grid():
     return make_grid(16)
 
 
-def _fast_small(**kw):
-    """The fast preset at smoke sizes (R=16), as tests/test_fit.py runs it."""
-    base = dict(resolution=16, iters_stage1=10, iters_stage2=20, views=8, heldout_views=2,
-                render=FitConfig.smoke().render, checkpoint_every=10, chamfer_points=1000,
-                gt_points=4000, metric_samples=20_000, color_samples=20_000, surface_points=2000)
-    base.update(kw)
-    return FitConfig.fast(**base)
+_fast_small = fast_small
 
 
 # ---------------------------------------------------------------------- convex hull
